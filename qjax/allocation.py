@@ -1,0 +1,68 @@
+"""Thrust allocation: eq. (6) ``[Z, K, M, N] = B_v(r_C) u`` with ``u = w^2`` and its inverse (7).
+
+Geometry (the frame of :mod:`qjax.plant`): body z up along the thrust, rotor 1 on +x_b, rotors
+numbered counter-clockwise seen from above (2 on +y_b, 3 on -x_b, 4 on -y_b), arm ``l``.
+A thrust ``f e_z`` at ``p`` has moment ``p x f e_z = (p_y f, -p_x f, 0)``, so about O_b
+
+    K = b l (u2 - u4),   M = b l (u3 - u1),   N = d (-u1 + u2 - u3 + u4).
+
+(The paper prints ``M = l (f1 - f3)``, which holds for a z-down body; with z up the sign flips.)
+Rotors 1 and 3 spin so that their drag moment is along -z_b, rotors 2 and 4 along +z_b.
+
+Moments about a centre of mass at ``r = (r_x, r_y, .)`` (z does not matter, as the paper notes):
+
+* ``exact``: every rotor's arm about the CoM, ``(p_i - r) x f_i e_z``:
+  ``K = K_O - r_y Z``, ``M = M_O + r_x Z`` (the offset moves all four arms);
+* ``paper``: the shortcut of eq. (6): only the two rotors on the offset's axis change arm,
+  ``K = b[(l - r_y) u2 - (l + r_y) u4]``, ``M = b[(l + r_x) u3 - (l - r_x) u1]``.
+  The printed signs of eq. (6) (``+r`` in both rows) cannot both hold in a right-handed frame
+  (``r x F`` gives ``-r_y`` and ``+r_x``); we keep the paper's structure with geometric signs.
+
+The inverses are closed forms, verified by ``B(r) @ allocate(I) == I`` in the tests (the
+inverse printed in the paper is not the inverse of its eq. (6)).
+"""
+
+from __future__ import annotations
+
+import jax.numpy as jnp
+
+KINDS = ("exact", "paper")
+
+
+def matrix(kind: str, com_xy, b, d, l):
+    """B_v(r) (4, 4): rows Z, K, M, N (moments about the CoM at ``com_xy``); columns u1..u4."""
+    rx, ry = com_xy[0], com_xy[1]
+    zero = jnp.zeros_like(rx)
+    z_row = jnp.stack([b, b, b, b])
+    n_row = jnp.stack([-d, d, -d, d])
+    if kind == "exact":
+        k_row = b * jnp.stack([-ry, l - ry, -ry, -(l + ry)])
+        m_row = b * jnp.stack([-(l - rx), rx, l + rx, rx])
+    elif kind == "paper":
+        k_row = b * jnp.stack([zero, l - ry, zero, -(l + ry)])
+        m_row = b * jnp.stack([-(l - rx), zero, l + rx, zero])
+    else:
+        raise ValueError(f"allocation: unknown kind {kind!r}; allowed: {', '.join(KINDS)}")
+    return jnp.stack([z_row, k_row, m_row, n_row])
+
+
+def allocate(kind: str, wrench, com_xy, b, d, l):
+    """u = B_v(r)^-1 [Z, K, M, N] (eq. 7), closed form. ``wrench`` (4,), returns u = w^2 (4,)."""
+    zc, kc, mc, nc = wrench[0], wrench[1], wrench[2], wrench[3]
+    rx, ry = com_xy[0], com_xy[1]
+    if kind == "exact":
+        # moments about O_b that give (kc, mc) about the CoM: K_O = K + r_y Z, M_O = M - r_x Z
+        k_o = kc + ry * zc
+        m_o = mc - rx * zc
+        base = zc / (4 * b)
+        dk = k_o / (2 * b * l)
+        dm = m_o / (2 * b * l)
+        dn = nc / (4 * d)
+        return jnp.stack([base - dm - dn, base + dk + dn, base + dm - dn, base - dk + dn])
+    if kind == "paper":
+        s24 = 0.5 * (zc / b + nc / d)  # u2 + u4
+        s13 = 0.5 * (zc / b - nc / d)  # u1 + u3
+        d24 = (kc / b + ry * s24) / l  # u2 - u4
+        d31 = (mc / b - rx * s13) / l  # u3 - u1
+        return 0.5 * jnp.stack([s13 - d31, s24 + d24, s13 + d31, s24 - d24])
+    raise ValueError(f"allocation: unknown kind {kind!r}; allowed: {', '.join(KINDS)}")

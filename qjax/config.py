@@ -1,0 +1,310 @@
+"""Run configs: TOML -> validated, frozen spec -> (Params pytree, static SimConfig).
+
+Every problem with a config raises :class:`ConfigError` with one line naming the key and the
+allowed range, e.g. ``configs/x.toml: vehicle.mass: Input should be greater than 0 (got -1.5)``.
+Overrides (``--set vehicle.com=[0.03,0.01,0]``) are TOML values applied to the raw file before
+validation, so they are checked by the same rules.
+"""
+
+from __future__ import annotations
+
+import math
+import tomllib
+from pathlib import Path
+from typing import Annotated, Any, Literal
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from pydantic import AfterValidator, BaseModel, ConfigDict, Field, ValidationError, model_validator
+
+from qjax.params import GRAVITY, Controller, Gains, Initial, Params, Reference, Vehicle, Wind
+from qjax.rollout import SimConfig, n_steps_for
+
+
+class ConfigError(ValueError):
+    """A bad config, sweep or tune file: the message names the key and the allowed values."""
+
+
+def _not_nan(x: float) -> float:
+    if math.isnan(x):
+        raise ValueError("Input should be a number, not NaN")
+    return x
+
+
+Finite = Annotated[float, Field(strict=True, allow_inf_nan=False)]
+Positive = Annotated[float, Field(strict=True, gt=0, allow_inf_nan=False)]
+NonNegative = Annotated[float, Field(strict=True, ge=0, allow_inf_nan=False)]
+PositiveOrInf = Annotated[float, Field(strict=True, gt=0), AfterValidator(_not_nan)]
+Vec2 = tuple[Finite, Finite]
+Vec3 = tuple[Finite, Finite, Finite]
+PosVec3 = tuple[Positive, Positive, Positive]
+StrictInt = Annotated[int, Field(strict=True)]
+
+# named controllers: the adaptation switches (altitude, horizontal, CoM)
+CONTROLLERS = {"adaptive": (1.0, 1.0, 1.0), "non_adaptive": (1.0, 0.0, 0.0)}
+ControllerName = Literal["adaptive", "non_adaptive"]
+
+
+class _Section(BaseModel):
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+
+class VehicleSpec(_Section):
+    mass: Positive = 1.5  # kg
+    inertia: PosVec3 | tuple[Vec3, Vec3, Vec3] = (0.025, 0.025, 0.025)  # kg m^2 about O_b
+    arm_length: Positive = 0.30  # m
+    thrust_coeff: Positive = 1.0  # b
+    drag_coeff: Positive = 1.0  # d
+    com: Vec3 = (0.05, 0.0, 0.0)  # m, body frame
+    max_rotor_speed_sq: PositiveOrInf = math.inf
+
+    def inertia_matrix(self) -> np.ndarray:
+        i = np.asarray(self.inertia, float)
+        return np.diag(i) if i.ndim == 1 else i
+
+    @model_validator(mode="after")
+    def _physical(self):
+        i_o = self.inertia_matrix()
+        if not np.allclose(i_o, i_o.T):
+            raise ValueError("inertia: must be symmetric")
+        r = np.asarray(self.com)
+        i_c = i_o - self.mass * (r @ r * np.eye(3) - np.outer(r, r))  # parallel axis
+        if np.linalg.eigvalsh(i_c).min() <= 0:
+            raise ValueError(
+                "com: the inertia about the centre of mass (inertia - m (|r|^2 I - r r^T)) must be "
+                f"positive definite; |com| = {np.linalg.norm(r):.3g} m is too large for this inertia"
+            )
+        return self
+
+
+class WindSpec(_Section):
+    force: Vec3 = (0.0, 0.0, 0.0)  # N, inertial, paper's gamma_vW sign
+    moment: Vec3 = (0.0, 0.0, 0.0)  # N m, inertial
+
+
+class GainsSpec(_Section):
+    lambda_z: Positive = 1.1
+    k_pz: Positive = 3.0
+    k_gamma_z: Positive = 0.3
+    lambda_xy: Positive = 1.0
+    k_pxy: Positive = 2.0
+    k_gamma_xy: Positive = 0.5
+    k_p_att: Positive | PosVec3 = 40.0
+    k_v_att: Positive | PosVec3 = 10.0
+    k_rc: Positive = 5.0
+
+
+class ControllerSpec(_Section):
+    mass_estimate: Positive = 1.49  # kg: gamma_z_hat(0) = mass_estimate * g
+    gamma_xy0: Vec2 = (0.0, 0.0)  # N
+    com0: Vec2 = (0.0, 0.0)  # m
+    max_tilt_deg: Annotated[float, Field(strict=True, gt=0, lt=90)] = 60.0
+
+
+class ReferenceSpec(_Section):
+    kind: Literal["step", "min_jerk"] = "step"
+    position: Vec3 = (1.0, 1.0, 1.0)  # m
+    yaw_deg: Finite = 20.0
+    start_position: Vec3 = (0.0, 0.0, 0.0)  # m, for min_jerk
+    start_yaw_deg: Finite = 0.0
+    duration: Positive = 5.0  # s, for min_jerk
+
+
+class InitialSpec(_Section):
+    position: Vec3 = (0.0, 0.0, 0.0)
+    euler_deg: Vec3 = (0.0, 0.0, 0.0)
+    velocity: Vec3 = (0.0, 0.0, 0.0)  # inertial
+    omega: Vec3 = (0.0, 0.0, 0.0)  # body
+
+
+class SimSpec(_Section):
+    dt: Positive = 1e-3  # s
+    horizon: Positive = 60.0  # s
+    substeps: Annotated[int, Field(strict=True, ge=1, le=100)] = 1
+    plant: Literal["physical", "paper"] = "physical"
+    allocation: Literal["exact", "paper"] = "exact"
+    dtype: Literal["float32", "float64"] = "float32"
+    settle_tol: Positive = 0.02  # m
+    trace_every: Annotated[int, Field(strict=True, ge=0)] = 10  # steps between trace samples
+    diverge_position: Positive = 100.0  # m
+    controllers: tuple[ControllerName, ...] = ("adaptive", "non_adaptive")
+
+    @model_validator(mode="after")
+    def _horizon(self):
+        n_steps_for(self.horizon, self.dt)  # raises with the key named
+        if not self.controllers:
+            raise ValueError("controllers: needs at least one of " + ", ".join(CONTROLLERS))
+        return self
+
+
+class RunSpec(_Section):
+    vehicle: VehicleSpec = VehicleSpec()
+    wind: WindSpec = WindSpec()
+    gains: GainsSpec = GainsSpec()
+    controller: ControllerSpec = ControllerSpec()
+    reference: ReferenceSpec = ReferenceSpec()
+    initial: InitialSpec = InitialSpec()
+    sim: SimSpec = SimSpec()
+
+    def sim_config(self, trace_every: int | None = None) -> SimConfig:
+        s = self.sim
+        return SimConfig(
+            dt=s.dt,
+            n_steps=n_steps_for(s.horizon, s.dt),
+            substeps=s.substeps,
+            plant=s.plant,
+            allocation=s.allocation,
+            reference=self.reference.kind,
+            trace_every=s.trace_every if trace_every is None else trace_every,
+            settle_tol=s.settle_tol,
+            diverge_position=s.diverge_position,
+        )
+
+
+# ----------------------------------------------------------------------------- errors
+
+
+def _fmt_loc(loc) -> str:
+    return ".".join(str(p) for p in loc if not (isinstance(p, str) and ("[" in p or p in ("tuple", "float", "int"))))
+
+
+def format_validation_error(err: ValidationError, source: str = "") -> str:
+    """One line naming the first failing key (and how many more failed)."""
+    errors = err.errors()
+    e = errors[0]
+    loc = _fmt_loc(e["loc"])
+    msg = e["msg"].removeprefix("Value error, ")
+    got = "" if e["type"] in ("missing", "value_error") else f" (got {e['input']!r})"
+    more = f" [+{len(errors) - 1} more]" if len(errors) > 1 else ""
+    prefix = f"{source}: " if source else ""
+    if e["type"] == "value_error" and ": " in msg:  # model validators already name their field
+        field, _, rest = msg.partition(": ")
+        loc, msg = (f"{loc}.{field}" if loc else field), rest
+    return f"{prefix}{loc}: {msg}{got}{more}"
+
+
+# ----------------------------------------------------------------------------- loading
+
+
+def read_toml(path: str | Path) -> dict:
+    path = Path(path)
+    if not path.is_file():
+        raise ConfigError(f"{path}: file not found")
+    try:
+        return tomllib.loads(path.read_text())
+    except tomllib.TOMLDecodeError as e:
+        raise ConfigError(f"{path}: not valid TOML: {e}") from None
+
+
+def parse_override(text: str) -> tuple[list[str], Any]:
+    """``"vehicle.com=[0.03,0.01,0]"`` -> (["vehicle", "com"], [0.03, 0.01, 0])."""
+    key, sep, value = text.partition("=")
+    if not sep or not key.strip():
+        raise ConfigError(f"--set {text!r}: expected KEY=VALUE, e.g. vehicle.mass=1.6")
+    try:
+        parsed = tomllib.loads(f"v = {value.strip()}")["v"]
+    except tomllib.TOMLDecodeError:
+        parsed = value.strip()  # a bare word: a string (e.g. sim.plant=paper)
+    return key.strip().split("."), parsed
+
+
+def set_path(raw: dict, path: list[str], value, what: str = "--set") -> None:
+    node = raw
+    for part in path[:-1]:
+        nxt = node.setdefault(part, {})
+        if not isinstance(nxt, dict):
+            raise ConfigError(f"{what} {'.'.join(path)}: {part} is not a section")
+        node = nxt
+    node[path[-1]] = value
+
+
+def validate(raw: dict, source: str = "config") -> RunSpec:
+    try:
+        return RunSpec.model_validate(raw)
+    except ValidationError as e:
+        raise ConfigError(format_validation_error(e, source)) from None
+
+
+def load(path: str | Path, overrides: list[str] | tuple[str, ...] = ()) -> RunSpec:
+    """Read, override and validate a run config."""
+    raw = read_toml(path)
+    for text in overrides:
+        set_path(raw, *parse_override(text))
+    return validate(raw, str(path))
+
+
+# ----------------------------------------------------------------------------- to pytrees
+
+
+def set_precision(dtype: str) -> None:
+    """float64 needs JAX's x64 mode, a process-wide switch; turn it on when asked for."""
+    if dtype == "float64" and not jax.config.jax_enable_x64:
+        jax.config.update("jax_enable_x64", True)
+
+
+def to_params(spec: RunSpec, controller: str = "adaptive") -> Params:
+    """Params pytree of one rollout (dtype from ``spec.sim.dtype``)."""
+    set_precision(spec.sim.dtype)
+    dt = jnp.dtype(spec.sim.dtype)
+    a = lambda x: jnp.asarray(np.asarray(x, dtype=np.float64), dtype=dt)  # noqa: E731
+    vec3 = lambda x: a(np.broadcast_to(np.asarray(x, float), (3,)))  # noqa: E731
+    v, w, g, c, r, i = spec.vehicle, spec.wind, spec.gains, spec.controller, spec.reference, spec.initial
+    try:
+        az, axy, acom = CONTROLLERS[controller]
+    except KeyError:
+        raise ConfigError(f"controller: unknown {controller!r}; allowed: {', '.join(CONTROLLERS)}") from None
+    return Params(
+        vehicle=Vehicle(
+            mass=a(v.mass),
+            inertia=a(v.inertia_matrix()),
+            arm_length=a(v.arm_length),
+            thrust_coeff=a(v.thrust_coeff),
+            drag_coeff=a(v.drag_coeff),
+            com=a(v.com),
+            max_rotor_speed_sq=a(v.max_rotor_speed_sq),
+        ),
+        wind=Wind(force=a(w.force), moment=a(w.moment)),
+        controller=Controller(
+            gains=Gains(
+                lambda_z=a(g.lambda_z),
+                k_pz=a(g.k_pz),
+                k_gamma_z=a(g.k_gamma_z),
+                lambda_xy=a(g.lambda_xy),
+                k_pxy=a(g.k_pxy),
+                k_gamma_xy=a(g.k_gamma_xy),
+                k_p_att=vec3(g.k_p_att),
+                k_v_att=vec3(g.k_v_att),
+                k_rc=a(g.k_rc),
+            ),
+            adapt_z=a(az),
+            adapt_xy=a(axy),
+            adapt_com=a(acom),
+            gamma_z0=a(c.mass_estimate * GRAVITY),
+            gamma_xy0=a(c.gamma_xy0),
+            com0=a(c.com0),
+            max_tilt=a(math.radians(c.max_tilt_deg)),
+        ),
+        reference=Reference(
+            position=a(r.position),
+            yaw=a(math.radians(r.yaw_deg)),
+            start_position=a(r.start_position),
+            start_yaw=a(math.radians(r.start_yaw_deg)),
+            duration=a(r.duration),
+        ),
+        initial=Initial(
+            position=a(i.position),
+            euler=a(np.radians(i.euler_deg)),
+            velocity=a(i.velocity),
+            omega=a(i.omega),
+        ),
+    )
+
+
+def stack(params: list[Params]) -> Params:
+    """Stack single-rollout params into a batch (leading axis)."""
+    return jax.tree.map(lambda *xs: jnp.stack(xs), *params)
+
+
+def unstack(params: Params, i: int) -> Params:
+    return jax.tree.map(lambda x: x[i], params)
