@@ -38,6 +38,7 @@ class ControllerState:
     gamma_z: jnp.ndarray  # () N, gamma_z_hat: gravity plus vertical wind
     gamma_xy: jnp.ndarray  # (2,) N, gamma_xy_hat: horizontal wind (paper's sign)
     com: jnp.ndarray  # (2,) m, r_C_hat (x, y) in body axes
+    carry: jnp.ndarray  # (5,) Kahan compensation of (gamma_z, gamma_xy, com) updates
 
 
 class Command(NamedTuple):
@@ -48,7 +49,17 @@ class Command(NamedTuple):
 
 
 def initial_state(c: Controller) -> ControllerState:
-    return ControllerState(gamma_z=c.gamma_z0, gamma_xy=c.gamma_xy0, com=c.com0)
+    carry = jnp.zeros(5, c.com0.dtype)
+    return ControllerState(gamma_z=c.gamma_z0, gamma_xy=c.gamma_xy0, com=c.com0, carry=carry)
+
+
+def _kahan_add(x, comp, dx):
+    """x + dx with Kahan compensation. In float32 an estimate of ~15 N stops moving once its
+    1 ms increments fall under half an ulp (~1e-6 N); compensated summation keeps the
+    integral exact to rounding, so float32 rollouts converge as far as float64 ones do."""
+    y = dx - comp
+    t = x + y
+    return t, (t - x) - y
 
 
 def control(cs: ControllerState, c: Controller, ref: RefPoint, position, velocity, euler, omega, dt):
@@ -76,9 +87,14 @@ def control(cs: ControllerState, c: Controller, ref: RefPoint, position, velocit
     moments = g.k_p_att * err - g.k_v_att * euler_rates(euler, omega)
     wrench = jnp.concatenate([z_c[None], moments])
 
-    nxt = ControllerState(
-        gamma_z=cs.gamma_z + dt * c.adapt_z * s_z / g.k_gamma_z,  # (12)
-        gamma_xy=cs.gamma_xy + dt * c.adapt_xy * s_xy / g.k_gamma_xy,  # (14)
-        com=cs.com + dt * c.adapt_com * g.k_rc * jnp.stack([-err[1], err[0]]),  # (15)
+    rates = jnp.concatenate(
+        [
+            (c.adapt_z * s_z / g.k_gamma_z)[None],  # (12)
+            c.adapt_xy * s_xy / g.k_gamma_xy,  # (14)
+            c.adapt_com * g.k_rc * jnp.stack([-err[1], err[0]]),  # (15)
+        ]
     )
+    x = jnp.concatenate([cs.gamma_z[None], cs.gamma_xy, cs.com])
+    x, comp = _kahan_add(x, cs.carry, dt * rates)
+    nxt = ControllerState(gamma_z=x[0], gamma_xy=x[1:3], com=x[3:5], carry=comp)
     return Command(wrench, euler_d, err, jnp.concatenate([s_xy, s_z[None]])), nxt

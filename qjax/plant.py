@@ -100,10 +100,16 @@ def _axpy(a, x, y):
     return jax.tree.map(lambda xi, yi: yi + a * xi, x, y)
 
 
-def rk4_step(state: PlantState, u, vehicle, wind, m_inv, model: str, dt, substeps: int = 1):
+def rk4_step(state: PlantState, u, vehicle, wind, m_inv, model: str, dt, substeps: int = 1, comp=None):
     """Advance by ``dt`` with ``substeps`` classical RK4 steps (zero-order-hold ``u``), then
-    renormalise the quaternion (an O(h^5) projection, so the order is kept)."""
+    renormalise the quaternion (an O(h^5) projection, so the order is kept).
+
+    ``comp`` (3,) is a Kahan compensation for the position: near a set-point a float32
+    position of ~1 m stops moving once ``v dt`` is under half an ulp (6e-8 m), which would
+    freeze the closed loop at a fake equilibrium ~1e-5 m away. Returns ``(state, comp)``.
+    """
     h = dt / substeps
+    comp = jnp.zeros_like(state.position) if comp is None else comp
 
     def f(s):
         return derivative(s, u, vehicle, wind, m_inv, model)
@@ -114,9 +120,15 @@ def rk4_step(state: PlantState, u, vehicle, wind, m_inv, model: str, dt, substep
         k3 = f(_axpy(0.5 * h, k2, state))
         k4 = f(_axpy(h, k3, state))
         incr = jax.tree.map(lambda a, b_, c, e: (a + 2 * b_ + 2 * c + e) * (h / 6), k1, k2, k3, k4)
-        state = jax.tree.map(jnp.add, state, incr)
+        y = incr.position - comp
+        pos = state.position + y
+        comp = (pos - state.position) - y
+        state = PlantState(
+            pos, state.quat + incr.quat, state.velocity + incr.velocity, state.omega + incr.omega
+        )
     q = state.quat
-    return PlantState(state.position, q / jnp.sqrt(jnp.sum(q * q)), state.velocity, state.omega)
+    state = PlantState(state.position, q / jnp.sqrt(jnp.sum(q * q)), state.velocity, state.omega)
+    return state, comp
 
 
 def energy(state: PlantState, vehicle: Vehicle):

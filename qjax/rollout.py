@@ -71,6 +71,7 @@ class Carry:
     ctrl: ControllerState
     metrics: Metrics
     k: jnp.ndarray  # int32 step index
+    position_comp: jnp.ndarray  # (3,) Kahan compensation of the position (see plant.rk4_step)
 
 
 class Trace(NamedTuple):
@@ -110,7 +111,7 @@ def initial_carry(p: Params) -> Carry:
     )
     z = jnp.zeros_like(ini.position[0])
     metrics = Metrics(z, z, z, z, z, z, z, z, z, jnp.array(False), jnp.array(False))
-    return Carry(ps, initial_state(p.controller), metrics, jnp.array(0, jnp.int32))
+    return Carry(ps, initial_state(p.controller), metrics, jnp.array(0, jnp.int32), jnp.zeros_like(ps.position))
 
 
 def _errors(cfg: SimConfig, p: Params, ps: PlantState, t):
@@ -135,7 +136,7 @@ def step(cfg: SimConfig, p: Params, m_inv, carry: Carry):
     )
     u = jnp.clip(u_cmd, 0.0, veh.max_rotor_speed_sq)
     clipped = jnp.any(u != u_cmd)
-    ps_next = plant.rk4_step(ps, u, veh, p.wind, m_inv, cfg.plant, cfg.dt, cfg.substeps)
+    ps_next, comp = plant.rk4_step(ps, u, veh, p.wind, m_inv, cfg.plant, cfg.dt, cfg.substeps, carry.position_comp)
 
     t_next = t + cfg.dt
     e, yaw_err = _errors(cfg, p, ps_next, t_next)
@@ -161,7 +162,7 @@ def step(cfg: SimConfig, p: Params, m_inv, carry: Carry):
         non_finite=m.non_finite | (~stopped & ~finite),
     )
     keep = lambda new, old: jax.tree.map(lambda a, b: jnp.where(live, a, b), new, old)  # noqa: E731
-    nxt = Carry(keep(ps_next, ps), keep(ctrl_next, carry.ctrl), metrics, carry.k + 1)
+    nxt = Carry(keep(ps_next, ps), keep(ctrl_next, carry.ctrl), metrics, carry.k + 1, keep(comp, carry.position_comp))
     sample = Trace(
         t=t_next,
         position=ps_next.position,

@@ -1,0 +1,109 @@
+"""Matplotlib figures of one run (the paper's Figs. 4-7 and a position plot). Agg backend."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt  # noqa: E402
+import numpy as np  # noqa: E402
+
+STYLE = {
+    "adaptive": dict(color="tab:blue", ls="-", label="adaptive"),
+    "non_adaptive": dict(color="tab:red", ls="--", label="non-adaptive"),
+}
+
+
+def _style(name):
+    return STYLE.get(name, dict(label=name))
+
+
+def _save(fig, path: Path) -> Path:
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
+
+
+def run_figures(traces, summary: dict, out_dir: Path, first_seconds: float = 5.0) -> list[Path]:
+    out_dir = Path(out_dir)
+    groups = {name: df for name, df in traces.groupby("controller", sort=False)}
+    truth = summary["truth"]
+    paths = []
+
+    fig, ax = plt.subplots(2, 1, figsize=(8, 6), sharex=True)
+    for name, df in groups.items():
+        ax[0].plot(df.t, df.position_error, **_style(name))
+        ax[1].plot(df.t, np.degrees(np.abs(df.yaw_error)), **_style(name))
+    ax[0].set(ylabel="|p_d - p| [m]", title="Fig. 4: position error norm (top) and yaw error (bottom)")
+    ax[0].set_yscale("log")
+    ax[1].set(xlabel="time [s]", ylabel="|yaw error| [deg]")
+    ax[1].set_yscale("log")
+    for a in ax:
+        a.grid(True, alpha=0.3)
+        a.legend()
+    paths.append(_save(fig, out_dir / "fig4_errors.png"))
+
+    fig, ax = plt.subplots(len(groups), 1, figsize=(8, 3 * len(groups)), sharex=True, squeeze=False)
+    for a, (name, df) in zip(ax[:, 0], groups.items()):
+        for col, lab, c in (("phi", "roll", "tab:blue"), ("theta", "pitch", "tab:orange")):
+            a.plot(df.t, np.degrees(df[col + "_d"]), color="gray", ls="--", lw=1, label=f"{lab} desired")
+            a.plot(df.t, np.degrees(df[col]), color=c, label=f"{lab} actual")
+        a.set(ylabel="angle [deg]", title=f"Fig. 5: roll and pitch, {name.replace('_', '-')}")
+        a.grid(True, alpha=0.3)
+        a.legend(ncol=2, fontsize=8)
+    ax[-1, 0].set_xlabel("time [s]")
+    paths.append(_save(fig, out_dir / "fig5_attitude.png"))
+
+    fig, ax = plt.subplots(2, 1, figsize=(8, 6), sharex=True)
+    for name, df in groups.items():
+        d = df[df.t <= first_seconds]
+        st = _style(name)
+        ax[0].plot(d.t, d.Z, **st)
+        for col, c in (("K", "tab:blue"), ("M", "tab:orange"), ("N", "tab:green")):
+            ax[1].plot(d.t, d[col], color=c, ls=st.get("ls", "-"), label=f"{col} {st['label']}")
+    ax[0].set(ylabel="Z_c [N]", title=f"Fig. 6: thrust (top) and moments (bottom), first {first_seconds:g} s")
+    ax[1].set(xlabel="time [s]", ylabel="moment [N m]")
+    ax[1].set_yscale("symlog", linthresh=1e-2)
+    for a in ax:
+        a.grid(True, alpha=0.3)
+        a.legend(fontsize=8, ncol=2)
+    paths.append(_save(fig, out_dir / "fig6_effort.png"))
+
+    fig, ax = plt.subplots(3, 1, figsize=(8, 8), sharex=True)
+    for name, df in groups.items():
+        st = _style(name)
+        ax[0].plot(df.t, df.gamma_z_hat, **st)
+        ax[1].plot(df.t, df.gamma_x_hat, color=st.get("color"), ls=st.get("ls", "-"), label=f"x {st['label']}")
+        ax[1].plot(df.t, df.gamma_y_hat, color=st.get("color"), ls=":", label=f"y {st['label']}")
+        ax[2].plot(df.t, 100 * df.com_x_hat, color=st.get("color"), ls=st.get("ls", "-"), label=f"x {st['label']}")
+        ax[2].plot(df.t, 100 * df.com_y_hat, color=st.get("color"), ls=":", label=f"y {st['label']}")
+    ax[0].axhline(truth["gamma_z"], color="gray", lw=2, alpha=0.6, label="true m g + wind_z")
+    for v in truth["gamma_xy"]:
+        ax[1].axhline(v, color="gray", lw=2, alpha=0.6)
+    for v in truth["com_m"][:2]:
+        ax[2].axhline(100 * v, color="gray", lw=2, alpha=0.6)
+    ax[0].set(ylabel="gamma_z_hat [N]", title="Fig. 7: estimates (colour) and true values (gray)")
+    ax[1].set(ylabel="gamma_xy_hat [N]")
+    ax[2].set(xlabel="time [s]", ylabel="r_C_hat [cm]")
+    for a in ax:
+        a.grid(True, alpha=0.3)
+        a.legend(fontsize=8, ncol=3)
+    paths.append(_save(fig, out_dir / "fig7_estimates.png"))
+
+    fig, ax = plt.subplots(3, 1, figsize=(8, 7), sharex=True)
+    target = summary["config"]["reference"]["position"]
+    for name, df in groups.items():
+        for a, col, tgt in zip(ax, "xyz", target):
+            a.plot(df.t, df[col], **_style(name))
+            a.axhline(tgt, color="gray", lw=1)
+    for a, col in zip(ax, "xyz"):
+        a.set(ylabel=f"{col} [m]")
+        a.grid(True, alpha=0.3)
+        a.legend(fontsize=8)
+    ax[0].set_title("Position of O_b (gray: set-point)")
+    ax[-1].set_xlabel("time [s]")
+    paths.append(_save(fig, out_dir / "position.png"))
+    return paths

@@ -1,0 +1,108 @@
+"""``qjax run``: both controllers of one config, side by side in one batch, with traces."""
+
+from __future__ import annotations
+
+import json
+import math
+from dataclasses import dataclass
+from pathlib import Path
+
+import jax
+import numpy as np
+import pandas as pd
+
+from qjax import analysis, config
+from qjax.config import RunSpec
+from qjax.params import GRAVITY
+from qjax.rollout import STATUS_NAMES, rollout_batch, summarize
+
+
+@dataclass
+class RunOutput:
+    spec: RunSpec
+    summary: dict  # JSON-ready
+    traces: pd.DataFrame  # decimated traces, one block per controller
+
+
+def _jsonable(x):
+    a = np.asarray(x, dtype=float)
+    if a.ndim == 0:
+        v = float(a)
+        return None if math.isnan(v) else v
+    return [_jsonable(v) for v in a]
+
+
+def trace_frame(trace, controllers) -> pd.DataFrame:
+    """Long table of a batched Trace: one row per (controller, sample)."""
+    t = {k: np.asarray(v) for k, v in trace._asdict().items()}
+    frames = []
+    for i, name in enumerate(controllers):
+        cols = {"controller": name, "t": t["t"][i]}
+        for key, names in (
+            ("position", ("x", "y", "z")),
+            ("euler", ("phi", "theta", "psi")),
+            ("euler_d", ("phi_d", "theta_d", "psi_d")),
+            ("wrench", ("Z", "K", "M", "N")),
+            ("rotor", ("u1", "u2", "u3", "u4")),
+            ("gamma_xy", ("gamma_x_hat", "gamma_y_hat")),
+            ("com", ("com_x_hat", "com_y_hat")),
+        ):
+            for j, n in enumerate(names):
+                cols[n] = t[key][i][:, j]
+        cols["gamma_z_hat"] = t["gamma_z"][i]
+        cols["position_error"] = t["position_error"][i]
+        cols["yaw_error"] = t["yaw_error"][i]
+        frames.append(pd.DataFrame(cols))
+    return pd.concat(frames, ignore_index=True)
+
+
+def simulate(spec: RunSpec) -> RunOutput:
+    """Run every controller of ``spec.sim.controllers`` on the same vehicle and wind."""
+    controllers = list(spec.sim.controllers)
+    cfg = spec.sim_config()
+    params = config.stack([config.to_params(spec, c) for c in controllers])
+    res = jax.block_until_ready(rollout_batch(params, cfg))
+    summ = summarize(res, cfg)
+    v, w = spec.vehicle, spec.wind
+    out = {
+        "horizon_s": cfg.horizon,
+        "config": spec.model_dump(mode="json"),
+        "truth": {
+            "gamma_z": v.mass * GRAVITY + w.force[2],
+            "gamma_xy": list(w.force[:2]),
+            "com_m": list(v.com),
+            "wind_force_norm_xy": math.hypot(*w.force[:2]),
+        },
+        "controllers": {},
+    }
+    for i, name in enumerate(controllers):
+        row = {k: _jsonable(np.asarray(val)[i]) for k, val in summ.items()}
+        row["status"] = STATUS_NAMES[int(np.asarray(summ["status"])[i])]
+        pred = analysis.steady_state(config.unstack(params, i), cfg.plant, cfg.allocation)
+        row["predicted_steady_state"] = {
+            "position_error_m": _jsonable(pred["position_error"]),
+            "position_error_norm_m": _jsonable(pred["position_error_norm"]),
+            "yaw_error_deg": _jsonable(np.degrees(np.abs(pred["yaw_error"]))),
+            "gamma_z_hat": _jsonable(pred["gamma_z_hat"]),
+            "gamma_xy_hat": _jsonable(pred["gamma_xy_hat"]),
+            "com_hat_m": _jsonable(pred["com_hat"]),
+        }
+        out["controllers"][name] = row
+    traces = trace_frame(res.trace, controllers) if res.trace is not None else pd.DataFrame()
+    return RunOutput(spec, out, traces)
+
+
+def write(run: RunOutput, out_dir: str | Path, figures: bool = True) -> list[Path]:
+    """Write ``summary.json``, ``traces.csv`` and the figure set into ``out_dir``."""
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    paths = [out_dir / "summary.json"]
+    paths[0].write_text(json.dumps(run.summary, indent=2) + "\n")
+    if not run.traces.empty:
+        paths.append(out_dir / "traces.csv")
+        run.traces.to_csv(paths[-1], index=False, float_format="%.7g")
+        if figures:
+            from qjax import figures as figs
+
+            paths += figs.run_figures(run.traces, run.summary, out_dir)
+    return paths
