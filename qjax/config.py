@@ -79,7 +79,7 @@ class VehicleSpec(_Section):
 
 
 class WindSpec(_Section):
-    force: Vec3 = (0.0, 0.0, 0.0)  # N, inertial, paper's gamma_vW sign
+    force: Vec3 = (0.5, 0.6, 0.0)  # N, inertial, paper's gamma_vW sign
     moment: Vec3 = (0.0, 0.0, 0.0)  # N m, inertial
 
 

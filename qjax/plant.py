@@ -79,15 +79,13 @@ def wrench(state: PlantState, u, vehicle: Vehicle, wind: Wind, model: str, rot=N
     return force, moment
 
 
-def derivative(state: PlantState, u, vehicle: Vehicle, wind: Wind, m_inv, model: str):
-    """Time derivative of the plant state for a held rotor command ``u`` (w^2, (4,))."""
+def rigid_body_derivative(state: PlantState, force, moment, vehicle: Vehicle, m_inv):
+    """Kinematics and eq. (3) for a given external wrench about O_b (body axes)."""
     rot = quat_to_rot(state.quat)
-    force, moment = wrench(state, u, vehicle, wind, model, rot)
     v, w, r, m = state.velocity, state.omega, vehicle.com, vehicle.mass
     bias_f = m * (cross(w, v) + cross(w, cross(w, r)))
     bias_m = cross(w, matvec(vehicle.inertia, w)) + m * cross(r, cross(w, v))
-    rhs = jnp.concatenate([force - bias_f, moment - bias_m])
-    acc = matvec(m_inv, rhs)
+    acc = matvec(m_inv, jnp.concatenate([force - bias_f, moment - bias_m]))
     return PlantState(
         position=matvec(rot, v),
         quat=quat_derivative(state.quat, w),
@@ -96,12 +94,18 @@ def derivative(state: PlantState, u, vehicle: Vehicle, wind: Wind, m_inv, model:
     )
 
 
+def derivative(state: PlantState, u, vehicle: Vehicle, wind: Wind, m_inv, model: str):
+    """Time derivative of the plant state for a held rotor command ``u`` (w^2, (4,))."""
+    force, moment = wrench(state, u, vehicle, wind, model)
+    return rigid_body_derivative(state, force, moment, vehicle, m_inv)
+
+
 def _axpy(a, x, y):
     return jax.tree.map(lambda xi, yi: yi + a * xi, x, y)
 
 
-def rk4_step(state: PlantState, u, vehicle, wind, m_inv, model: str, dt, substeps: int = 1, comp=None):
-    """Advance by ``dt`` with ``substeps`` classical RK4 steps (zero-order-hold ``u``), then
+def rk4(f, state: PlantState, dt, substeps: int = 1, comp=None):
+    """Advance ``state`` by ``dt`` with ``substeps`` classical RK4 steps of ``f(state)``, then
     renormalise the quaternion (an O(h^5) projection, so the order is kept).
 
     ``comp`` (3,) is a Kahan compensation for the position: near a set-point a float32
@@ -110,10 +114,6 @@ def rk4_step(state: PlantState, u, vehicle, wind, m_inv, model: str, dt, substep
     """
     h = dt / substeps
     comp = jnp.zeros_like(state.position) if comp is None else comp
-
-    def f(s):
-        return derivative(s, u, vehicle, wind, m_inv, model)
-
     for _ in range(substeps):
         k1 = f(state)
         k2 = f(_axpy(0.5 * h, k1, state))
@@ -129,6 +129,11 @@ def rk4_step(state: PlantState, u, vehicle, wind, m_inv, model: str, dt, substep
     q = state.quat
     state = PlantState(state.position, q / jnp.sqrt(jnp.sum(q * q)), state.velocity, state.omega)
     return state, comp
+
+
+def rk4_step(state: PlantState, u, vehicle, wind, m_inv, model: str, dt, substeps: int = 1, comp=None):
+    """One control period of the plant under a zero-order-hold rotor command (see :func:`rk4`)."""
+    return rk4(lambda s: derivative(s, u, vehicle, wind, m_inv, model), state, dt, substeps, comp)
 
 
 def energy(state: PlantState, vehicle: Vehicle):

@@ -124,7 +124,7 @@ def _errors(cfg: SimConfig, p: Params, ps: PlantState, t):
 def step(cfg: SimConfig, p: Params, m_inv, carry: Carry):
     """One control period. Returns ``(next carry, trace sample)``."""
     ps, veh = carry.plant, p.vehicle
-    t = carry.k * cfg.dt
+    t = (carry.k * cfg.dt).astype(veh.mass.dtype)
     ref = reference.evaluate(cfg.reference, p.reference, t)
     rot = quat_to_rot(ps.quat)
     euler = quat_to_euler(ps.quat)
@@ -212,7 +212,7 @@ def rollout(p: Params, cfg: SimConfig) -> Result:
         carry = _scan_steps(body, carry, rem, 0)
     else:
         carry = _scan_steps(body, carry0, cfg.n_steps, cfg.checkpoint_every)
-    e, yaw = _errors(cfg, p, carry.plant, carry.k * cfg.dt)
+    e, yaw = _errors(cfg, p, carry.plant, (carry.k * cfg.dt).astype(p.vehicle.mass.dtype))
     m = carry.metrics
     status = jnp.where(
         m.non_finite,

@@ -1,0 +1,5 @@
+import sys
+
+from qjax.cli import main
+
+sys.exit(main())
