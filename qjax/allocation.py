@@ -29,40 +29,37 @@ import jax.numpy as jnp
 KINDS = ("exact", "paper")
 
 
-def matrix(kind: str, com_xy, b, d, l):
-    """B_v(r) (4, 4): rows Z, K, M, N (moments about the CoM at ``com_xy``); columns u1..u4."""
-    rx, ry = com_xy[0], com_xy[1]
+def _check(kind: str) -> None:
+    if kind not in KINDS:
+        raise ValueError(f"sim.allocation: unknown kind {kind!r}; allowed: {', '.join(KINDS)}")
+
+
+def matrix(kind: str, rx, ry, b, d, l):  # noqa: E741
+    """B_v(r) as a (4, 4) array: rows Z, K, M, N (moments about the CoM); columns u1..u4."""
+    _check(kind)
     zero = jnp.zeros_like(rx)
-    z_row = jnp.stack([b, b, b, b])
-    n_row = jnp.stack([-d, d, -d, d])
     if kind == "exact":
-        k_row = b * jnp.stack([-ry, l - ry, -ry, -(l + ry)])
-        m_row = b * jnp.stack([-(l - rx), rx, l + rx, rx])
-    elif kind == "paper":
-        k_row = b * jnp.stack([zero, l - ry, zero, -(l + ry)])
-        m_row = b * jnp.stack([-(l - rx), zero, l + rx, zero])
+        k_row = [-ry, l - ry, -ry, -(l + ry)]
+        m_row = [-(l - rx), rx, l + rx, rx]
     else:
-        raise ValueError(f"allocation: unknown kind {kind!r}; allowed: {', '.join(KINDS)}")
-    return jnp.stack([z_row, k_row, m_row, n_row])
+        k_row = [zero, l - ry, zero, -(l + ry)]
+        m_row = [-(l - rx), zero, l + rx, zero]
+    rows = [[b, b, b, b], [b * x for x in k_row], [b * x for x in m_row], [-d, d, -d, d]]
+    return jnp.stack([jnp.stack(jnp.broadcast_arrays(*r)) for r in rows])
 
 
-def allocate(kind: str, wrench, com_xy, b, d, l):
-    """u = B_v(r)^-1 [Z, K, M, N] (eq. 7), closed form. ``wrench`` (4,), returns u = w^2 (4,)."""
-    zc, kc, mc, nc = wrench[0], wrench[1], wrench[2], wrench[3]
-    rx, ry = com_xy[0], com_xy[1]
+def allocate(kind: str, zc, kc, mc, nc, rx, ry, b, d, l):  # noqa: E741
+    """u = B_v(r)^-1 [Z, K, M, N] (eq. 7), closed form. Returns ``(u1, u2, u3, u4)`` (w^2)."""
+    _check(kind)
     if kind == "exact":
         # moments about O_b that give (kc, mc) about the CoM: K_O = K + r_y Z, M_O = M - r_x Z
-        k_o = kc + ry * zc
-        m_o = mc - rx * zc
         base = zc / (4 * b)
-        dk = k_o / (2 * b * l)
-        dm = m_o / (2 * b * l)
+        dk = (kc + ry * zc) / (2 * b * l)
+        dm = (mc - rx * zc) / (2 * b * l)
         dn = nc / (4 * d)
-        return jnp.stack([base - dm - dn, base + dk + dn, base + dm - dn, base - dk + dn])
-    if kind == "paper":
-        s24 = 0.5 * (zc / b + nc / d)  # u2 + u4
-        s13 = 0.5 * (zc / b - nc / d)  # u1 + u3
-        d24 = (kc / b + ry * s24) / l  # u2 - u4
-        d31 = (mc / b - rx * s13) / l  # u3 - u1
-        return 0.5 * jnp.stack([s13 - d31, s24 + d24, s13 + d31, s24 - d24])
-    raise ValueError(f"allocation: unknown kind {kind!r}; allowed: {', '.join(KINDS)}")
+        return (base - dm - dn, base + dk + dn, base + dm - dn, base - dk + dn)
+    s24 = 0.5 * (zc / b + nc / d)  # u2 + u4
+    s13 = 0.5 * (zc / b - nc / d)  # u1 + u3
+    d24 = (kc / b + ry * s24) / l  # u2 - u4
+    d31 = (mc / b - rx * s13) / l  # u3 - u1
+    return (0.5 * (s13 - d31), 0.5 * (s24 + d24), 0.5 * (s13 + d31), 0.5 * (s24 - d24))

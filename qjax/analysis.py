@@ -37,7 +37,7 @@ import jax.numpy as jnp
 from qjax import allocation, plant
 from qjax.params import GRAVITY, Params
 from qjax.plant import PlantState
-from qjax.rotations import euler_to_quat, wrap_angle
+from qjax.rotations import V3, euler_to_quat, wrap_angle
 
 
 def _attitude_for(p: Params, psi):
@@ -65,15 +65,16 @@ def _unpack(p: Params, x):
 
 def _moment_residual(p: Params, x, plant_model: str, alloc: str):
     g = p.controller.gains
-    v = p.vehicle
+    bd, dist = plant.body(p.vehicle), plant.disturbance(p.wind)
     psi, z, phi, theta, com_hat, att_err = _unpack(p, x)
     n_c = g.k_p_att[2] * wrap_angle(p.reference.yaw - psi)
-    wrench_c = jnp.stack([z, g.k_p_att[0] * att_err[0], g.k_p_att[1] * att_err[1], n_c])
-    u = allocation.allocate(alloc, wrench_c, com_hat, v.thrust_coeff, v.drag_coeff, v.arm_length)
-    zero = jnp.zeros(3, x.dtype)
-    state = PlantState(zero, euler_to_quat(jnp.stack([phi, theta, psi])), zero, zero)
-    force, moment = plant.wrench(state, u, v, p.wind, plant_model)
-    return moment, force
+    k_c, m_c = g.k_p_att[0] * att_err[0], g.k_p_att[1] * att_err[1]
+    u = allocation.allocate(alloc, z, k_c, m_c, n_c, com_hat[0], com_hat[1], bd.b, bd.d, bd.l)
+    zero = jnp.zeros_like(z)
+    rest = V3(zero, zero, zero)
+    state = PlantState(rest, euler_to_quat(phi, theta, psi), rest, rest)
+    force, moment = plant.wrench(state, u, bd, dist, plant_model)
+    return moment.array(), force.array()
 
 
 def steady_state(p: Params, plant_model: str = "physical", alloc: str = "exact", iters: int = 30) -> dict:

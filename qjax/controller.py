@@ -1,7 +1,7 @@
 """The paper's reduced adaptive position/yaw controller (Sec. III) and its baseline.
 
 One control step, at period T, from the measured state (perfect sensing of O_b's position and
-velocity, Euler angles and body rates):
+velocity, the attitude and the body rates):
 
 * altitude, eqs. (11)-(12): ``s_z = de_z + lambda_z e_z`` with ``e = p_d - p``;
   ``Z_c = (gamma_z_hat + k_pz s_z) / (cos phi cos theta)``; ``d gamma_z_hat = s_z / k_gamma_z``;
@@ -16,41 +16,73 @@ velocity, Euler angles and body rates):
   estimate away. (The printed law is consistent only with the printed eq. (6), whose two r_C
   terms have the same sign, which no right-handed frame gives.)
 
-Estimates are integrated with forward Euler at T; the command uses the estimates held at the
-start of the step. The adaptation switches multiply the update rates, so the non-adaptive
-baseline (``adapt_xy = adapt_com = 0``, altitude adaptive) is the same traced function.
+Estimates are integrated with forward Euler at T (Kahan-compensated, see :func:`_kahan_add`);
+the command uses the estimates held at the start of the step. The adaptation switches multiply
+the update rates, so the non-adaptive baseline (``adapt_xy = adapt_com = 0``, altitude
+adaptive) is the same traced function.
 """
 
 from __future__ import annotations
 
-from typing import NamedTuple
+from typing import Any, NamedTuple
 
 import jax.numpy as jnp
 
-from qjax._pytree import pytree
 from qjax.params import Controller
 from qjax.reference import RefPoint
-from qjax.rotations import euler_rates, wrap_angle
+from qjax.rotations import V3, Attitude, asin, euler_rates, wrap_angle
 
 
-@pytree
-class ControllerState:
-    gamma_z: jnp.ndarray  # () N, gamma_z_hat: gravity plus vertical wind
-    gamma_xy: jnp.ndarray  # (2,) N, gamma_xy_hat: horizontal wind (paper's sign)
-    com: jnp.ndarray  # (2,) m, r_C_hat (x, y) in body axes
-    carry: jnp.ndarray  # (5,) Kahan compensation of (gamma_z, gamma_xy, com) updates
+class Law(NamedTuple):
+    """Per-rollout controller constants in scalar form (built once, outside the scan)."""
+
+    lambda_z: Any
+    k_pz: Any
+    inv_k_gamma_z: Any
+    lambda_xy: Any
+    k_pxy: Any
+    inv_k_gamma_xy: Any
+    k_p: V3  # attitude, roll/pitch/yaw
+    k_v: V3
+    k_rc: Any
+    adapt_z: Any
+    adapt_xy: Any
+    adapt_com: Any
+    sin_max_tilt: Any
+    cos_max_tilt: Any
+
+
+def law(c: Controller) -> Law:
+    g = c.gains
+    return Law(
+        g.lambda_z, g.k_pz, 1.0 / g.k_gamma_z, g.lambda_xy, g.k_pxy, 1.0 / g.k_gamma_xy,
+        V3.of(g.k_p_att), V3.of(g.k_v_att), g.k_rc, c.adapt_z, c.adapt_xy, c.adapt_com,
+        jnp.sin(c.max_tilt), jnp.cos(c.max_tilt),
+    )  # fmt: skip
+
+
+class ControllerState(NamedTuple):
+    gamma_z: Any  # N, gamma_z_hat: gravity plus vertical wind
+    gamma_x: Any  # N, gamma_xy_hat: horizontal wind (paper's sign)
+    gamma_y: Any
+    com_x: Any  # m, r_C_hat in body axes
+    com_y: Any
+    comp: tuple  # Kahan compensations of the five estimates
 
 
 class Command(NamedTuple):
-    wrench: jnp.ndarray  # (4,) Z_c [N], K_c, M_c, N_c [N m]
-    euler_d: jnp.ndarray  # (3,) rad, desired roll, pitch, yaw
-    attitude_error: jnp.ndarray  # (3,) rad
-    s_xyz: jnp.ndarray  # (3,) m/s, sliding variables (s_xy, s_z)
+    z: Any  # N, Z_c
+    k: Any  # N m, K_c, M_c, N_c (about the CoM estimate)
+    m: Any
+    n: Any
+    phi_d: Any  # rad
+    theta_d: Any
+    psi_d: Any
 
 
 def initial_state(c: Controller) -> ControllerState:
-    carry = jnp.zeros(5, c.com0.dtype)
-    return ControllerState(gamma_z=c.gamma_z0, gamma_xy=c.gamma_xy0, com=c.com0, carry=carry)
+    zero = jnp.zeros_like(c.gamma_z0)
+    return ControllerState(c.gamma_z0, c.gamma_xy0[0], c.gamma_xy0[1], c.com0[0], c.com0[1], (zero,) * 5)
 
 
 def _kahan_add(x, comp, dx):
@@ -62,39 +94,39 @@ def _kahan_add(x, comp, dx):
     return t, (t - x) - y
 
 
-def control(cs: ControllerState, c: Controller, ref: RefPoint, position, velocity, euler, omega, dt):
+def control(cs: ControllerState, lw: Law, ref: RefPoint, position: V3, velocity: V3, att: Attitude, omega: V3, dt):
     """One step: returns ``(Command, next ControllerState)``. ``velocity`` is inertial."""
-    g = c.gains
     e = ref.position - position
     de = ref.velocity - velocity
-    phi, theta, psi = euler[0], euler[1], euler[2]
-    tilt_cos = jnp.maximum(jnp.cos(phi) * jnp.cos(theta), jnp.cos(c.max_tilt))
+    tilt_cos = jnp.maximum(att.cphi * att.ctheta, lw.cos_max_tilt)
 
-    s_z = de[2] + g.lambda_z * e[2]
-    z_c = (cs.gamma_z + g.k_pz * s_z) / tilt_cos  # (11)
+    s_z = de.z + lw.lambda_z * e.z
+    z_c = (cs.gamma_z + lw.k_pz * s_z) / tilt_cos  # (11)
 
-    s_xy = de[:2] + g.lambda_xy * e[:2]
-    a = cs.gamma_xy + g.k_pxy * s_xy
-    cpsi, spsi = jnp.cos(psi), jnp.sin(psi)
-    v1 = (cpsi * a[0] + spsi * a[1]) / z_c  # R_z(psi) a / Z, (13)
-    v2 = (-spsi * a[0] + cpsi * a[1]) / z_c
-    smax = jnp.sin(c.max_tilt)
-    phi_d = -jnp.arcsin(jnp.clip(v2, -smax, smax))
-    theta_d = jnp.arcsin(jnp.clip(v1 / jnp.cos(phi_d), -smax, smax))
+    s_x = de.x + lw.lambda_xy * e.x
+    s_y = de.y + lw.lambda_xy * e.y
+    a_x = cs.gamma_x + lw.k_pxy * s_x
+    a_y = cs.gamma_y + lw.k_pxy * s_y
+    inv_z = 1.0 / z_c
+    v1 = (att.cpsi * a_x + att.spsi * a_y) * inv_z  # R_z(psi) a / Z, (13)
+    v2 = jnp.clip((att.cpsi * a_y - att.spsi * a_x) * inv_z, -lw.sin_max_tilt, lw.sin_max_tilt)
+    phi_d = -asin(v2)
+    theta_d = asin(jnp.clip(v1 / jnp.sqrt(1.0 - v2 * v2), -lw.sin_max_tilt, lw.sin_max_tilt))
 
-    euler_d = jnp.stack([phi_d, theta_d, ref.yaw])
-    err = jnp.stack([phi_d - phi, theta_d - theta, wrap_angle(ref.yaw - psi)])
-    moments = g.k_p_att * err - g.k_v_att * euler_rates(euler, omega)
-    wrench = jnp.concatenate([z_c[None], moments])
+    err = V3(phi_d - att.phi, theta_d - att.theta, wrap_angle(ref.yaw - att.psi))
+    rates = euler_rates(att, omega)
+    k_c = lw.k_p.x * err.x - lw.k_v.x * rates.x
+    m_c = lw.k_p.y * err.y - lw.k_v.y * rates.y
+    n_c = lw.k_p.z * err.z - lw.k_v.z * rates.z
 
-    rates = jnp.concatenate(
-        [
-            (c.adapt_z * s_z / g.k_gamma_z)[None],  # (12)
-            c.adapt_xy * s_xy / g.k_gamma_xy,  # (14)
-            c.adapt_com * g.k_rc * jnp.stack([-err[1], err[0]]),  # (15)
-        ]
+    increments = (
+        dt * lw.adapt_z * lw.inv_k_gamma_z * s_z,  # (12)
+        dt * lw.adapt_xy * lw.inv_k_gamma_xy * s_x,  # (14)
+        dt * lw.adapt_xy * lw.inv_k_gamma_xy * s_y,
+        -dt * lw.adapt_com * lw.k_rc * err.y,  # (15), x: -k_rC (theta_d - theta)
+        dt * lw.adapt_com * lw.k_rc * err.x,  # (15), y: +k_rC (phi_d - phi)
     )
-    x = jnp.concatenate([cs.gamma_z[None], cs.gamma_xy, cs.com])
-    x, comp = _kahan_add(x, cs.carry, dt * rates)
-    nxt = ControllerState(gamma_z=x[0], gamma_xy=x[1:3], com=x[3:5], carry=comp)
-    return Command(wrench, euler_d, err, jnp.concatenate([s_xy, s_z[None]])), nxt
+    values = (cs.gamma_z, cs.gamma_x, cs.gamma_y, cs.com_x, cs.com_y)
+    new = [_kahan_add(x, c, dx) for x, c, dx in zip(values, cs.comp, increments)]
+    nxt = ControllerState(*(v for v, _ in new), tuple(c for _, c in new))
+    return Command(z_c, k_c, m_c, n_c, phi_d, theta_d, ref.yaw), nxt

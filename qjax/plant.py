@@ -9,11 +9,15 @@ Frames and signs (the one convention of qjax; the paper mixes several):
   rotor 1, rotors counter-clockwise seen from above (see :mod:`qjax.allocation`);
 * attitude is a unit quaternion (no gimbal lock in the plant); the controller reads ZYX Euler.
 
-Rigid body about O_b (Fossen's form of eq. 3), ``nu = (v, omega)`` in body axes:
+Rigid body about O_b (Fossen's form of eq. 3), ``nu = (v, w)`` in body axes:
 
     M_RB = [[m I, -m S(r)], [m S(r), I_O]]
     M_RB d(nu)/dt = tau - C_RB(nu) nu,   C_RB(nu) nu = [m (w x v + w x (w x r));
                                                       w x I_O w + m r x (w x v)]
+
+``M_RB`` is inverted by block elimination: ``dw/dt = I_C^-1 (M - r x F)`` and
+``dv/dt = F / m + r x dw/dt``, where ``I_C = I_O - m (|r|^2 I - r r^T)`` is the inertia about
+the CoM (parallel-axis theorem), inverted once per rollout.
 
 External wrench about O_b (``tau``):
 
@@ -26,128 +30,169 @@ External wrench about O_b (``tau``):
 
 from __future__ import annotations
 
+from typing import Any, NamedTuple
+
 import jax
 import jax.numpy as jnp
 
-from qjax import allocation
-from qjax._pytree import pytree
 from qjax.params import GRAVITY, Vehicle, Wind
-from qjax.rotations import cross, matvec, quat_derivative, quat_to_rot, skew
+from qjax.rotations import M3, V3, Quat, quat_derivative, quat_normalize, quat_to_rot
 
 MODELS = ("physical", "paper")
 
 
-@pytree
-class PlantState:
-    position: jnp.ndarray  # (3,) m, O_b in the inertial frame
-    quat: jnp.ndarray  # (4,) body -> inertial, scalar first
-    velocity: jnp.ndarray  # (3,) m/s, velocity of O_b in body axes (nu_1)
-    omega: jnp.ndarray  # (3,) rad/s, body angular velocity (nu_2)
+class PlantState(NamedTuple):
+    position: V3  # m, O_b in the inertial frame
+    quat: Quat  # body -> inertial, scalar first
+    velocity: V3  # m/s, velocity of O_b in body axes (nu_1)
+    omega: V3  # rad/s, body angular velocity (nu_2)
 
 
-def mass_matrix(vehicle: Vehicle):
-    """M_RB (6, 6) of eq. (3) about O_b."""
+class Body(NamedTuple):
+    """Per-rollout constants of the vehicle in scalar form (built once, outside the scan)."""
+
+    mass: Any
+    inertia: M3  # I_O, about O_b
+    inertia_com_inv: M3  # I_C^-1, about the CoM
+    com: V3
+    b: Any
+    d: Any
+    l: Any  # noqa: E741
+    u_max: Any
+
+
+class Disturbance(NamedTuple):
+    force: V3  # gamma_F, inertial (the air pushes with -force)
+    moment: V3
+
+
+def body(vehicle: Vehicle) -> Body:
     m, r = vehicle.mass, vehicle.com
-    eye = jnp.eye(3, dtype=r.dtype)
-    s = skew(r)
-    top = jnp.concatenate([m * eye, -m * s], axis=1)
-    bottom = jnp.concatenate([m * s, vehicle.inertia], axis=1)
-    return jnp.concatenate([top, bottom], axis=0)
-
-
-def wrench(state: PlantState, u, vehicle: Vehicle, wind: Wind, model: str, rot=None):
-    """External force and moment about O_b in body axes, ``(force (3,), moment (3,))``."""
-    rot = quat_to_rot(state.quat) if rot is None else rot
-    b, d, l, m = vehicle.thrust_coeff, vehicle.drag_coeff, vehicle.arm_length, vehicle.mass
-    zero = jnp.zeros_like(m)
-    thrust = b * (u[0] + u[1] + u[2] + u[3])
-    # R^T v is the row-sum against columns: (R^T v)_j = sum_i R_ij v_i
-    down_b = -rot[2]  # R^T (-e_z): gravity direction in body axes
-    wind_f = -jnp.sum(rot * wind.force[:, None], axis=0)
-    wind_m = -jnp.sum(rot * wind.moment[:, None], axis=0)
-    gravity_f = m * GRAVITY * down_b
-    force = jnp.stack([zero, zero, thrust]) + gravity_f + wind_f
-    yaw = d * (-u[0] + u[1] - u[2] + u[3])
-    if model == "physical":
-        rotor_m = jnp.stack([b * l * (u[1] - u[3]), b * l * (u[2] - u[0]), yaw])
-        moment = rotor_m + cross(vehicle.com, gravity_f) + wind_m
-    elif model == "paper":
-        bv = allocation.matrix("paper", vehicle.com, b, d, l)
-        moment = matvec(bv[1:], u) + wind_m
-    else:
-        raise ValueError(f"sim.plant: unknown model {model!r}; allowed: {', '.join(MODELS)}")
-    return force, moment
-
-
-def rigid_body_derivative(state: PlantState, force, moment, vehicle: Vehicle, m_inv):
-    """Kinematics and eq. (3) for a given external wrench about O_b (body axes)."""
-    rot = quat_to_rot(state.quat)
-    v, w, r, m = state.velocity, state.omega, vehicle.com, vehicle.mass
-    bias_f = m * (cross(w, v) + cross(w, cross(w, r)))
-    bias_m = cross(w, matvec(vehicle.inertia, w)) + m * cross(r, cross(w, v))
-    acc = matvec(m_inv, jnp.concatenate([force - bias_f, moment - bias_m]))
-    return PlantState(
-        position=matvec(rot, v),
-        quat=quat_derivative(state.quat, w),
-        velocity=acc[:3],
-        omega=acc[3:],
+    i_c = vehicle.inertia - m * (jnp.dot(r, r) * jnp.eye(3, dtype=r.dtype) - jnp.outer(r, r))
+    return Body(
+        mass=m,
+        inertia=M3.of(vehicle.inertia),
+        inertia_com_inv=M3.of(jnp.linalg.inv(i_c)),
+        com=V3.of(r),
+        b=vehicle.thrust_coeff,
+        d=vehicle.drag_coeff,
+        l=vehicle.arm_length,
+        u_max=vehicle.max_rotor_speed_sq,
     )
 
 
-def derivative(state: PlantState, u, vehicle: Vehicle, wind: Wind, m_inv, model: str):
-    """Time derivative of the plant state for a held rotor command ``u`` (w^2, (4,))."""
-    force, moment = wrench(state, u, vehicle, wind, model)
-    return rigid_body_derivative(state, force, moment, vehicle, m_inv)
+def disturbance(wind: Wind) -> Disturbance:
+    return Disturbance(V3.of(wind.force), V3.of(wind.moment))
+
+
+def mass_matrix(vehicle: Vehicle):
+    """M_RB (6, 6) of eq. (3) about O_b, as an array (for checks; the plant never inverts it)."""
+    m, r = vehicle.mass, vehicle.com
+    s = jnp.array([[0.0, -r[2], r[1]], [r[2], 0.0, -r[0]], [-r[1], r[0], 0.0]], dtype=r.dtype)
+    top = jnp.concatenate([m * jnp.eye(3, dtype=r.dtype), -m * s], axis=1)
+    return jnp.concatenate([top, jnp.concatenate([m * s, vehicle.inertia], axis=1)], axis=0)
+
+
+def wrench(state: PlantState, u, bd: Body, dist: Disturbance, model: str, rot: M3 | None = None):
+    """External force and moment about O_b in body axes, ``(V3, V3)``; ``u = (u1..u4) = w^2``."""
+    rot = quat_to_rot(state.quat) if rot is None else rot
+    u1, u2, u3, u4 = u
+    zero = jnp.zeros_like(bd.mass)
+    gravity_f = rot.r2 * (-bd.mass * GRAVITY)  # R^T (-m g e_z): the third row of R
+    force = V3(zero, zero, bd.b * (u1 + u2 + u3 + u4)) + gravity_f - rot.tmul(dist.force)
+    yaw = bd.d * (u2 + u4 - u1 - u3)
+    if model == "physical":
+        bl = bd.b * bd.l
+        moment = V3(bl * (u2 - u4), bl * (u3 - u1), yaw) + bd.com.cross(gravity_f)
+    elif model == "paper":
+        rx, ry = bd.com.x, bd.com.y
+        moment = V3(
+            bd.b * ((bd.l - ry) * u2 - (bd.l + ry) * u4),
+            bd.b * ((bd.l + rx) * u3 - (bd.l - rx) * u1),
+            yaw,
+        )
+    else:
+        raise ValueError(f"sim.plant: unknown model {model!r}; allowed: {', '.join(MODELS)}")
+    return force, moment - rot.tmul(dist.moment)
+
+
+def rigid_body_derivative(state: PlantState, force: V3, moment: V3, bd: Body, rot: M3 | None = None):
+    """Kinematics and eq. (3) for a given external wrench about O_b (body axes)."""
+    rot = quat_to_rot(state.quat) if rot is None else rot
+    v, w, r, m = state.velocity, state.omega, bd.com, bd.mass
+    f = force - (w.cross(v) + w.cross(w.cross(r))) * m
+    mo = moment - w.cross(bd.inertia @ w) - r.cross(w.cross(v)) * m
+    dw = bd.inertia_com_inv @ (mo - r.cross(f))
+    dv = f * (1.0 / m) + r.cross(dw)
+    return PlantState(rot @ v, quat_derivative(state.quat, w), dv, dw)
+
+
+def derivative(state: PlantState, u, bd: Body, dist: Disturbance, model: str):
+    """Time derivative of the plant state for a held rotor command ``u`` (w^2)."""
+    rot = quat_to_rot(state.quat)
+    force, moment = wrench(state, u, bd, dist, model, rot)
+    return rigid_body_derivative(state, force, moment, bd, rot)
 
 
 def _axpy(a, x, y):
     return jax.tree.map(lambda xi, yi: yi + a * xi, x, y)
 
 
-def rk4(f, state: PlantState, dt, substeps: int = 1, comp=None):
+_RK4_OFFSET = (0.0, 0.5, 0.5, 1.0)
+_RK4_WEIGHT = (1 / 6, 2 / 6, 2 / 6, 1 / 6)
+
+
+def rk4(f, state: PlantState, dt, substeps: int = 1, comp: V3 | None = None):
     """Advance ``state`` by ``dt`` with ``substeps`` classical RK4 steps of ``f(state)``, then
     renormalise the quaternion (an O(h^5) projection, so the order is kept).
 
-    ``comp`` (3,) is a Kahan compensation for the position: near a set-point a float32
-    position of ~1 m stops moving once ``v dt`` is under half an ulp (6e-8 m), which would
-    freeze the closed loop at a fake equilibrium ~1e-5 m away. Returns ``(state, comp)``.
+    The four stages run as a ``lax.scan`` of length 4 on purpose: the loop boundary makes XLA
+    materialise each stage. Written straight, XLA's CPU fusion copies the whole chain
+    (controller -> k1 -> ... -> k4) into each of the state's 13 consumers and computes it 13
+    times over (4-5x slower, measured); CPU XLA drops ``optimization_barrier`` before fusion.
+
+    ``comp`` is a Kahan compensation for the position: near a set-point a float32 position of
+    ~1 m stops moving once ``v dt`` is under half an ulp (6e-8 m), which would freeze the
+    closed loop at a fake equilibrium ~1e-5 m away. Returns ``(state, comp)``.
     """
     h = dt / substeps
-    comp = jnp.zeros_like(state.position) if comp is None else comp
+    if comp is None:
+        comp = jax.tree.map(jnp.zeros_like, state.position)
+    dtype = state.position.x.dtype
+    coeffs = (jnp.asarray(_RK4_OFFSET, dtype) * h, jnp.asarray(_RK4_WEIGHT, dtype) * h)
     for _ in range(substeps):
-        k1 = f(state)
-        k2 = f(_axpy(0.5 * h, k1, state))
-        k3 = f(_axpy(0.5 * h, k2, state))
-        k4 = f(_axpy(h, k3, state))
-        incr = jax.tree.map(lambda a, b_, c, e: (a + 2 * b_ + 2 * c + e) * (h / 6), k1, k2, k3, k4)
+
+        def stage(c, coef, s0=state):
+            k_prev, acc = c
+            offset, weight = coef
+            k = f(_axpy(offset, k_prev, s0))
+            return (k, _axpy(weight, k, acc)), None
+
+        zero = jax.tree.map(jnp.zeros_like, state)
+        _, incr = jax.lax.scan(stage, (zero, zero), coeffs)[0]
         y = incr.position - comp
         pos = state.position + y
         comp = (pos - state.position) - y
-        state = PlantState(
-            pos, state.quat + incr.quat, state.velocity + incr.velocity, state.omega + incr.omega
-        )
-    q = state.quat
-    state = PlantState(state.position, q / jnp.sqrt(jnp.sum(q * q)), state.velocity, state.omega)
-    return state, comp
+        rest = jax.tree.map(jnp.add, (state.quat, state.velocity, state.omega), (incr.quat, incr.velocity, incr.omega))
+        state = PlantState(pos, *rest)
+    return state._replace(quat=quat_normalize(state.quat)), comp
 
 
-def rk4_step(state: PlantState, u, vehicle, wind, m_inv, model: str, dt, substeps: int = 1, comp=None):
+def rk4_step(state: PlantState, u, bd: Body, dist: Disturbance, model: str, dt, substeps: int = 1, comp=None):
     """One control period of the plant under a zero-order-hold rotor command (see :func:`rk4`)."""
-    return rk4(lambda s: derivative(s, u, vehicle, wind, m_inv, model), state, dt, substeps, comp)
+    return rk4(lambda s: derivative(s, u, bd, dist, model), state, dt, substeps, comp)
 
 
-def energy(state: PlantState, vehicle: Vehicle):
+def energy(state: PlantState, bd: Body):
     """Kinetic energy 0.5 nu^T M_RB nu (J)."""
-    nu = jnp.concatenate([state.velocity, state.omega])
-    return 0.5 * jnp.sum(nu * matvec(mass_matrix(vehicle), nu))
+    v, w, r, m = state.velocity, state.omega, bd.com, bd.mass
+    return 0.5 * (m * v.dot(v) + 2 * m * w.dot(r.cross(v)) + w.dot(bd.inertia @ w))
 
 
-def momentum(state: PlantState, vehicle: Vehicle):
-    """Linear momentum and angular momentum about the inertial origin, inertial axes."""
+def momentum(state: PlantState, bd: Body):
+    """Linear momentum and angular momentum about the inertial origin, inertial axes (V3)."""
     rot = quat_to_rot(state.quat)
-    v, w, r, m = state.velocity, state.omega, vehicle.com, vehicle.mass
-    p_b = m * (v + cross(w, r))
-    h_o = matvec(vehicle.inertia, w) + m * cross(r, v)  # about O_b, body axes
-    p_i = matvec(rot, p_b)
-    h_i = matvec(rot, h_o) + cross(state.position, p_i)
-    return p_i, h_i
+    v, w, r, m = state.velocity, state.omega, bd.com, bd.mass
+    p_i = rot @ ((v + w.cross(r)) * m)
+    h_o = bd.inertia @ w + r.cross(v) * m  # about O_b, body axes
+    return p_i, rot @ h_o + state.position.cross(p_i)

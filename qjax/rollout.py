@@ -18,10 +18,10 @@ import jax.numpy as jnp
 
 from qjax import allocation, plant, reference
 from qjax._pytree import pytree
-from qjax.controller import ControllerState, control, initial_state
+from qjax.controller import ControllerState, Law, control, initial_state, law
 from qjax.params import Params
 from qjax.plant import PlantState
-from qjax.rotations import euler_to_quat, matvec, quat_to_euler, quat_to_rot, wrap_angle
+from qjax.rotations import V3, attitude, euler_to_quat, quat_to_rot, wrap_angle
 
 # status codes of a rollout (per-rollout data, never an exception inside a batch)
 OK, NOT_SETTLED, DIVERGED, NON_FINITE = 0, 1, 2, 3
@@ -50,7 +50,7 @@ class SimConfig:
 
 @pytree
 class Metrics:
-    """Running reductions over the horizon (all scalars)."""
+    """Running reductions over the horizon (all scalars), on the states at t_0 .. t_{n-1}."""
 
     ise_position: jnp.ndarray  # m^2 s, integral of |e_p|^2
     iae_position: jnp.ndarray  # m s
@@ -58,24 +58,31 @@ class Metrics:
     effort: jnp.ndarray  # integral of sum(u) dt (rad^2/s)
     max_position_error: jnp.ndarray  # m
     last_outside: jnp.ndarray  # s, last time |e_p| > settle_tol (0 if never)
-    peak_tilt: jnp.ndarray  # rad, max angle between z_b and z
+    min_cos_tilt: jnp.ndarray  # min over time of cos(angle between z_b and z)
     peak_rotor: jnp.ndarray  # rad^2/s^2, max commanded w^2 (before clipping)
     clipped_steps: jnp.ndarray  # number of steps where some w^2 was clipped
     diverged: jnp.ndarray  # bool
     non_finite: jnp.ndarray  # bool
 
 
-@pytree
-class Carry:
+class Model(NamedTuple):
+    """Per-rollout constants in scalar form, derived once before the scan."""
+
+    body: plant.Body
+    dist: plant.Disturbance
+    law: Law
+
+
+class Carry(NamedTuple):
     plant: PlantState
     ctrl: ControllerState
     metrics: Metrics
     k: jnp.ndarray  # int32 step index
-    position_comp: jnp.ndarray  # (3,) Kahan compensation of the position (see plant.rk4_step)
+    position_comp: V3  # Kahan compensation of the position (see plant.rk4)
 
 
 class Trace(NamedTuple):
-    """One decimated sample (a leading time axis is added by the scan)."""
+    """One decimated sample, at the start of a control period (a time axis is added by scan)."""
 
     t: jnp.ndarray
     position: jnp.ndarray  # (3,)
@@ -92,87 +99,89 @@ class Trace(NamedTuple):
 
 class Result(NamedTuple):
     metrics: Metrics
-    plant: PlantState  # final state
-    ctrl: ControllerState  # final estimates
+    position: jnp.ndarray  # (3,) final position of O_b
+    quat: jnp.ndarray  # (4,) final attitude
+    velocity: jnp.ndarray  # (3,) final body velocity
+    omega: jnp.ndarray  # (3,) final body rates
+    gamma_z: jnp.ndarray  # () final gamma_z_hat
+    gamma_xy: jnp.ndarray  # (2,) final gamma_xy_hat
+    com: jnp.ndarray  # (2,) final r_C_hat
     final_position_error: jnp.ndarray  # () m
     final_yaw_error: jnp.ndarray  # () rad, signed
     status: jnp.ndarray  # () int32, see STATUS_NAMES
     trace: Trace | None
 
 
+def model(p: Params) -> Model:
+    return Model(plant.body(p.vehicle), plant.disturbance(p.wind), law(p.controller))
+
+
 def initial_carry(p: Params) -> Carry:
     ini = p.initial
-    rot = quat_to_rot(euler_to_quat(ini.euler))
-    ps = PlantState(
-        position=ini.position,
-        quat=euler_to_quat(ini.euler),
-        velocity=jnp.sum(rot * ini.velocity[:, None], axis=0),  # R^T v
-        omega=ini.omega,
-    )
+    q = euler_to_quat(ini.euler[0], ini.euler[1], ini.euler[2])
+    ps = PlantState(V3.of(ini.position), q, quat_to_rot(q).tmul(V3.of(ini.velocity)), V3.of(ini.omega))
     z = jnp.zeros_like(ini.position[0])
-    metrics = Metrics(z, z, z, z, z, z, z, z, z, jnp.array(False), jnp.array(False))
-    return Carry(ps, initial_state(p.controller), metrics, jnp.array(0, jnp.int32), jnp.zeros_like(ps.position))
+    f = jnp.array(False)
+    metrics = Metrics(z, z, z, z, z, z, z + 1, z, z, f, f)
+    return Carry(ps, initial_state(p.controller), metrics, jnp.array(0, jnp.int32), V3(z, z, z))
 
 
-def _errors(cfg: SimConfig, p: Params, ps: PlantState, t):
-    ref = reference.evaluate(cfg.reference, p.reference, t)
-    e = jnp.sqrt(jnp.sum((ref.position - ps.position) ** 2))
-    yaw = wrap_angle(ref.yaw - quat_to_euler(ps.quat)[2])
-    return e, yaw
+def _max(*xs):
+    out = xs[0]
+    for x in xs[1:]:
+        out = jnp.maximum(out, x)
+    return out
 
 
-def step(cfg: SimConfig, p: Params, m_inv, carry: Carry):
-    """One control period. Returns ``(next carry, trace sample)``."""
-    ps, veh = carry.plant, p.vehicle
-    t = (carry.k * cfg.dt).astype(veh.mass.dtype)
+def step(cfg: SimConfig, p: Params, md: Model, carry: Carry):
+    """One control period. Returns ``(next carry, trace sample of the current state)``."""
+    ps, bd = carry.plant, md.body
+    t = (carry.k * cfg.dt).astype(bd.mass.dtype)
     ref = reference.evaluate(cfg.reference, p.reference, t)
     rot = quat_to_rot(ps.quat)
-    euler = quat_to_euler(ps.quat)
-    cmd, ctrl_next = control(
-        carry.ctrl, p.controller, ref, ps.position, matvec(rot, ps.velocity), euler, ps.omega, cfg.dt
-    )
-    u_cmd = allocation.allocate(
-        cfg.allocation, cmd.wrench, carry.ctrl.com, veh.thrust_coeff, veh.drag_coeff, veh.arm_length
-    )
-    u = jnp.clip(u_cmd, 0.0, veh.max_rotor_speed_sq)
-    clipped = jnp.any(u != u_cmd)
-    ps_next, comp = plant.rk4_step(ps, u, veh, p.wind, m_inv, cfg.plant, cfg.dt, cfg.substeps, carry.position_comp)
+    att = attitude(rot)
+    e = (ref.position - ps.position).norm()
+    yaw_err = wrap_angle(ref.yaw - att.psi)
 
-    t_next = t + cfg.dt
-    e, yaw_err = _errors(cfg, p, ps_next, t_next)
+    cmd, ctrl_next = control(carry.ctrl, md.law, ref, ps.position, rot @ ps.velocity, att, ps.omega, cfg.dt)
+    cs = carry.ctrl
+    u_cmd = allocation.allocate(cfg.allocation, cmd.z, cmd.k, cmd.m, cmd.n, cs.com_x, cs.com_y, bd.b, bd.d, bd.l)
+    u = tuple(jnp.clip(x, 0.0, bd.u_max) for x in u_cmd)
+    clipped = _max(*(jnp.abs(a - b) for a, b in zip(u, u_cmd))) > 0
+    ps_next, comp = plant.rk4_step(ps, u, bd, md.dist, cfg.plant, cfg.dt, cfg.substeps, carry.position_comp)
+
     m = carry.metrics
-    finite = jnp.isfinite(e) & jnp.all(jnp.isfinite(ps_next.quat)) & jnp.all(jnp.isfinite(ps_next.omega))
-    bad = ~finite | (e > cfg.diverge_position)
     stopped = m.diverged | m.non_finite
-    live = ~(stopped | bad)  # freeze everything once a rollout has gone bad
-    tilt = jnp.arccos(jnp.clip(quat_to_rot(ps_next.quat)[2, 2], -1.0, 1.0))
-    e_s = jnp.where(live, e, 0.0)
-    y_s = jnp.where(live, yaw_err, 0.0)
+    finite = jnp.isfinite(e + sum(jax.tree.leaves(ps_next)))
+    blown = e > cfg.diverge_position
+    live = ~stopped & ~blown & finite  # freeze everything once a rollout has gone bad
+    w = jnp.where(live, 1.0, 0.0).astype(t.dtype)
+    u_sum = u[0] + u[1] + u[2] + u[3]
     metrics = Metrics(
-        ise_position=m.ise_position + cfg.dt * e_s**2,
-        iae_position=m.iae_position + cfg.dt * e_s,
-        ise_yaw=m.ise_yaw + cfg.dt * y_s**2,
-        effort=m.effort + cfg.dt * jnp.where(live, jnp.sum(u), 0.0),
-        max_position_error=jnp.maximum(m.max_position_error, e_s),
-        last_outside=jnp.where(live & (e > cfg.settle_tol), t_next, m.last_outside),
-        peak_tilt=jnp.maximum(m.peak_tilt, jnp.where(live, tilt, 0.0)),
-        peak_rotor=jnp.maximum(m.peak_rotor, jnp.where(live, jnp.max(u_cmd), 0.0)),
-        clipped_steps=m.clipped_steps + jnp.where(live & clipped, 1.0, 0.0),
-        diverged=m.diverged | (~stopped & finite & (e > cfg.diverge_position)),
-        non_finite=m.non_finite | (~stopped & ~finite),
+        ise_position=m.ise_position + cfg.dt * w * e * e,
+        iae_position=m.iae_position + cfg.dt * w * e,
+        ise_yaw=m.ise_yaw + cfg.dt * w * yaw_err * yaw_err,
+        effort=m.effort + cfg.dt * w * u_sum,
+        max_position_error=jnp.where(live, jnp.maximum(m.max_position_error, e), m.max_position_error),
+        last_outside=jnp.where(live & (e > cfg.settle_tol), t, m.last_outside),
+        min_cos_tilt=jnp.where(live, jnp.minimum(m.min_cos_tilt, rot.r2.z), m.min_cos_tilt),
+        peak_rotor=jnp.where(live, jnp.maximum(m.peak_rotor, _max(*u_cmd)), m.peak_rotor),
+        clipped_steps=m.clipped_steps + w * jnp.where(clipped, 1.0, 0.0).astype(t.dtype),
+        diverged=m.diverged | (~stopped & blown),
+        non_finite=m.non_finite | (~stopped & ~blown & ~finite),
     )
     keep = lambda new, old: jax.tree.map(lambda a, b: jnp.where(live, a, b), new, old)  # noqa: E731
-    nxt = Carry(keep(ps_next, ps), keep(ctrl_next, carry.ctrl), metrics, carry.k + 1, keep(comp, carry.position_comp))
+    nxt = Carry(keep(ps_next, ps), keep(ctrl_next, cs), metrics, carry.k + 1, keep(comp, carry.position_comp))
     sample = Trace(
-        t=t_next,
-        position=ps_next.position,
-        euler=quat_to_euler(ps_next.quat),
-        euler_d=cmd.euler_d,
-        wrench=cmd.wrench,
-        rotor=u,
-        gamma_z=ctrl_next.gamma_z,
-        gamma_xy=ctrl_next.gamma_xy,
-        com=ctrl_next.com,
+        t=t,
+        position=ps.position.array(),
+        euler=jnp.stack([att.phi, att.theta, att.psi]),
+        euler_d=jnp.stack([cmd.phi_d, cmd.theta_d, cmd.psi_d]),
+        wrench=jnp.stack([cmd.z, cmd.k, cmd.m, cmd.n]),
+        rotor=jnp.stack(u),
+        gamma_z=cs.gamma_z,
+        gamma_xy=jnp.stack([cs.gamma_x, cs.gamma_y]),
+        com=jnp.stack([cs.com_x, cs.com_y]),
         position_error=e,
         yaw_error=yaw_err,
     )
@@ -197,29 +206,45 @@ def _scan_steps(body, carry, n: int, chunk: int):
 
 def rollout(p: Params, cfg: SimConfig) -> Result:
     """Simulate one vehicle over ``cfg.n_steps`` control periods."""
-    m_inv = jnp.linalg.inv(plant.mass_matrix(p.vehicle))
+    md = model(p)
     carry0 = initial_carry(p)
-    body = lambda c: step(cfg, p, m_inv, c)[0]  # noqa: E731
+    body = lambda c: step(cfg, p, md, c)[0]  # noqa: E731
     trace = None
     if cfg.trace_every > 0:
         n_blocks, rem = divmod(cfg.n_steps, cfg.trace_every)
 
         def block(c, _):
-            c = _scan_steps(body, c, cfg.trace_every - 1, 0)
-            return step(cfg, p, m_inv, c)
+            c, sample = step(cfg, p, md, c)
+            return _scan_steps(body, c, cfg.trace_every - 1, 0), sample
 
         carry, trace = jax.lax.scan(block, carry0, length=n_blocks)
         carry = _scan_steps(body, carry, rem, 0)
     else:
         carry = _scan_steps(body, carry0, cfg.n_steps, cfg.checkpoint_every)
-    e, yaw = _errors(cfg, p, carry.plant, (carry.k * cfg.dt).astype(p.vehicle.mass.dtype))
-    m = carry.metrics
+    ps, cs, m = carry.plant, carry.ctrl, carry.metrics
+    t_end = (carry.k * cfg.dt).astype(p.vehicle.mass.dtype)
+    ref = reference.evaluate(cfg.reference, p.reference, t_end)
+    e = (ref.position - ps.position).norm()
+    yaw = wrap_angle(ref.yaw - attitude(quat_to_rot(ps.quat)).psi)
     status = jnp.where(
         m.non_finite,
         NON_FINITE,
         jnp.where(m.diverged, DIVERGED, jnp.where(e > cfg.settle_tol, NOT_SETTLED, OK)),
     ).astype(jnp.int32)
-    return Result(m, carry.plant, carry.ctrl, e, yaw, status, trace)
+    return Result(
+        metrics=m,
+        position=ps.position.array(),
+        quat=ps.quat.array(),
+        velocity=ps.velocity.array(),
+        omega=ps.omega.array(),
+        gamma_z=cs.gamma_z,
+        gamma_xy=jnp.stack([cs.gamma_x, cs.gamma_y]),
+        com=jnp.stack([cs.com_x, cs.com_y]),
+        final_position_error=e,
+        final_yaw_error=yaw,
+        status=status,
+        trace=trace,
+    )
 
 
 @functools.partial(jax.jit, static_argnames="cfg")
@@ -245,10 +270,10 @@ def summarize(res: Result, cfg: SimConfig) -> dict:
         "final_position_error_m": res.final_position_error,
         "final_yaw_error_deg": jnp.degrees(jnp.abs(res.final_yaw_error)),
         "settling_time_s": jnp.where(settled, m.last_outside, jnp.nan),
-        "gamma_z_hat": res.ctrl.gamma_z,
-        "gamma_xy_hat": res.ctrl.gamma_xy,
-        "com_hat_m": res.ctrl.com,
-        "peak_tilt_deg": jnp.degrees(m.peak_tilt),
+        "gamma_z_hat": res.gamma_z,
+        "gamma_xy_hat": res.gamma_xy,
+        "com_hat_m": res.com,
+        "peak_tilt_deg": jnp.degrees(jnp.arccos(jnp.clip(m.min_cos_tilt, -1.0, 1.0))),
         "max_rotor_speed_sq": m.peak_rotor,
         "clipped_fraction": m.clipped_steps / cfg.n_steps,
         "ise_position": m.ise_position,

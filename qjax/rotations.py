@@ -1,4 +1,10 @@
-"""Rotations: unit quaternions for the plant, Euler ZYX angles for the controller.
+"""Small-vector algebra and rotations, written on scalars.
+
+Vectors, quaternions and 3x3 matrices are NamedTuples of scalars (``V3``, ``Quat``, ``M3``),
+not arrays. Once a single-vehicle function is ``vmap``-ped, every component is then one
+contiguous ``(N,)`` array and a whole control step is elementwise work that XLA fuses into a
+few loops; ``(N, 3)`` arrays would instead need strided slices, transposes and small
+reductions, which measured 3-10x slower here.
 
 Convention (used everywhere in qjax):
 
@@ -8,141 +14,220 @@ Convention (used everywhere in qjax):
   ``R = Rz(psi) @ Ry(theta) @ Rx(phi)``;
 * body angular velocity ``nu2 = (p, q, r)`` relates to Euler rates by eq. (2),
   ``nu2 = J(eta2) @ d(eta2)/dt``.
-
-Everything is written as explicit small-vector algebra (no 3x3 ``dot``) because that is what
-XLA fuses best once the functions are ``vmap``-ped over thousands of vehicles.
 """
 
 from __future__ import annotations
 
+import math
+from typing import Any, NamedTuple
+
 import jax.numpy as jnp
 
 
-def cross(a, b):
-    """Cross product of two (3,) vectors."""
-    return jnp.stack(
-        [
-            a[1] * b[2] - a[2] * b[1],
-            a[2] * b[0] - a[0] * b[2],
-            a[0] * b[1] - a[1] * b[0],
-        ]
-    )
+_TAN_PI_8 = 0.41421356237309503
 
 
-def skew(a):
-    """Skew-symmetric matrix S(a) with S(a) @ b == cross(a, b)."""
-    z = jnp.zeros_like(a[0])
-    return jnp.stack(
-        [
-            jnp.stack([z, -a[2], a[1]]),
-            jnp.stack([a[2], z, -a[0]]),
-            jnp.stack([-a[1], a[0], z]),
-        ]
-    )
+def atan2(y, x):
+    """``arctan2`` that XLA can vectorise. In float32 it is Cephes' ``atanf`` polynomial with
+    octant reduction (error <= 3 ulp, tested); XLA's own float32 ``atan2`` and ``asin`` are
+    scalar library calls on CPU (9 ns per element, measured), a fifth of a control step.
+    Other dtypes use ``jnp.arctan2``."""
+    if jnp.result_type(y, x) != jnp.float32:
+        return jnp.arctan2(y, x)
+    ax, ay = jnp.abs(x), jnp.abs(y)
+    hi, lo = jnp.maximum(ax, ay), jnp.minimum(ax, ay)
+    t = lo / jnp.where(hi == 0, 1.0, hi)  # in [0, 1]
+    big = t > _TAN_PI_8
+    t = jnp.where(big, (t - 1.0) / (t + 1.0), t)  # |t| <= tan(pi/8)
+    z = t * t
+    p = ((8.05374449538e-2 * z - 1.38776856032e-1) * z + 1.99777106478e-1) * z - 3.33329491539e-1
+    a = p * z * t + t + jnp.where(big, math.pi / 4, 0.0)
+    a = jnp.where(ay > ax, math.pi / 2 - a, a)
+    a = jnp.where(x < 0, math.pi - a, a)
+    return jnp.where(y < 0, -a, a)
 
 
-def matvec(a, x):
-    """``a @ x`` for a small matrix, as an elementwise product and a row sum (fuses under vmap)."""
-    return jnp.sum(a * x, axis=-1)
+def asin(x):
+    """``arcsin`` via :func:`atan2` (vectorisable in float32); ``x`` in [-1, 1]."""
+    return atan2(x, jnp.sqrt(jnp.maximum(1.0 - x * x, 0.0)))
 
 
-def quat_mul(p, q):
+class V3(NamedTuple):
+    x: Any
+    y: Any
+    z: Any
+
+    def __add__(a, b):
+        return V3(a.x + b.x, a.y + b.y, a.z + b.z)
+
+    def __sub__(a, b):
+        return V3(a.x - b.x, a.y - b.y, a.z - b.z)
+
+    def __neg__(a):
+        return V3(-a.x, -a.y, -a.z)
+
+    def __mul__(a, s):
+        """Scale by a scalar."""
+        return V3(a.x * s, a.y * s, a.z * s)
+
+    __rmul__ = __mul__
+
+    def dot(a, b):
+        return a.x * b.x + a.y * b.y + a.z * b.z
+
+    def cross(a, b):
+        return V3(a.y * b.z - a.z * b.y, a.z * b.x - a.x * b.z, a.x * b.y - a.y * b.x)
+
+    def norm(a):
+        return jnp.sqrt(a.dot(a))
+
+    @staticmethod
+    def of(arr) -> V3:
+        """From a (3,) array (or (..., 3): components along the last axis)."""
+        return V3(arr[..., 0], arr[..., 1], arr[..., 2])
+
+    def array(a):
+        """As an array with the components along the last axis."""
+        return jnp.stack([a.x, a.y, a.z], axis=-1)
+
+
+class Quat(NamedTuple):
+    w: Any
+    x: Any
+    y: Any
+    z: Any
+
+    @staticmethod
+    def of(arr) -> Quat:
+        return Quat(arr[..., 0], arr[..., 1], arr[..., 2], arr[..., 3])
+
+    def array(q):
+        return jnp.stack([q.w, q.x, q.y, q.z], axis=-1)
+
+
+class M3(NamedTuple):
+    """3x3 matrix as three rows."""
+
+    r0: V3
+    r1: V3
+    r2: V3
+
+    def __matmul__(a, v: V3) -> V3:
+        return V3(a.r0.dot(v), a.r1.dot(v), a.r2.dot(v))
+
+    def tmul(a, v: V3) -> V3:
+        """``a.T @ v``."""
+        return a.r0 * v.x + a.r1 * v.y + a.r2 * v.z
+
+    @staticmethod
+    def of(arr) -> M3:
+        return M3(V3.of(arr[..., 0, :]), V3.of(arr[..., 1, :]), V3.of(arr[..., 2, :]))
+
+    def array(a):
+        return jnp.stack([a.r0.array(), a.r1.array(), a.r2.array()], axis=-2)
+
+
+def quat_mul(p: Quat, q: Quat) -> Quat:
     """Hamilton product p * q."""
-    pw, px, py, pz = p
-    qw, qx, qy, qz = q
-    return jnp.stack(
-        [
-            pw * qw - px * qx - py * qy - pz * qz,
-            pw * qx + px * qw + py * qz - pz * qy,
-            pw * qy - px * qz + py * qw + pz * qx,
-            pw * qz + px * qy - py * qx + pz * qw,
-        ]
+    return Quat(
+        p.w * q.w - p.x * q.x - p.y * q.y - p.z * q.z,
+        p.w * q.x + p.x * q.w + p.y * q.z - p.z * q.y,
+        p.w * q.y - p.x * q.z + p.y * q.w + p.z * q.x,
+        p.w * q.z + p.x * q.y - p.y * q.x + p.z * q.w,
     )
 
 
-def quat_derivative(q, omega):
-    """dq/dt for body angular velocity ``omega``: 0.5 * q * (0, omega)."""
-    w, x, y, z = q
-    p, r_, s = omega
-    return 0.5 * jnp.stack(
-        [
-            -x * p - y * r_ - z * s,
-            w * p + y * s - z * r_,
-            w * r_ - x * s + z * p,
-            w * s + x * r_ - y * p,
-        ]
+def quat_derivative(q: Quat, w: V3) -> Quat:
+    """dq/dt for body angular velocity ``w``: 0.5 * q * (0, w)."""
+    return Quat(
+        -0.5 * (q.x * w.x + q.y * w.y + q.z * w.z),
+        0.5 * (q.w * w.x + q.y * w.z - q.z * w.y),
+        0.5 * (q.w * w.y - q.x * w.z + q.z * w.x),
+        0.5 * (q.w * w.z + q.x * w.y - q.y * w.x),
     )
 
 
-def quat_to_rot(q):
+def quat_normalize(q: Quat) -> Quat:
+    n = 1.0 / jnp.sqrt(q.w * q.w + q.x * q.x + q.y * q.y + q.z * q.z)
+    return Quat(q.w * n, q.x * n, q.y * n, q.z * n)
+
+
+def quat_to_rot(q: Quat) -> M3:
     """Rotation matrix R (body -> inertial) of a unit quaternion."""
     w, x, y, z = q
-    return jnp.stack(
-        [
-            jnp.stack([1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)]),
-            jnp.stack([2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)]),
-            jnp.stack([2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)]),
-        ]
+    return M3(
+        V3(1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)),
+        V3(2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)),
+        V3(2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)),
     )
 
 
-def euler_to_quat(eta):
-    """Unit quaternion of ZYX Euler angles (phi, theta, psi)."""
-    h = 0.5 * eta
-    cr, cp, cy = jnp.cos(h[0]), jnp.cos(h[1]), jnp.cos(h[2])
-    sr, sp, sy = jnp.sin(h[0]), jnp.sin(h[1]), jnp.sin(h[2])
-    return jnp.stack(
-        [
-            cr * cp * cy + sr * sp * sy,
-            sr * cp * cy - cr * sp * sy,
-            cr * sp * cy + sr * cp * sy,
-            cr * cp * sy - sr * sp * cy,
-        ]
+def euler_to_quat(phi, theta, psi) -> Quat:
+    """Unit quaternion of ZYX Euler angles."""
+    cr, cp, cy = jnp.cos(0.5 * phi), jnp.cos(0.5 * theta), jnp.cos(0.5 * psi)
+    sr, sp, sy = jnp.sin(0.5 * phi), jnp.sin(0.5 * theta), jnp.sin(0.5 * psi)
+    return Quat(
+        cr * cp * cy + sr * sp * sy,
+        sr * cp * cy - cr * sp * sy,
+        cr * sp * cy + sr * cp * sy,
+        cr * cp * sy - sr * sp * cy,
     )
 
 
-def quat_to_euler(q):
-    """ZYX Euler angles (phi, theta, psi) of a unit quaternion; theta in [-pi/2, pi/2]."""
-    w, x, y, z = q
-    phi = jnp.arctan2(2 * (w * x + y * z), 1 - 2 * (x * x + y * y))
-    theta = jnp.arcsin(jnp.clip(2 * (w * y - z * x), -1.0, 1.0))
-    psi = jnp.arctan2(2 * (w * z + x * y), 1 - 2 * (y * y + z * z))
-    return jnp.stack([phi, theta, psi])
+class Attitude(NamedTuple):
+    """ZYX angles with the sines and cosines the controller needs, read off R without trig
+    beyond the three angles themselves (singular at theta = +-90 deg, like any ZYX set)."""
+
+    phi: Any
+    theta: Any
+    psi: Any
+    sphi: Any
+    cphi: Any
+    stheta: Any
+    ctheta: Any
+    spsi: Any
+    cpsi: Any
 
 
-def euler_to_rot(eta):
-    """R = Rz(psi) Ry(theta) Rx(phi)."""
-    return quat_to_rot(euler_to_quat(eta))
-
-
-def euler_rates(eta, omega):
-    """d(eta2)/dt from body rates: the inverse of eq. (2)'s Jacobian, singular at theta = +-90 deg."""
-    sphi, cphi = jnp.sin(eta[0]), jnp.cos(eta[0])
-    cth, tth = jnp.cos(eta[1]), jnp.tan(eta[1])
-    p, q, r = omega
-    return jnp.stack(
-        [
-            p + sphi * tth * q + cphi * tth * r,
-            cphi * q - sphi * r,
-            (sphi * q + cphi * r) / cth,
-        ]
+def attitude(rot: M3) -> Attitude:
+    ctheta = jnp.sqrt(rot.r0.x * rot.r0.x + rot.r1.x * rot.r1.x)
+    inv = 1.0 / ctheta
+    stheta = -rot.r2.x
+    return Attitude(
+        phi=atan2(rot.r2.y, rot.r2.z),
+        theta=atan2(stheta, ctheta),
+        psi=atan2(rot.r1.x, rot.r0.x),
+        sphi=rot.r2.y * inv,
+        cphi=rot.r2.z * inv,
+        stheta=stheta,
+        ctheta=ctheta,
+        spsi=rot.r1.x * inv,
+        cpsi=rot.r0.x * inv,
     )
 
 
-def euler_jacobian(eta):
-    """J(eta2) of eq. (2): nu2 = J @ d(eta2)/dt (ZYX angles)."""
-    sphi, cphi = jnp.sin(eta[0]), jnp.cos(eta[0])
-    sth, cth = jnp.sin(eta[1]), jnp.cos(eta[1])
-    one, zero = jnp.ones_like(sphi), jnp.zeros_like(sphi)
-    return jnp.stack(
-        [
-            jnp.stack([one, zero, -sth]),
-            jnp.stack([zero, cphi, cth * sphi]),
-            jnp.stack([zero, -sphi, cth * cphi]),
-        ]
+def euler_rates(att: Attitude, w: V3) -> V3:
+    """d(eta2)/dt from body rates: the inverse of eq. (2)'s Jacobian."""
+    tth = att.stheta / att.ctheta
+    return V3(
+        w.x + att.sphi * tth * w.y + att.cphi * tth * w.z,
+        att.cphi * w.y - att.sphi * w.z,
+        (att.sphi * w.y + att.cphi * w.z) / att.ctheta,
     )
+
+
+def euler_jacobian(phi, theta):
+    """J(eta2) of eq. (2) as a (3, 3) array: nu2 = J @ d(eta2)/dt (ZYX angles)."""
+    sphi, cphi, sth, cth = jnp.sin(phi), jnp.cos(phi), jnp.sin(theta), jnp.cos(theta)
+    return jnp.array([[1.0, 0.0, -sth], [0.0, cphi, cth * sphi], [0.0, -sphi, cth * cphi]])
 
 
 def wrap_angle(a):
-    """Wrap an angle to (-pi, pi]."""
-    return jnp.arctan2(jnp.sin(a), jnp.cos(a))
+    """Wrap an angle to [-pi, pi] (arithmetic, no trig)."""
+    return a - (2 * math.pi) * jnp.round(a * (1 / (2 * math.pi)))
+
+
+def skew(a: V3) -> M3:
+    """S(a) with S(a) @ b == a x b."""
+    z = jnp.zeros_like(a.x)
+    return M3(V3(z, -a.z, a.y), V3(a.z, z, -a.x), V3(-a.y, a.x, z))

@@ -32,7 +32,7 @@ def test_qjax_run_end_to_end(tmp_path):
     traces = pd.read_csv(out / "traces.csv")
     assert set(traces.controller) == {"adaptive", "non_adaptive"}
     assert len(traces) == 2 * 300  # 3 s at one sample per 10 ms
-    assert traces.t.iloc[-1] == 3.0
+    assert traces.t.iloc[0] == 0.0 and abs(traces.t.iloc[-1] - 2.99) < 1e-6  # start of each 10 ms block
 
 
 def test_qjax_run_bad_config_is_one_line(tmp_path, capsys):

@@ -36,7 +36,7 @@ def test_paper_scenario(dtype):
     # non-adaptive: steady horizontal offset
     assert res.status[1] == NOT_SETTLED
     assert s["gamma_z_hat"][1] == pytest.approx(m * GRAVITY, rel=1e-3)  # altitude stays adaptive
-    e_sim = np.asarray(res.plant.position[1:, :2], float)
+    e_sim = np.asarray(res.position[1:, :2], float)
     target = np.array([1.0, 1.0])
     # r_C = 0: exactly w / (k_pxy lambda_xy) per axis
     np.testing.assert_allclose(target - e_sim[1], wind / (2.0 * 1.0), rtol=1e-2)
@@ -65,7 +65,7 @@ def test_com_estimate_limit(plant_model, alloc, factor):
     )
     p = config.to_params(spec, "adaptive")
     res = rollout_batch(config.stack([p]), spec.sim_config())
-    com_hat = np.asarray(res.ctrl.com[0])
+    com_hat = np.asarray(res.com[0])
     f = np.array([0.5, 0.6, 1.5 * GRAVITY])
     cos2 = (f[2] / np.linalg.norm(f)) ** 2 if plant_model == "physical" else 1.0
     pred = analysis.steady_state(p, plant_model, alloc)

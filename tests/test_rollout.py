@@ -7,8 +7,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from qjax import config
-from qjax.rollout import DIVERGED, NON_FINITE, NOT_SETTLED, initial_carry, rollout, rollout_batch, step
-from qjax import plant
+from qjax.rollout import DIVERGED, NON_FINITE, NOT_SETTLED, initial_carry, model, rollout, rollout_batch, step
 
 from conftest import spec_with
 
@@ -39,14 +38,13 @@ def test_scan_equals_python_loop_of_steps():
     spec = spec_with("sim.horizon=0.05", "sim.dtype='float64'", "sim.trace_every=0")
     cfg = spec.sim_config()
     p = config.to_params(spec)
-    m_inv = jnp.linalg.inv(plant.mass_matrix(p.vehicle))
     carry = initial_carry(p)
-    f = jax.jit(lambda c: step(cfg, p, m_inv, c)[0])
+    f = jax.jit(lambda c: step(cfg, p, model(p), c)[0])
     for _ in range(cfg.n_steps):
         carry = f(carry)
     res = rollout(p, cfg)
-    np.testing.assert_allclose(res.plant.position, carry.plant.position, rtol=1e-13)
-    np.testing.assert_allclose(res.ctrl.com, carry.ctrl.com, rtol=1e-13, atol=1e-16)
+    np.testing.assert_allclose(res.position, carry.plant.position.array(), rtol=1e-13)
+    np.testing.assert_allclose(res.com, [carry.ctrl.com_x, carry.ctrl.com_y], rtol=1e-13, atol=1e-16)
 
 
 def test_second_batch_does_not_recompile():
