@@ -8,6 +8,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import jax
+import jax.numpy as jnp
 import numpy as np
 import pandas as pd
 
@@ -19,7 +20,7 @@ from qjax.rollout import STATUS_NAMES, rollout_batch, summarize
 
 @dataclass
 class RunOutput:
-    spec: RunSpec
+    config: dict  # resolved run config
     summary: dict  # JSON-ready
     traces: pd.DataFrame  # decimated traces, one block per controller
 
@@ -59,19 +60,28 @@ def trace_frame(trace, controllers) -> pd.DataFrame:
 def simulate(spec: RunSpec) -> RunOutput:
     """Run every controller of ``spec.sim.controllers`` on the same vehicle and wind."""
     controllers = list(spec.sim.controllers)
-    cfg = spec.sim_config()
     params = config.stack([config.to_params(spec, c) for c in controllers])
+    return simulate_params(params, controllers, spec.sim_config(), spec.model_dump(mode="json"))
+
+
+def simulate_params(params, controllers: list[str], cfg, config_dump: dict) -> RunOutput:
+    """Run a batch of params (one row per controller name) with traces; the truth of the
+    figures and the predicted steady states come from each row's own params."""
+    if cfg.trace_every <= 0:
+        raise ValueError("simulate needs traces: sim.trace_every must be > 0")
+    params = jax.tree.map(jnp.asarray, params)
     res = jax.block_until_ready(rollout_batch(params, cfg))
     summ = summarize(res, cfg)
-    v, w = spec.vehicle, spec.wind
+    p0 = config.unstack(params, 0)
+    m, force, com = float(p0.vehicle.mass), np.asarray(p0.wind.force, float), np.asarray(p0.vehicle.com, float)
     out = {
         "horizon_s": cfg.horizon,
-        "config": spec.model_dump(mode="json"),
+        "config": config_dump,
         "truth": {
-            "gamma_z": v.mass * GRAVITY + w.force[2],
-            "gamma_xy": list(w.force[:2]),
-            "com_m": list(v.com),
-            "wind_force_norm_xy": math.hypot(*w.force[:2]),
+            "gamma_z": m * GRAVITY + force[2],
+            "gamma_xy": list(force[:2]),
+            "com_m": list(com),
+            "wind_force_norm_xy": float(np.hypot(*force[:2])),
         },
         "controllers": {},
     }
@@ -88,8 +98,7 @@ def simulate(spec: RunSpec) -> RunOutput:
             "com_hat_m": _jsonable(pred["com_hat"]),
         }
         out["controllers"][name] = row
-    traces = trace_frame(res.trace, controllers) if res.trace is not None else pd.DataFrame()
-    return RunOutput(spec, out, traces)
+    return RunOutput(config_dump, out, trace_frame(res.trace, controllers))
 
 
 def write(run: RunOutput, out_dir: str | Path, figures: bool = True) -> list[Path]:
