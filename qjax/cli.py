@@ -87,6 +87,45 @@ def _replay(args) -> int:
     return 0
 
 
+def _report(args) -> int:
+    from qjax import report
+
+    print(f"report: {report.build(args.dir, k_worst=args.worst)}")
+    return 0
+
+
+def _plan(args) -> int:
+    from qjax import stats
+
+    try:
+        n = stats.n_for_half_width(args.half_width, args.p)
+    except ValueError as e:
+        raise qjax.ConfigError(str(e)) from None
+    print(f"{n} draws per controller for a 95 % interval of half-width {args.half_width:g} around p = {args.p:g}")
+    return 0
+
+
+def _bench(args) -> int:
+    if args.devices != 1:
+        qjax.use_cpu_devices(args.devices or None)
+    import tempfile
+
+    from qjax import bench
+
+    sizes = tuple(args.sizes) if args.sizes else ((1, 256, 1024) if args.quick else (1, 1024, 4096, 16384))
+    horizon = args.horizon or (1.0 if args.quick else 10.0)
+    with tempfile.TemporaryDirectory() as tmp:
+        report = bench.run(sizes=sizes, horizon=horizon, numpy_horizon=0.05 if args.quick else 0.5, tmp=tmp)
+        if args.grad:
+            from qjax import tune
+
+            report["grad"] = tune.bench_grad(n=64 if args.quick else 256, horizon=2.0 if args.quick else 20.0)
+    if args.json:
+        bench.write_json(report, args.json)
+        print(f"wrote {args.json}")
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     ap = argparse.ArgumentParser(prog="qjax", description="Robustness studies of adaptive quadrotor controllers in JAX.")
     sub = ap.add_subparsers(dest="command", required=True)
@@ -116,6 +155,25 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--controller", help="only this controller (default: all of the sweep's)")
     p.add_argument("--out", help="output folder (default: DIR/replay-SAMPLE)")
     p.set_defaults(func=_replay)
+
+    rp = sub.add_parser("report", help="rebuild DIR/report.html from DIR/results.parquet and DIR/manifest.json")
+    rp.add_argument("dir", help="sweep output folder")
+    rp.add_argument("--worst", type=int, default=10, help="worst rollouts listed per controller (default 10)")
+    rp.set_defaults(func=_report)
+
+    pl = sub.add_parser("plan", help="draws needed for a convergence-rate interval of a given half-width")
+    pl.add_argument("--half-width", type=float, required=True, help="95 %% half-width, e.g. 0.01 for +-1 point")
+    pl.add_argument("--p", type=float, default=0.5, help="expected rate (default 0.5, the worst case)")
+    pl.set_defaults(func=_plan)
+
+    b = sub.add_parser("bench", help="closed-loop env-steps/s vs N, dtype and devices, and vs the NumPy twin")
+    b.add_argument("--json", help="also write the numbers to this JSON file")
+    b.add_argument("--quick", action="store_true", help="small sizes and a 1 s horizon (a smoke test)")
+    b.add_argument("--sizes", type=int, nargs="+", help="batch sizes (default: 1 1024 4096 16384)")
+    b.add_argument("--horizon", type=float, help="seconds simulated per case (default: 10)")
+    b.add_argument("--devices", type=int, default=0, help="CPU devices (default: all cores)")
+    b.add_argument("--grad", action="store_true", help="also time value_and_grad vs forward (N = 256, 20 s)")
+    b.set_defaults(func=_bench)
     return ap
 
 

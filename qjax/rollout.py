@@ -154,24 +154,27 @@ def step(cfg: SimConfig, p: Params, md: Model, carry: Carry):
     stopped = m.diverged | m.non_finite
     finite = jnp.isfinite(e + sum(jax.tree.leaves(ps_next)))
     blown = e > cfg.diverge_position
-    live = ~stopped & ~blown & finite  # freeze everything once a rollout has gone bad
-    w = jnp.where(live, 1.0, 0.0).astype(t.dtype)
-    u_sum = u[0] + u[1] + u[2] + u[3]
+    # once a rollout has gone bad its metrics are frozen (its state runs on, unused: freezing
+    # the state too, with a select per carry leaf, measured 40 % slower)
+    live = ~stopped & ~blown & finite
+    zero = jnp.zeros_like(e)
+    e_l = jnp.where(live, e, zero)
+    yaw_l = jnp.where(live, yaw_err, zero)
+    u_sum = jnp.where(live, u[0] + u[1] + u[2] + u[3], zero)
     metrics = Metrics(
-        ise_position=m.ise_position + cfg.dt * w * e * e,
-        iae_position=m.iae_position + cfg.dt * w * e,
-        ise_yaw=m.ise_yaw + cfg.dt * w * yaw_err * yaw_err,
-        effort=m.effort + cfg.dt * w * u_sum,
-        max_position_error=jnp.where(live, jnp.maximum(m.max_position_error, e), m.max_position_error),
+        ise_position=m.ise_position + cfg.dt * e_l * e_l,
+        iae_position=m.iae_position + cfg.dt * e_l,
+        ise_yaw=m.ise_yaw + cfg.dt * yaw_l * yaw_l,
+        effort=m.effort + cfg.dt * u_sum,
+        max_position_error=jnp.maximum(m.max_position_error, e_l),
         last_outside=jnp.where(live & (e > cfg.settle_tol), t, m.last_outside),
         min_cos_tilt=jnp.where(live, jnp.minimum(m.min_cos_tilt, rot.r2.z), m.min_cos_tilt),
         peak_rotor=jnp.where(live, jnp.maximum(m.peak_rotor, _max(*u_cmd)), m.peak_rotor),
-        clipped_steps=m.clipped_steps + w * jnp.where(clipped, 1.0, 0.0).astype(t.dtype),
+        clipped_steps=m.clipped_steps + jnp.where(live & clipped, 1.0, 0.0).astype(t.dtype),
         diverged=m.diverged | (~stopped & blown),
         non_finite=m.non_finite | (~stopped & ~blown & ~finite),
     )
-    keep = lambda new, old: jax.tree.map(lambda a, b: jnp.where(live, a, b), new, old)  # noqa: E731
-    nxt = Carry(keep(ps_next, ps), keep(ctrl_next, cs), metrics, carry.k + 1, keep(comp, carry.position_comp))
+    nxt = Carry(ps_next, ctrl_next, metrics, carry.k + 1, comp)
     sample = Trace(
         t=t,
         position=ps.position.array(),

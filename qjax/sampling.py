@@ -25,6 +25,7 @@ does not change the draws of the others.
 
 from __future__ import annotations
 
+import difflib
 import hashlib
 import itertools
 import json
@@ -214,8 +215,9 @@ class Sweep:
         for raw, dist in spec.axes.items():
             path = canonical(raw)
             if path not in shapes:
-                near = [k for k in shapes if k.split(".")[-1] == path.split(".")[-1]] or sorted(shapes)
-                raise ConfigError(f"{source}: axes.{raw}: unknown parameter path; allowed: {', '.join(near)}")
+                near = difflib.get_close_matches(path, list(shapes), n=2)
+                hint = f" (did you mean {' or '.join(near)}?)" if near else ""
+                raise ConfigError(f"{source}: axes.{raw}: unknown parameter path{hint}; allowed: {', '.join(sorted(shapes))}")
             if path in self.axes:
                 raise ConfigError(f"{source}: axes.{raw}: given twice")
             _check_shape(source, raw, dist, shapes[path])

@@ -32,7 +32,9 @@ from qjax.rollout import STATUS_NAMES, rollout_batch, summarize
 # rough device memory per rollout row in a chunk (carry, params, per-step temporaries, outputs),
 # measured with /usr/bin/time on CPU for float32 and doubled for safety
 BYTES_PER_ROW = {"float32": 4096, "float64": 8192}
-MAX_CHUNK_ROWS = 16384
+# XLA's CPU runtime deadlocked here (jax 0.10.2, 2 host devices) once a sharded call held more
+# than ~6k rows per device (8192 hung, 6144 ran); 4096 per device is as fast per row
+MAX_ROWS_PER_DEVICE = 4096
 
 
 @dataclass
@@ -49,9 +51,9 @@ def chunk_rows(sweep: sampling.Sweep, n_devices: int) -> int:
         draws = sweep.spec.chunk_size
     else:
         budget_rows = int(sweep.spec.memory_budget_mb * 2**20 / BYTES_PER_ROW[sweep.run.sim.dtype])
-        draws = max(1, min(budget_rows, MAX_CHUNK_ROWS) // c)
-    draws = min(draws, sweep.n_samples)
-    return draws
+        draws = max(1, budget_rows // c)
+    cap = MAX_ROWS_PER_DEVICE * n_devices if jax.devices()[0].platform == "cpu" else 16384
+    return max(1, min(draws, cap // c, sweep.n_samples))
 
 
 def params_for(sweep: sampling.Sweep, values: dict, idx: np.ndarray, pad_to: int | None = None) -> Params:

@@ -1,0 +1,138 @@
+"""``qjax bench``: closed-loop throughput, reproducible, with ratios measured in one run.
+
+One env-step = one vehicle advanced by one control period (reference, controller, allocation,
+rotor clip and one RK4 step of the plant). Every case compiles once (timed separately), runs
+once more on fresh inputs of the same shape, and reports env-steps per second of that run.
+The NumPy twin (:mod:`qjax.numpy_twin`) is timed on the same draws, and its metrics are
+checked against the JAX rollout's.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import platform
+import time
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from qjax import config, sampling, sweep
+from qjax.numpy_twin import Twin
+from qjax.rollout import rollout_batch, summarize
+
+BENCH_SWEEP = """
+base = "{base}"
+n = 16384
+seed = 7
+[axes."wind.force"]
+dist = "horizontal"
+magnitude = {{ dist = "uniform", low = 0.0, high = 1.5 }}
+[axes."vehicle.com"]
+dist = "disk"
+radius = 0.05
+[axes."vehicle.mass"]
+dist = "relative"
+spread = 0.1
+"""
+
+
+def _sweep(dtype: str, horizon: float, tmp: str) -> sampling.Sweep:
+    base = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), "configs", "paper.toml")
+    path = os.path.join(tmp, "bench.toml")
+    with open(path, "w") as f:
+        f.write(BENCH_SWEEP.format(base=base))
+    sw = sampling.load(path, {"horizon": horizon, "controllers": ["adaptive"]})
+    run = config.validate({**sw.run.model_dump(mode="json"), "sim": {**sw.run.sim.model_dump(mode="json"), "dtype": dtype, "trace_every": 0}})
+    return sampling.Sweep(sw.spec, run, sw.source, sw.text)
+
+
+def _batch(sw, values, n, offset, n_devices):
+    idx = (np.arange(n) + offset) % sw.n_samples
+    rows = -(-n // n_devices) * n_devices
+    host = sweep.params_for(sw, values, idx, pad_to=rows)
+    return jax.device_put(host, sweep._sharding(n_devices)), host
+
+
+def measure(sw, n: int, n_devices: int) -> dict:
+    """Compile once, then time one pass over N rollouts. On CPU a pass is split into calls of at
+    most ``sweep.MAX_ROWS_PER_DEVICE`` rows per device, as ``qjax sweep`` runs them."""
+    values, _ = sampling.draw(sw)
+    cfg = sw.sim_config()
+    per_call = min(n, sweep.MAX_ROWS_PER_DEVICE * n_devices) if jax.devices()[0].platform == "cpu" else n
+    calls = -(-n // per_call)
+    batch, _ = _batch(sw, values, per_call, 0, n_devices)
+    t0 = time.perf_counter()
+    compiled = rollout_batch.lower(batch, cfg).compile()
+    compile_s = time.perf_counter() - t0
+    if n * cfg.n_steps <= 20_000_000:  # warm-up for short cases, where first-call costs would show
+        jax.block_until_ready(compiled(batch))
+    batches = [_batch(sw, values, per_call, n + i * per_call, n_devices)[0] for i in range(calls)]  # fresh draws
+    t0 = time.perf_counter()
+    for b in batches:
+        jax.block_until_ready(compiled(b))
+    run_s = time.perf_counter() - t0
+    return {
+        "n": n, "dtype": sw.run.sim.dtype, "devices": n_devices, "calls": calls, "horizon_s": cfg.horizon,
+        "compile_s": compile_s, "run_s": run_s, "env_steps_per_s": calls * per_call * cfg.n_steps / run_s,
+    }  # fmt: skip
+
+
+def measure_numpy(sw, n: int, horizon: float) -> dict:
+    """Time the NumPy twin and check its metrics against JAX on the same draws (float64)."""
+    values, _ = sampling.draw(sw)
+    cfg = sw.sim_config()
+    cfg = type(cfg)(**{**cfg.__dict__, "n_steps": int(round(horizon / cfg.dt))})
+    host = sweep.params_for(sw, values, np.arange(n))
+    t0 = time.perf_counter()
+    twin = Twin(host, cfg).run()
+    run_s = time.perf_counter() - t0
+    jx = jax.device_get(summarize(rollout_batch(jax.tree.map(jnp.asarray, host), cfg), cfg))
+    keys = ("final_position_error_m", "ise_position", "gamma_z_hat", "gamma_xy_hat", "com_hat_m")
+    err = max(float(np.max(np.abs(np.asarray(jx[k], float) - twin[k]) / (1e-9 + np.abs(twin[k])))) for k in keys)
+    return {"n": n, "dtype": "float64", "horizon_s": horizon, "run_s": run_s, "env_steps_per_s": n * cfg.n_steps / run_s, "max_rel_diff_vs_jax": err}
+
+
+def run(sizes=(1, 1024, 4096, 16384), horizon: float = 10.0, numpy_horizon: float = 0.5, dtypes=("float32", "float64"), tmp: str = "/tmp", log=print) -> dict:
+    all_dev = len(jax.devices())
+    counts = sorted({1, all_dev})
+    results = []
+    for dtype in dtypes:
+        config.set_precision(dtype)
+        sw = _sweep(dtype, horizon, tmp)
+        for n in sizes:
+            for nd in counts:
+                r = measure(sw, n, nd)
+                results.append(r)
+                log(f"N={n:>6} {dtype} devices={nd}: {r['env_steps_per_s'] / 1e6:7.2f} M env-steps/s (compile {r['compile_s']:.1f} s, run {r['run_s']:.2f} s)")
+    config.set_precision("float64")
+    ref = 4096 if 4096 in sizes else max(sizes)
+    np_res = measure_numpy(_sweep("float64", horizon, tmp), ref, numpy_horizon)
+    log(f"NumPy twin N={ref} float64: {np_res['env_steps_per_s'] / 1e6:.2f} M env-steps/s, metrics max rel diff vs JAX {np_res['max_rel_diff_vs_jax']:.1e}")
+
+    def rate(n, dtype, nd):
+        return next((r["env_steps_per_s"] for r in results if r["n"] == n and r["dtype"] == dtype and r["devices"] == nd), None)
+
+    ratios = {}
+    for dtype in dtypes:
+        best = rate(ref, dtype, all_dev)
+        ratios[f"jax_{dtype}_all_devices_vs_numpy_float64_n{ref}"] = best / np_res["env_steps_per_s"]
+        ratios[f"jax_{dtype}_one_device_vs_numpy_float64_n{ref}"] = rate(ref, dtype, 1) / np_res["env_steps_per_s"]
+        ratios[f"all_vs_one_device_{dtype}_n{ref}"] = best / rate(ref, dtype, 1)
+    if "float64" in dtypes and "float32" in dtypes:
+        ratios[f"float64_vs_float32_n{ref}"] = rate(ref, "float64", all_dev) / rate(ref, "float32", all_dev)
+    for k, v in ratios.items():
+        log(f"{k}: {v:.2f}x")
+    return {
+        "machine": {"platform": jax.devices()[0].platform, "devices": [str(d) for d in jax.devices()], "cpu_count": os.cpu_count(), "processor": platform.processor() or platform.machine()},
+        "versions": sweep.versions(),
+        "results": results,
+        "numpy_twin": np_res,
+        "ratios": ratios,
+    }
+
+
+def write_json(report: dict, path: str) -> None:
+    with open(path, "w") as f:
+        json.dump(report, f, indent=2)

@@ -1,0 +1,359 @@
+"""Statistical convergence report of a sweep folder: one HTML page, PNGs and CSV tables.
+
+``build(DIR)`` reads ``DIR/results.parquet``, ``DIR/manifest.json`` (and ``DIR/traces.parquet``
+when present) and writes ``DIR/report.html`` with its figures and tables beside it. Every
+number on the page comes from the table: convergence rates with Wilson intervals (Clopper-
+Pearson and the rule of three at zero failures), quantiles with bootstrap intervals for the
+median, paired comparisons on the same draws with McNemar's exact test.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import shlex
+from pathlib import Path
+
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt  # noqa: E402
+import numpy as np  # noqa: E402
+import pandas as pd  # noqa: E402
+
+from qjax import stats  # noqa: E402
+from qjax.config import ConfigError  # noqa: E402
+
+QUANTILE_METRICS = {
+    "settling_time_s": "settling time [s]",
+    "final_position_error_m": "final position error [m]",
+    "final_yaw_error_deg": "final yaw error [deg]",
+    "rms_position_error_m": "RMS position error [m]",
+    "peak_tilt_deg": "peak tilt [deg]",
+    "max_rotor_speed_sq": "peak rotor command w^2 [rad^2/s^2]",
+    "gamma_xy_error_N": "|gamma_xy_hat - wind_xy| [N]",
+    "com_error_m": "|r_C_hat - r_C,xy| [m]",
+    "gamma_z_error_N": "gamma_z_hat - (m g + wind_z) [N]",
+}
+PAIRED_METRICS = ("final_position_error_m", "ise_position", "settling_time_s", "peak_tilt_deg", "max_rotor_speed_sq")
+COLORS = {"adaptive": "tab:blue", "non_adaptive": "tab:red"}
+
+
+def _color(name, i):
+    return COLORS.get(name, f"C{i + 2}")
+
+
+def load(out_dir: str | Path) -> tuple[pd.DataFrame, dict, pd.DataFrame | None]:
+    out = Path(out_dir)
+    for f in ("results.parquet", "manifest.json"):
+        if not (out / f).is_file():
+            raise ConfigError(f"{out}: no {f}: not a finished sweep folder (run qjax sweep, or --resume it)")
+    table = pd.read_parquet(out / "results.parquet")
+    manifest = json.loads((out / "manifest.json").read_text())
+    traces = pd.read_parquet(out / "traces.parquet") if (out / "traces.parquet").is_file() else None
+    return table, manifest, traces
+
+
+def _settling(df):
+    return df["settling_time_s"].fillna(np.inf).to_numpy()
+
+
+def convergence(table: pd.DataFrame) -> pd.DataFrame:
+    rows = []
+    for ctrl, df in table.groupby("controller", sort=False):
+        n = len(df)
+        k = int((df.status == "ok").sum())
+        lo, hi = stats.wilson(k, n)
+        cp_lo, cp_hi = stats.clopper_pearson(k, n)
+        row = {"controller": ctrl, "n": n, "converged": k, "rate": k / n, "wilson_low": lo, "wilson_high": hi,
+               "clopper_pearson_low": cp_lo, "clopper_pearson_high": cp_hi, "half_width": (hi - lo) / 2,
+               "failure_upper_rule_of_three": stats.rule_of_three(n) if k == n else math.nan}  # fmt: skip
+        for status in ("ok", "not_settled", "diverged", "non_finite"):
+            row[f"n_{status}"] = int((df.status == status).sum())
+        rows.append(row)
+    return pd.DataFrame(rows)
+
+
+def quantiles(table: pd.DataFrame, seed: int = 0) -> pd.DataFrame:
+    rows = []
+    for ctrl, df in table.groupby("controller", sort=False):
+        for col, label in QUANTILE_METRICS.items():
+            if col not in df:
+                continue
+            x = _settling(df) if col == "settling_time_s" else df[col].to_numpy(float)
+            if col == "gamma_z_error_N":
+                x = np.abs(x)
+            x = x[~np.isnan(x)]
+            if x.size == 0:
+                continue
+            lo, hi = stats.bootstrap_ci(x, seed=seed)
+            q = np.quantile(x, [0.5, 0.9, 0.99]) if np.isfinite(x).all() else np.array([np.quantile(x, p, method="inverted_cdf") for p in (0.5, 0.9, 0.99)])
+            rows.append({"controller": ctrl, "metric": col, "label": label, "median": q[0], "median_ci_low": lo,
+                         "median_ci_high": hi, "p90": q[1], "p99": q[2], "max": float(np.max(x))})  # fmt: skip
+    return pd.DataFrame(rows)
+
+
+def paired(table: pd.DataFrame, a: str, b: str, seed: int = 0) -> tuple[pd.DataFrame, dict]:
+    """Paired differences ``a - b`` on the same draws and McNemar's test on convergence."""
+    da = table[table.controller == a].set_index("sample")
+    db = table[table.controller == b].set_index("sample").loc[da.index]
+    rows = []
+    for col in PAIRED_METRICS:
+        xa = _settling(da) if col == "settling_time_s" else da[col].to_numpy(float)
+        xb = _settling(db) if col == "settling_time_s" else db[col].to_numpy(float)
+        both = np.isfinite(xa) & np.isfinite(xb)
+        d = xa[both] - xb[both]
+        lo, hi = stats.bootstrap_ci(d, seed=seed) if d.size else (math.nan, math.nan)
+        rows.append({"metric": col, "pairs": int(both.sum()), "median_difference": float(np.median(d)) if d.size else math.nan,
+                     "ci_low": lo, "ci_high": hi, f"fraction_{a}_lower": float(np.mean(xa < xb))})  # fmt: skip
+    ca, cb = (da.status == "ok").to_numpy(), (db.status == "ok").to_numpy()
+    b_only_a, c_only_b = int((ca & ~cb).sum()), int((~ca & cb).sum())
+    test = {"a": a, "b": b, "both": int((ca & cb).sum()), "neither": int((~ca & ~cb).sum()), "only_a": b_only_a,
+            "only_b": c_only_b, "p_value": stats.mcnemar_exact(b_only_a, c_only_b)}  # fmt: skip
+    return pd.DataFrame(rows), test
+
+
+def worst(table: pd.DataFrame, manifest: dict, out_dir: Path, k: int = 10) -> pd.DataFrame:
+    rank = {"non_finite": 0, "diverged": 1, "not_settled": 2, "ok": 3}
+    t = table.assign(_rank=table.status.map(rank)).sort_values(["_rank", "final_position_error_m"], ascending=[True, False])
+    params = [c for cols in manifest.get("axes", {}).values() for c in cols]
+    cols = ["controller", "sample", "status", "final_position_error_m", "settling_time_s", *params]
+    w = t.groupby("controller", sort=False).head(k)[cols].reset_index(drop=True)
+    w["replay"] = [f"qjax replay {shlex.quote(str(out_dir))} --sample {s} --controller {c}" for s, c in zip(w["sample"], w.controller)]
+    return w
+
+
+# ----------------------------------------------------------------------------- figures
+
+
+def _save(fig, path: Path) -> str:
+    fig.tight_layout()
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
+    return path.name
+
+
+def fig_ecdf(table, path, horizon):
+    fig, ax = plt.subplots(figsize=(7, 4))
+    for i, (ctrl, df) in enumerate(table.groupby("controller", sort=False)):
+        x = np.sort(_settling(df))
+        y = np.arange(1, x.size + 1) / x.size
+        fin = np.isfinite(x)
+        ax.step(np.concatenate([[0], x[fin]]), np.concatenate([[0], y[fin]]), where="post", color=_color(ctrl, i),
+                label=f"{ctrl} ({fin.mean():.1%} settled)")  # fmt: skip
+    ax.set(xlabel="settling time [s] (last exit from the tolerance)", ylabel="fraction of rollouts settled",
+           title="ECDF of settling time (never-settled rollouts keep the curve below 1)", xlim=(0, horizon), ylim=(0, 1.02))  # fmt: skip
+    ax.grid(alpha=0.3)
+    ax.legend()
+    return _save(fig, path)
+
+
+def fig_hist(table, path):
+    fig, ax = plt.subplots(figsize=(7, 4))
+    x_all = table.final_position_error_m.to_numpy(float)
+    x_all = x_all[np.isfinite(x_all) & (x_all > 0)]
+    lo, hi = (x_all.min(), x_all.max()) if x_all.size else (1e-6, 1.0)
+    bins = np.logspace(np.log10(lo), np.log10(max(hi, lo * 10)), 50)
+    for i, (ctrl, df) in enumerate(table.groupby("controller", sort=False)):
+        x = df.final_position_error_m.to_numpy(float)
+        ax.hist(x[np.isfinite(x) & (x > 0)], bins=bins, alpha=0.6, color=_color(ctrl, i), label=ctrl)
+    ax.set_xscale("log")
+    ax.set(xlabel="final position error |p_d - p| [m] (log scale)", ylabel="rollouts", title="Final position error")
+    ax.grid(alpha=0.3)
+    ax.legend()
+    return _save(fig, path)
+
+
+def fig_traces(traces, path, tol):
+    fig, ax = plt.subplots(figsize=(7, 4))
+    for i, (ctrl, df) in enumerate(traces.groupby("controller", sort=False)):
+        piv = df.pivot_table(index="t", columns="sample", values="position_error")
+        t, v = piv.index.to_numpy(), piv.to_numpy()
+        ax.fill_between(t, np.quantile(v, 0.05, axis=1), np.quantile(v, 0.95, axis=1), color=_color(ctrl, i), alpha=0.2)
+        ax.plot(t, np.median(v, axis=1), color=_color(ctrl, i), label=f"{ctrl}: median, 5-95 % band ({v.shape[1]} rollouts)")
+    ax.axhline(tol, color="gray", ls=":", label=f"tolerance {tol:g} m")
+    ax.set_yscale("log")
+    ax.set(xlabel="time [s]", ylabel="|p_d - p| [m] (log scale)", title="Position-error norm of the kept rollouts")
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=8)
+    return _save(fig, path)
+
+
+def _bins(x, n_bins=6):
+    u = np.unique(x)
+    if u.size <= 10:
+        return u, np.searchsorted(u, x), [f"{v:.3g}" for v in u]
+    edges = np.linspace(x.min(), x.max(), n_bins + 1)
+    idx = np.clip(np.searchsorted(edges, x, side="right") - 1, 0, n_bins - 1)
+    return edges, idx, [f"{edges[i]:.3g}-{edges[i + 1]:.3g}" for i in range(n_bins)]
+
+
+def heat_axes(table: pd.DataFrame, manifest: dict) -> list[str]:
+    chosen = manifest.get("sweep", {}).get("heatmap")
+    cols = []
+    if chosen:
+        for c in chosen:
+            cands = [c, f"{c}.norm", c.replace("gains.", "controller.gains.", 1), f"{c.replace('gains.', 'controller.gains.', 1)}.norm"]
+            hit = next((x for x in cands if x in table), None)
+            if hit is None:
+                raise ConfigError(f"heatmap: {c!r} is not a column of the results; allowed: {', '.join(_varying(table, manifest))}")
+            cols.append(hit)
+        return cols
+    return _varying(table, manifest)[:2]
+
+
+def _varying(table, manifest):
+    cols = []
+    for path, names in manifest.get("axes", {}).items():
+        pick = f"{path}.norm" if f"{path}.norm" in table else names[0]
+        if table[pick].nunique() > 1:
+            cols.append(pick)
+    return cols
+
+
+def fig_heatmap(table, path, axes):
+    ctrls = list(dict.fromkeys(table.controller))
+    fig, ax = plt.subplots(len(ctrls), 2, figsize=(11, 4 * len(ctrls)), squeeze=False)
+    xa, ya = axes
+    for r, ctrl in enumerate(ctrls):
+        df = table[table.controller == ctrl]
+        _, ix, xl = _bins(df[xa].to_numpy(float))
+        _, iy, yl = _bins(df[ya].to_numpy(float))
+        rate = np.full((len(yl), len(xl)), np.nan)
+        med = np.full_like(rate, np.nan)
+        cnt = np.zeros_like(rate, dtype=int)
+        conv = (df.status == "ok").to_numpy()
+        st = _settling(df)
+        for i in range(len(yl)):
+            for j in range(len(xl)):
+                sel = (iy == i) & (ix == j)
+                cnt[i, j] = sel.sum()
+                if sel.any():
+                    rate[i, j] = conv[sel].mean()
+                    med[i, j] = np.median(st[sel])
+        for c, (data, title, cmap, vmin, vmax) in enumerate(
+            ((rate, "convergence rate", "RdYlGn", 0, 1), (np.where(np.isfinite(med), med, np.nan), "median settling time [s]", "viridis", None, None))
+        ):
+            a = ax[r, c]
+            im = a.imshow(data, origin="lower", cmap=cmap, vmin=vmin, vmax=vmax, aspect="auto")
+            fig.colorbar(im, ax=a, label=title)
+            for i in range(len(yl)):
+                for j in range(len(xl)):
+                    v = data[i, j]
+                    txt = f"n={cnt[i, j]}" + ("" if np.isnan(v) else f"\n{v:.2f}") + ("\nnever" if c == 1 and cnt[i, j] and np.isinf(med[i, j]) else "")
+                    a.text(j, i, txt, ha="center", va="center", fontsize=7)
+            a.set_xticks(range(len(xl)), xl, rotation=30, fontsize=7)
+            a.set_yticks(range(len(yl)), yl, fontsize=7)
+            a.set(xlabel=xa, ylabel=ya, title=f"{ctrl}: {title}")
+    return _save(fig, path)
+
+
+def fig_estimates(table, path):
+    pairs = [("wind.force.x", "gamma_x_hat", "gamma_x [N]"), ("wind.force.y", "gamma_y_hat", "gamma_y [N]"),
+             ("vehicle.com.x", "com_x_hat_m", "r_C,x [m]"), ("vehicle.com.y", "com_y_hat_m", "r_C,y [m]")]  # fmt: skip
+    pairs = [p for p in pairs if p[0] in table and table[p[0]].nunique() > 1]
+    if not pairs:
+        return None
+    fig, ax = plt.subplots(1, len(pairs), figsize=(4 * len(pairs), 4), squeeze=False)
+    for a, (true, est, label) in zip(ax[0], pairs):
+        for i, (ctrl, df) in enumerate(table.groupby("controller", sort=False)):
+            a.scatter(df[true], df[est], s=3, alpha=0.4, color=_color(ctrl, i), label=ctrl)
+        lim = [table[true].min(), table[true].max()]
+        a.plot(lim, lim, color="gray", lw=1, label="estimate = truth")
+        a.set(xlabel=f"true {label}", ylabel=f"final estimate of {label}", title=f"Estimated vs true {label.split(' ')[0]}")
+        a.grid(alpha=0.3)
+        a.legend(fontsize=7, markerscale=3)
+    return _save(fig, path)
+
+
+def fig_grid(table, manifest, path):
+    grid = manifest.get("grid_axes") or []
+    if not grid:
+        return None
+    cols = [manifest["axes"][g][0] for g in grid]
+    ctrls = list(dict.fromkeys(table.controller))
+    fig, ax = plt.subplots(1, 2, figsize=(11, 4))
+    if len(cols) == 1:
+        for i, ctrl in enumerate(ctrls):
+            g = table[table.controller == ctrl].groupby(cols[0])
+            x = np.array(list(g.groups))
+            rate = g.apply(lambda d: (d.status == "ok").mean(), include_groups=False).to_numpy()
+            ci = np.array([stats.wilson(int((d.status == "ok").sum()), len(d)) for _, d in g])
+            yerr = np.clip([rate - ci[:, 0], ci[:, 1] - rate], 0, None)
+            ax[0].errorbar(x, rate, yerr=yerr, marker="o", capsize=3, color=_color(ctrl, i), label=ctrl)
+            ax[1].plot(x, g.apply(lambda d: np.median(_settling(d)), include_groups=False), marker="o", color=_color(ctrl, i), label=ctrl)
+        ax[0].set(xlabel=cols[0], ylabel="convergence rate (95 % Wilson)", title="Convergence over the grid")
+        ax[1].set(xlabel=cols[0], ylabel="median settling time [s]", title="Speed over the grid")
+        for a in ax:
+            a.grid(alpha=0.3)
+            a.legend()
+        return _save(fig, path)
+    plt.close(fig)
+    return fig_heatmap(table[table.controller == ctrls[0]], path, cols[:2])
+
+
+# ----------------------------------------------------------------------------- page
+
+
+def build(out_dir: str | Path, k_worst: int = 10) -> Path:
+    """Write ``report.html`` (and its PNGs and CSVs) into a finished sweep folder."""
+    from jinja2 import Environment, PackageLoader, select_autoescape
+
+    out = Path(out_dir)
+    table, manifest, traces = load(out)
+    tol = manifest["run_config"]["sim"]["settle_tol"]
+    conv = convergence(table)
+    quant = quantiles(table, seed=manifest.get("seed", 0))
+    ctrls = list(dict.fromkeys(table.controller))
+    pair_df, mcnemar = (None, None)
+    if len(ctrls) >= 2:
+        pair_df, mcnemar = paired(table, ctrls[0], ctrls[1], seed=manifest.get("seed", 0))
+    worst_df = worst(table, manifest, out, k_worst)
+
+    figs = {"ecdf": fig_ecdf(table, out / "ecdf_settling.png", manifest["horizon_s"]), "hist": fig_hist(table, out / "hist_final_error.png")}
+    if traces is not None and len(traces):
+        figs["traces"] = fig_traces(traces, out / "traces_band.png", tol)
+    axes = heat_axes(table, manifest)
+    if len(axes) == 2:
+        figs["heatmap"] = fig_heatmap(table, out / "heatmap.png", axes)
+    figs["estimates"] = fig_estimates(table, out / "estimates.png")
+    figs["grid"] = fig_grid(table, manifest, out / "grid.png")
+    figs = {k: v for k, v in figs.items() if v}
+
+    tables = {"convergence": conv, "quantiles": quant, "worst": worst_df}
+    if pair_df is not None:
+        tables["paired"] = pair_df
+    for name, df in tables.items():
+        df.to_csv(out / f"{name}.csv", index=False)
+
+    worst_hw = float(conv.half_width.max())
+    target = worst_hw / 2
+    p_worst = float(conv.rate.iloc[int(conv.half_width.argmax())])
+    plan = {"half_width": worst_hw, "target": target, "n_needed": stats.n_for_half_width(target, p_worst) if 0 < target < 1 else None, "p": p_worst}
+    env = Environment(loader=PackageLoader("qjax", "templates"), autoescape=select_autoescape(["html"]))
+    env.filters["num"] = _num
+    html = env.get_template("report.html").render(
+        manifest=manifest, conv=conv.to_dict("records"), quant=quant.to_dict("records"),
+        paired=None if pair_df is None else pair_df.to_dict("records"), mcnemar=mcnemar,
+        worst=worst_df.to_dict("records"), worst_cols=list(worst_df.columns), figs=figs, tol=tol, plan=plan,
+        n_rows=len(table), status_names=("ok", "not_settled", "diverged", "non_finite"),
+    )  # fmt: skip
+    page = out / "report.html"
+    tmp = page.with_suffix(".tmp")
+    tmp.write_text(html)
+    tmp.replace(page)
+    return page
+
+
+def _num(v, digits=3):
+    if v is None:
+        return "-"
+    if isinstance(v, (int, np.integer)):
+        return str(v)
+    if isinstance(v, (float, np.floating)):
+        if math.isnan(v):
+            return "-"
+        if math.isinf(v):
+            return "never" if v > 0 else "-inf"
+        return f"{v:.{digits}g}"
+    return str(v)

@@ -1,0 +1,64 @@
+"""Honest statistics for convergence reports: binomial intervals, paired tests, bootstrap."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from scipy import stats as _st
+
+Z95 = 1.959963984540054
+
+
+def wilson(k: int, n: int, z: float = Z95) -> tuple[float, float]:
+    """Wilson score interval for a binomial proportion k / n (95 % by default)."""
+    if n <= 0:
+        return (math.nan, math.nan)
+    p = k / n
+    denom = 1 + z * z / n
+    centre = (p + z * z / (2 * n)) / denom
+    half = z * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / denom
+    return (max(0.0, centre - half), min(1.0, centre + half))
+
+
+def clopper_pearson(k: int, n: int, alpha: float = 0.05) -> tuple[float, float]:
+    """Exact (Clopper-Pearson) interval for k / n."""
+    lo = 0.0 if k == 0 else float(_st.beta.ppf(alpha / 2, k, n - k + 1))
+    hi = 1.0 if k == n else float(_st.beta.ppf(1 - alpha / 2, k + 1, n - k))
+    return (lo, hi)
+
+
+def rule_of_three(n: int) -> float:
+    """Approximate 95 % upper bound on a failure rate after n trials with no failure."""
+    return 3.0 / n
+
+
+def mcnemar_exact(b: int, c: int) -> float:
+    """Two-sided exact McNemar p-value from the discordant counts b and c."""
+    if b + c == 0:
+        return 1.0
+    return float(min(1.0, 2 * _st.binom.cdf(min(b, c), b + c, 0.5)))
+
+
+def bootstrap_ci(x, stat=np.median, n_boot: int = 2000, level: float = 0.95, seed: int = 0) -> tuple[float, float]:
+    """Percentile bootstrap interval of ``stat`` (NaN-free input; inf allowed for medians)."""
+    x = np.asarray(x, float)
+    if x.size == 0:
+        return (math.nan, math.nan)
+    rng = np.random.default_rng(seed)
+    idx = rng.integers(0, x.size, size=(n_boot, x.size))
+    boots = stat(x[idx], axis=1)
+    a = (1 - level) / 2
+    q = lambda p: float(np.quantile(boots, p, method="inverted_cdf"))  # no interpolation: inf-safe  # noqa: E731
+    return (q(a), q(1 - a))
+
+
+def n_for_half_width(half_width: float, p: float = 0.5, z: float = Z95) -> int:
+    """Draws needed for a 95 % interval of half-width ``half_width`` around a proportion ``p``
+    (normal approximation ``z^2 p (1 - p) / h^2``; at p near 0 or 1 use the rule of three)."""
+    if not 0 < half_width < 1:
+        raise ValueError(f"--half-width: must be in (0, 1), got {half_width}")
+    if not 0 <= p <= 1:
+        raise ValueError(f"--p: must be in [0, 1], got {p}")
+    n = z * z * p * (1 - p) / half_width**2
+    return max(int(math.ceil(n)), int(math.ceil(3 / half_width)) if p in (0.0, 1.0) else 1)

@@ -1,0 +1,123 @@
+"""Statistics against known values, and the report of a tiny sweep, opened in a real browser."""
+
+import json
+import math
+import os
+import re
+import shutil
+import subprocess
+
+import numpy as np
+import pytest
+
+from qjax import report, stats
+from qjax.cli import main
+
+
+def test_wilson_matches_published_values():
+    # Newcombe (1998), Stat. Med. 17:857, Table I: 81/263 -> 0.2553-0.3662; 15/148 -> 0.0624-0.1605
+    assert stats.wilson(81, 263) == pytest.approx((0.2553, 0.3662), abs=5e-5)
+    assert stats.wilson(15, 148) == pytest.approx((0.0624, 0.1605), abs=5e-5)
+    assert stats.wilson(0, 20) == pytest.approx((0.0, 0.1611), abs=5e-5)
+
+
+def test_clopper_pearson_and_rule_of_three_at_zero_failures():
+    lo, hi = stats.clopper_pearson(0, 100)
+    assert lo == 0.0 and hi == pytest.approx(1 - 0.025 ** (1 / 100), rel=1e-9)  # closed form at k = 0
+    assert stats.clopper_pearson(100, 100)[0] == pytest.approx(0.025 ** (1 / 100), rel=1e-9)
+    assert stats.rule_of_three(300) == pytest.approx(0.01)
+    # the rule of three approximates the one-sided 95 % exact bound 1 - 0.05^(1/n)
+    assert stats.rule_of_three(1000) == pytest.approx(1 - 0.05 ** (1 / 1000), rel=0.01)
+
+
+def test_mcnemar_on_a_hand_made_table():
+    # discordant pairs b = 10, c = 2: two-sided exact p = 2 * P(X <= 2), X ~ Bin(12, 1/2) = 79/2048 * 2
+    assert stats.mcnemar_exact(10, 2) == pytest.approx(2 * (1 + 12 + 66) / 4096)
+    assert stats.mcnemar_exact(5, 5) == 1.0 and stats.mcnemar_exact(0, 0) == 1.0
+
+
+def test_bootstrap_median_covers_the_truth():
+    rng = np.random.default_rng(0)
+    hits = 0
+    for i in range(40):
+        x = rng.exponential(1.0, 400)  # median ln 2
+        lo, hi = stats.bootstrap_ci(x, n_boot=1000, seed=i)
+        hits += lo <= math.log(2) <= hi
+    assert 34 <= hits <= 40  # nominal 95 %
+    assert stats.n_for_half_width(0.01, 0.5) == 9604
+    with pytest.raises(ValueError, match="half-width"):
+        stats.n_for_half_width(1.5)
+
+
+def _chromium():
+    return shutil.which("chromium") or shutil.which("chromium-browser") or shutil.which("google-chrome")
+
+
+@pytest.fixture(scope="module")
+def tiny_report(tmp_path_factory):
+    tmp = tmp_path_factory.mktemp("report")
+    sweep_file = tmp / "tiny.toml"
+    sweep_file.write_text(f"""
+base = "{os.path.abspath('configs/paper.toml')}"
+n = 24
+horizon = 12.0
+keep_traces = 4
+heatmap = ["wind.force", "vehicle.com"]
+[axes."wind.force"]
+dist = "horizontal"
+magnitude = {{ dist = "uniform", low = 0.0, high = 1.5 }}
+[axes."vehicle.com"]
+dist = "disk"
+radius = 0.05
+[axes."gains.k_pxy"]
+dist = "grid"
+values = [1.0, 2.0]
+""")
+    out = tmp / "out"
+    assert main(["sweep", str(sweep_file), "--out", str(out), "--quiet", "--devices", "1"]) == 0
+    return out
+
+
+def test_report_has_every_figure_and_table(tiny_report):
+    out = tiny_report
+    for name in ("report.html", "ecdf_settling.png", "hist_final_error.png", "traces_band.png", "heatmap.png", "estimates.png", "grid.png",
+                 "convergence.csv", "quantiles.csv", "paired.csv", "worst.csv"):  # fmt: skip
+        assert (out / name).stat().st_size > (10_000 if name.endswith(".png") else 200), name
+    html = (out / "report.html").read_text()
+    for img in re.findall(r'<img src="([^"]+)"', html):
+        assert (out / img).is_file() and "/" not in img  # relative, beside the page
+    assert "McNemar" in html and "Wilson" in html and "qjax replay" in html
+    conv = __import__("pandas").read_csv(out / "convergence.csv")
+    assert set(conv.controller) == {"adaptive", "non_adaptive"} and (conv.n == 48).all()
+    # rebuilding from the files alone gives the same page
+    before = html
+    assert main(["report", str(out)]) == 0
+    assert (out / "report.html").read_text() == before
+
+
+def test_report_escapes_strings_from_configs(tiny_report, tmp_path):
+    out = tmp_path / "copy"
+    shutil.copytree(tiny_report, out)
+    man = json.loads((out / "manifest.json").read_text())
+    man["sweep_file"] = "<script>alert(1)</script>.toml"
+    (out / "manifest.json").write_text(json.dumps(man))
+    report.build(out)
+    html = (out / "report.html").read_text()
+    assert "<script>alert(1)</script>" not in html and "&lt;script&gt;alert(1)&lt;/script&gt;" in html
+
+
+@pytest.mark.skipif(_chromium() is None, reason="needs Debian's chromium (installed by .ci/run)")
+def test_report_in_headless_chromium(tiny_report, tmp_path):
+    page = (tiny_report / "report.html").resolve().as_uri()
+    flags = ["--headless", "--no-sandbox", "--disable-gpu", "--disable-background-networking", "--disable-component-update",
+             "--no-first-run", "--disable-sync", "--disable-quic", f"--user-data-dir={tmp_path / 'profile'}"]  # fmt: skip
+    dom = subprocess.run([_chromium(), *flags, "--enable-logging=stderr", "--v=0", "--virtual-time-budget=5000", "--dump-dom", page],
+                         capture_output=True, text=True, timeout=120)  # fmt: skip
+    m = re.search(r'data-images="(\d+)/(\d+)"', dom.stdout)
+    assert m, dom.stderr[-2000:]
+    assert m.group(1) == m.group(2) and int(m.group(2)) >= 6  # every figure loaded
+    console = [line for line in dom.stderr.splitlines() if "CONSOLE" in line and ("ERROR" in line or "Uncaught" in line)]
+    assert not console, console
+    shot = tmp_path / "report.png"
+    subprocess.run([_chromium(), *flags, "--window-size=1280,3000", f"--screenshot={shot}", page], capture_output=True, timeout=120)
+    assert shot.stat().st_size > 50_000
