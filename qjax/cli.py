@@ -15,7 +15,7 @@ def _run(args) -> int:
     overrides = list(args.set or [])
     if args.horizon is not None:
         overrides.append(f"sim.horizon={args.horizon}")
-    spec = config.load(args.config, overrides)
+    spec = config.load(args.config, overrides, args.override or [])
     run = simulate.simulate(spec)
     paths = simulate.write(run, args.out, figures=not args.no_figures)
     _print_run(run)
@@ -38,7 +38,7 @@ def _sweep(args) -> int:
         qjax.use_cpu_devices(args.devices or None)
     from qjax import sampling, sweep
 
-    sw = sampling.load(args.sweep, {"n": args.n, "seed": args.seed})
+    sw = sampling.load(args.sweep, {"n": args.n, "seed": args.seed, "horizon": args.horizon}, args.override or [])
     out = Path(args.out)
     res = sweep.run(sw, out, resume=args.resume, quiet=args.quiet)
     m = res.manifest
@@ -84,6 +84,21 @@ def _replay(args) -> int:
     paths = simulate.write(run, out)
     _print_run(run)
     print(f"wrote {len(paths)} files to {out}")
+    return 0
+
+
+def _tune(args) -> int:
+    from qjax import tune
+
+    summary = tune.run(args.config, args.out)
+    i, f = summary["initial"], summary["final"]
+    print(f"loss: train {i['train']:.4g} -> {f['train']:.4g}, validation {i['val']:.4g} -> {f['val']:.4g} "
+          f"({summary['steps_run']} steps, {summary['skipped_steps']} skipped, {summary['wall_s']:.0f} s)")  # fmt: skip
+    if "holdout" in summary:
+        h = summary["holdout"]
+        print(f"held out: mean ISE {h['mean_ise']['table_ii']:.4g} -> {h['mean_ise']['tuned']:.4g} ({h['ise_reduction']:.2f}x), "
+              f"diverged {h['diverged']['tuned']}, max peak tilt {h['max_peak_tilt_deg']['tuned']:.1f} deg")  # fmt: skip
+    print(f"wrote {args.out}/tuned_gains.toml, tune.json, loss_curve.png" + (", compare/report.html" if "holdout" in summary else ""))
     return 0
 
 
@@ -135,6 +150,7 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--out", default="reports/run", help="output folder (default: reports/run)")
     r.add_argument("--horizon", type=float, help="override sim.horizon (s)")
     r.add_argument("--set", action="append", metavar="KEY=VALUE", help="override a config value (TOML syntax)")
+    r.add_argument("--override", action="append", metavar="FILE", help="TOML file merged into the config (e.g. tuned_gains.toml)")
     r.add_argument("--no-figures", action="store_true", help="skip the PNGs")
     r.set_defaults(func=_run)
 
@@ -143,6 +159,8 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--out", required=True, help="output folder")
     s.add_argument("--n", type=int, help="override the number of draws")
     s.add_argument("--seed", type=int, help="override the seed")
+    s.add_argument("--horizon", type=float, help="override the horizon (s)")
+    s.add_argument("--override", action="append", metavar="FILE", help="TOML file merged into the base config (e.g. tuned_gains.toml)")
     s.add_argument("--resume", action="store_true", help="finish an interrupted sweep in --out")
     s.add_argument("--devices", type=int, default=0, help="CPU devices to shard over (default: all cores; 1: one)")
     s.add_argument("--no-report", action="store_true", help="skip the HTML report")
@@ -155,6 +173,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--controller", help="only this controller (default: all of the sweep's)")
     p.add_argument("--out", help="output folder (default: DIR/replay-SAMPLE)")
     p.set_defaults(func=_replay)
+
+    t = sub.add_parser("tune", help="tune the gains with gradients through whole rollouts")
+    t.add_argument("config", help="tune file (TOML), e.g. configs/tune.toml")
+    t.add_argument("--out", required=True, help="output folder")
+    t.set_defaults(func=_tune)
 
     rp = sub.add_parser("report", help="rebuild DIR/report.html from DIR/results.parquet and DIR/manifest.json")
     rp.add_argument("dir", help="sweep output folder")

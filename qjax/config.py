@@ -226,9 +226,22 @@ def validate(raw: dict, source: str = "config") -> RunSpec:
         raise ConfigError(format_validation_error(e, source)) from None
 
 
-def load(path: str | Path, overrides: list[str] | tuple[str, ...] = ()) -> RunSpec:
-    """Read, override and validate a run config."""
+def merge(raw: dict, other: dict) -> dict:
+    """Deep-merge ``other`` into ``raw`` (tables merge, values replace)."""
+    for k, v in other.items():
+        if isinstance(v, dict) and isinstance(raw.get(k), dict):
+            merge(raw[k], v)
+        else:
+            raw[k] = v
+    return raw
+
+
+def load(path: str | Path, overrides: list[str] | tuple[str, ...] = (), files: list | tuple = ()) -> RunSpec:
+    """Read, override and validate a run config: override ``files`` (TOML, e.g. the
+    ``tuned_gains.toml`` of ``qjax tune``) are merged first, then ``KEY=VALUE`` overrides."""
     raw = read_toml(path)
+    for f in files:
+        merge(raw, read_toml(f))
     for text in overrides:
         set_path(raw, *parse_override(text))
     return validate(raw, str(path))

@@ -8,6 +8,7 @@ velocity, the attitude and the body rates):
 * horizontal, eqs. (13)-(14): ``[c_phi s_theta, -s_phi]_d = R_z(psi) (gamma_xy_hat +
   k_pxy s_xy) / Z_c`` with the paper's ``R_z = [[c, s], [-s, c]]``; solved for the desired
   roll and pitch (clipped to ``max_tilt``); ``d gamma_xy_hat = s_xy / k_gamma_xy``;
+* the clips (tilt, desired angles) are straight-through for gradients (:func:`clip_st`);
 * attitude PD with Table II's gains read as ``moment = k_p e_eta - k_v d(eta)/dt`` (not
   ``I (k_p e - k_v de)``: that reading leaves a 40 deg steady pitch for a 5 cm CoM offset);
 * CoM estimation, eq. (15), fed into the allocation (7). In our z-up frame the signs are
@@ -30,7 +31,7 @@ import jax.numpy as jnp
 
 from qjax.params import Controller
 from qjax.reference import RefPoint
-from qjax.rotations import V3, Attitude, asin, euler_rates, wrap_angle
+from qjax.rotations import V3, Attitude, asin, clip_st, euler_rates, wrap_angle
 
 
 class Law(NamedTuple):
@@ -98,7 +99,7 @@ def control(cs: ControllerState, lw: Law, ref: RefPoint, position: V3, velocity:
     """One step: returns ``(Command, next ControllerState)``. ``velocity`` is inertial."""
     e = ref.position - position
     de = ref.velocity - velocity
-    tilt_cos = jnp.maximum(att.cphi * att.ctheta, lw.cos_max_tilt)
+    tilt_cos = clip_st(att.cphi * att.ctheta, lw.cos_max_tilt, 1.0)
 
     s_z = de.z + lw.lambda_z * e.z
     z_c = (cs.gamma_z + lw.k_pz * s_z) / tilt_cos  # (11)
@@ -109,9 +110,9 @@ def control(cs: ControllerState, lw: Law, ref: RefPoint, position: V3, velocity:
     a_y = cs.gamma_y + lw.k_pxy * s_y
     inv_z = 1.0 / z_c
     v1 = (att.cpsi * a_x + att.spsi * a_y) * inv_z  # R_z(psi) a / Z, (13)
-    v2 = jnp.clip((att.cpsi * a_y - att.spsi * a_x) * inv_z, -lw.sin_max_tilt, lw.sin_max_tilt)
+    v2 = clip_st((att.cpsi * a_y - att.spsi * a_x) * inv_z, -lw.sin_max_tilt, lw.sin_max_tilt)
     phi_d = -asin(v2)
-    theta_d = asin(jnp.clip(v1 / jnp.sqrt(1.0 - v2 * v2), -lw.sin_max_tilt, lw.sin_max_tilt))
+    theta_d = asin(clip_st(v1 / jnp.sqrt(1.0 - v2 * v2), -lw.sin_max_tilt, lw.sin_max_tilt))
 
     err = V3(phi_d - att.phi, theta_d - att.theta, wrap_angle(ref.yaw - att.psi))
     rates = euler_rates(att, omega)

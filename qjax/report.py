@@ -86,10 +86,10 @@ def quantiles(table: pd.DataFrame, seed: int = 0) -> pd.DataFrame:
             x = x[~np.isnan(x)]
             if x.size == 0:
                 continue
-            lo, hi = stats.bootstrap_ci(x, seed=seed)
+            lo, hi, method = stats.median_ci(x, seed=seed)
             q = np.quantile(x, [0.5, 0.9, 0.99]) if np.isfinite(x).all() else np.array([np.quantile(x, p, method="inverted_cdf") for p in (0.5, 0.9, 0.99)])
             rows.append({"controller": ctrl, "metric": col, "label": label, "median": q[0], "median_ci_low": lo,
-                         "median_ci_high": hi, "p90": q[1], "p99": q[2], "max": float(np.max(x))})  # fmt: skip
+                         "median_ci_high": hi, "ci_method": method, "p90": q[1], "p99": q[2], "max": float(np.max(x))})  # fmt: skip
     return pd.DataFrame(rows)
 
 
@@ -103,7 +103,7 @@ def paired(table: pd.DataFrame, a: str, b: str, seed: int = 0) -> tuple[pd.DataF
         xb = _settling(db) if col == "settling_time_s" else db[col].to_numpy(float)
         both = np.isfinite(xa) & np.isfinite(xb)
         d = xa[both] - xb[both]
-        lo, hi = stats.bootstrap_ci(d, seed=seed) if d.size else (math.nan, math.nan)
+        lo, hi, _ = stats.median_ci(d, seed=seed) if d.size else (math.nan, math.nan, "")
         rows.append({"metric": col, "pairs": int(both.sum()), "median_difference": float(np.median(d)) if d.size else math.nan,
                      "ci_low": lo, "ci_high": hi, f"fraction_{a}_lower": float(np.mean(xa < xb))})  # fmt: skip
     ca, cb = (da.status == "ok").to_numpy(), (db.status == "ok").to_numpy()

@@ -21,7 +21,7 @@ from qjax._pytree import pytree
 from qjax.controller import ControllerState, Law, control, initial_state, law
 from qjax.params import Params
 from qjax.plant import PlantState
-from qjax.rotations import V3, attitude, euler_to_quat, quat_to_rot, wrap_angle
+from qjax.rotations import V3, attitude, clip_st, euler_to_quat, quat_to_rot, wrap_angle
 
 # status codes of a rollout (per-rollout data, never an exception inside a batch)
 OK, NOT_SETTLED, DIVERGED, NON_FINITE = 0, 1, 2, 3
@@ -42,6 +42,7 @@ class SimConfig:
     settle_tol: float = 0.02  # m, position-error norm tolerance for settling
     diverge_position: float = 100.0  # m, position error that flags divergence
     checkpoint_every: int = 0  # >0: rematerialise the scan in chunks of this many steps (grad)
+    tilt_bound: float = 0.5235987755982988  # rad, tilt above which Metrics.tilt_excess grows
 
     @property
     def horizon(self) -> float:
@@ -54,7 +55,10 @@ class Metrics:
 
     ise_position: jnp.ndarray  # m^2 s, integral of |e_p|^2
     iae_position: jnp.ndarray  # m s
+    itse_position: jnp.ndarray  # m^2 s^2, integral of t |e_p|^2
+    itae_position: jnp.ndarray  # m s^2, integral of t |e_p|
     ise_yaw: jnp.ndarray  # rad^2 s
+    tilt_excess: jnp.ndarray  # s, integral of max(0, cos(tilt_bound) - cos(tilt))^2
     effort: jnp.ndarray  # integral of sum(u) dt (rad^2/s)
     max_position_error: jnp.ndarray  # m
     last_outside: jnp.ndarray  # s, last time |e_p| > settle_tol (0 if never)
@@ -122,7 +126,7 @@ def initial_carry(p: Params) -> Carry:
     ps = PlantState(V3.of(ini.position), q, quat_to_rot(q).tmul(V3.of(ini.velocity)), V3.of(ini.omega))
     z = jnp.zeros_like(ini.position[0])
     f = jnp.array(False)
-    metrics = Metrics(z, z, z, z, z, z, z + 1, z, z, f, f)
+    metrics = Metrics(z, z, z, z, z, z, z, z, z, z + 1, z, z, f, f)
     return Carry(ps, initial_state(p.controller), metrics, jnp.array(0, jnp.int32), V3(z, z, z))
 
 
@@ -146,7 +150,7 @@ def step(cfg: SimConfig, p: Params, md: Model, carry: Carry):
     cmd, ctrl_next = control(carry.ctrl, md.law, ref, ps.position, rot @ ps.velocity, att, ps.omega, cfg.dt)
     cs = carry.ctrl
     u_cmd = allocation.allocate(cfg.allocation, cmd.z, cmd.k, cmd.m, cmd.n, cs.com_x, cs.com_y, bd.b, bd.d, bd.l)
-    u = tuple(jnp.clip(x, 0.0, bd.u_max) for x in u_cmd)
+    u = tuple(clip_st(x, 0.0, bd.u_max) for x in u_cmd)
     clipped = _max(*(jnp.abs(a - b) for a, b in zip(u, u_cmd))) > 0
     ps_next, comp = plant.rk4_step(ps, u, bd, md.dist, cfg.plant, cfg.dt, cfg.substeps, carry.position_comp)
 
@@ -161,10 +165,14 @@ def step(cfg: SimConfig, p: Params, md: Model, carry: Carry):
     e_l = jnp.where(live, e, zero)
     yaw_l = jnp.where(live, yaw_err, zero)
     u_sum = jnp.where(live, u[0] + u[1] + u[2] + u[3], zero)
+    excess = jnp.where(live, jnp.maximum(math.cos(cfg.tilt_bound) - rot.r2.z, 0.0), zero)
     metrics = Metrics(
         ise_position=m.ise_position + cfg.dt * e_l * e_l,
         iae_position=m.iae_position + cfg.dt * e_l,
+        itse_position=m.itse_position + cfg.dt * t * e_l * e_l,
+        itae_position=m.itae_position + cfg.dt * t * e_l,
         ise_yaw=m.ise_yaw + cfg.dt * yaw_l * yaw_l,
+        tilt_excess=m.tilt_excess + cfg.dt * excess * excess,
         effort=m.effort + cfg.dt * u_sum,
         max_position_error=jnp.maximum(m.max_position_error, e_l),
         last_outside=jnp.where(live & (e > cfg.settle_tol), t, m.last_outside),

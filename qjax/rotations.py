@@ -21,7 +21,25 @@ from __future__ import annotations
 import math
 from typing import Any, NamedTuple
 
+import jax
 import jax.numpy as jnp
+
+
+@jax.custom_jvp
+def clip_st(x, lo, hi):
+    """``jnp.clip`` in the forward pass, identity in the derivative (straight-through).
+
+    Used for the rotor command (w^2 >= 0, <= max) and the desired-tilt clips of the
+    controller: a plain clip has zero derivative while it is active, which would silently
+    cut the gradient of a tuning loss through every clipped step. The forward value is
+    exactly ``jnp.clip``'s."""
+    return jnp.clip(x, lo, hi)
+
+
+@clip_st.defjvp
+def _clip_st_jvp(primals, tangents):
+    x, lo, hi = primals
+    return clip_st(x, lo, hi), tangents[0]
 
 
 _TAN_PI_8 = 0.41421356237309503

@@ -258,8 +258,9 @@ def _check_shape(source, raw, dist, shape):
             raise ConfigError(f"{where}: value {v!r} does not fit the parameter's shape {shape}") from None
 
 
-def load(path: str | Path, overrides: dict | None = None) -> Sweep:
-    """Read and validate a sweep file (``overrides``: top-level keys such as ``n``, ``seed``)."""
+def load(path: str | Path, overrides: dict | None = None, files: list | tuple = ()) -> Sweep:
+    """Read and validate a sweep file (``overrides``: top-level keys such as ``n``, ``seed``;
+    ``files``: TOML files merged into the base run config, e.g. tuned gains)."""
     path = Path(path)
     raw = config.read_toml(path)
     raw.update({k: v for k, v in (overrides or {}).items() if v is not None})
@@ -276,7 +277,7 @@ def load(path: str | Path, overrides: dict | None = None) -> Sweep:
     if spec.settle_tol is not None:
         sets.append(f"sim.settle_tol={spec.settle_tol}")
     sets.append(f"sim.controllers={json.dumps(list(spec.controllers))}")
-    run = config.load(base, sets)
+    run = config.load(base, sets, files)
     return Sweep(spec, run, str(path), path.read_text())
 
 

@@ -41,13 +41,16 @@ def mcnemar_exact(b: int, c: int) -> float:
 
 
 def bootstrap_ci(x, stat=np.median, n_boot: int = 2000, level: float = 0.95, seed: int = 0) -> tuple[float, float]:
-    """Percentile bootstrap interval of ``stat`` (NaN-free input; inf allowed for medians)."""
+    """Percentile bootstrap interval of ``stat`` (NaN-free input; inf allowed for medians).
+    Resamples are drawn in blocks of about 1e7 values, so memory stays bounded for large n."""
     x = np.asarray(x, float)
     if x.size == 0:
         return (math.nan, math.nan)
     rng = np.random.default_rng(seed)
-    idx = rng.integers(0, x.size, size=(n_boot, x.size))
-    boots = stat(x[idx], axis=1)
+    block = max(1, 10_000_000 // x.size)
+    boots = np.concatenate(
+        [stat(x[rng.integers(0, x.size, size=(min(block, n_boot - i), x.size))], axis=1) for i in range(0, n_boot, block)]
+    )
     a = (1 - level) / 2
     q = lambda p: float(np.quantile(boots, p, method="inverted_cdf"))  # no interpolation: inf-safe  # noqa: E731
     return (q(a), q(1 - a))
@@ -62,3 +65,18 @@ def n_for_half_width(half_width: float, p: float = 0.5, z: float = Z95) -> int:
         raise ValueError(f"--p: must be in [0, 1], got {p}")
     n = z * z * p * (1 - p) / half_width**2
     return max(int(math.ceil(n)), int(math.ceil(3 / half_width)) if p in (0.0, 1.0) else 1)
+
+
+def median_ci(x, level: float = 0.95, seed: int = 0, bootstrap_max_n: int = 20_000) -> tuple[float, float, str]:
+    """95 % interval for the median: percentile bootstrap up to ``bootstrap_max_n`` values; above
+    that, the exact distribution-free order-statistic interval ``[x_(j), x_(k)]`` with j, k the
+    Binomial(n, 1/2) quantiles (what the bootstrap converges to, at O(n log n) instead of
+    2000 resamples of n). Returns ``(low, high, method)``."""
+    x = np.sort(np.asarray(x, float))
+    n = x.size
+    if n <= bootstrap_max_n:
+        return (*bootstrap_ci(x, seed=seed, level=level), "bootstrap")
+    a = (1 - level) / 2
+    j = int(_st.binom.ppf(a, n, 0.5))
+    k = int(_st.binom.isf(a, n, 0.5))
+    return (float(x[max(j - 1, 0)]), float(x[min(k, n - 1)]), "order statistics")

@@ -1,0 +1,364 @@
+"""Differentiable gain tuning: ``jax.value_and_grad`` through whole closed-loop rollouts.
+
+The loss of one rollout is a weighted sum of metrics reduced inside the scan:
+
+    L = w_position * P + w_yaw * ISE_yaw + w_effort * mean(sum u) + w_tilt * TiltExcess
+
+with ``P`` the time-integrated position error (squared or absolute, optionally time-weighted:
+ISE, IAE, ITSE, ITAE) and ``TiltExcess = int max(0, cos(bound) - cos(tilt))^2 dt``. Over a batch
+of perturbations drawn with the sweep sampler it is aggregated as the mean or as CVaR_alpha
+(the mean of the worst ``1 - alpha`` fraction: tail risk). Gains are optimised in log space
+(they stay positive) with optax (Adam, global-norm clipping); a step whose gradient is not
+finite is skipped and counted; training stops early when the loss on a validation batch drawn
+with another seed has not improved for ``patience`` evaluations, and the best validation gains
+are kept. Rotor and tilt clips are straight-through (:func:`qjax.rotations.clip_st`), so a
+saturated step does not silently zero the gradient. A step with a non-finite loss or
+gradient is undone (back to the last finite point, learning rate halved) and counted; gains
+whose validation batch has any diverged, non-finite or over-tilted rollout are never kept. Long horizons are checkpointed
+(``jax.checkpoint`` over chunks of ``checkpoint_every`` steps): reverse-mode memory grows as
+``n / chunk + chunk`` steps instead of ``n``.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+import time
+from pathlib import Path
+from typing import Annotated, Literal
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from pydantic import BaseModel, ConfigDict, Field, ValidationError
+
+from qjax import config, sampling, sweep
+from qjax.config import ConfigError, NonNegative, Positive, format_validation_error
+from qjax.params import Params
+from qjax.rollout import SimConfig, rollout
+
+GAINS = ("lambda_z", "k_pz", "k_gamma_z", "lambda_xy", "k_pxy", "k_gamma_xy", "k_p_att", "k_v_att", "k_rc")
+Count = Annotated[int, Field(strict=True, gt=0)]
+
+
+class LossSpec(BaseModel):
+    model_config = ConfigDict(extra="forbid", frozen=True)
+    position: NonNegative = 1.0
+    yaw: NonNegative = 0.1
+    effort: NonNegative = 0.0
+    tilt: NonNegative = 10000.0
+    error: Literal["squared", "absolute"] = "squared"
+    time_weighted: bool = False
+    aggregate: Literal["mean", "cvar"] = "mean"
+    alpha: Annotated[float, Field(strict=True, gt=0, lt=1)] = 0.9
+
+
+class TuneSpec(BaseModel):
+    model_config = ConfigDict(extra="forbid", frozen=True)
+    sweep: str = "../sweeps/wind_com.toml"  # perturbations (base config and axes), relative to this file
+    controller: config.ControllerName = "adaptive"
+    gains: tuple[Literal[GAINS], ...] = GAINS
+    horizon: Positive = 10.0  # s, training horizon
+    n_train: Count = 64
+    n_val: Count = 128
+    seed_train: Annotated[int, Field(strict=True, ge=0)] = 100
+    seed_val: Annotated[int, Field(strict=True, ge=0)] = 200
+    steps: Count = 60
+    learning_rate: Positive = 0.05
+    clip_norm: Positive = 1.0
+    eval_every: Count = 5
+    patience: Count = 4
+    checkpoint_every: Annotated[int, Field(strict=True, ge=0)] = 1000
+    tilt_bound_deg: Annotated[float, Field(strict=True, gt=0, lt=90)] = 30.0
+    loss: LossSpec = LossSpec()
+    holdout_n: Annotated[int, Field(strict=True, ge=0)] = 512  # before/after comparison draws
+    holdout_seed: Annotated[int, Field(strict=True, ge=0)] = 300
+    holdout_horizon: Positive | None = None  # s, default: the sweep's
+
+
+# ----------------------------------------------------------------------------- the loss
+
+
+def sample_loss(metrics, loss: LossSpec, horizon: float):
+    """Per-rollout loss from the scan's metrics (works on batched metrics too)."""
+    if loss.error == "squared":
+        pos = metrics.itse_position if loss.time_weighted else metrics.ise_position
+    else:
+        pos = metrics.itae_position if loss.time_weighted else metrics.iae_position
+    return loss.position * pos + loss.yaw * metrics.ise_yaw + loss.effort * metrics.effort / horizon + loss.tilt * metrics.tilt_excess
+
+
+def aggregate(per_sample, loss: LossSpec):
+    if loss.aggregate == "mean":
+        return jnp.mean(per_sample)
+    k = max(1, math.ceil((1 - loss.alpha) * per_sample.shape[0]))
+    return jnp.mean(jnp.sort(per_sample)[-k:])  # CVaR_alpha: mean of the worst k
+
+
+def with_gains(batch: Params, theta: dict) -> Params:
+    """Replace the tuned gains of a batch by ``exp(theta)`` (broadcast over the batch)."""
+    g = batch.controller.gains
+    n = g.k_pz.shape[0]
+    new = {k: jnp.broadcast_to(jnp.exp(v), (n,) + jnp.shape(v)).astype(getattr(g, k).dtype) for k, v in theta.items()}
+    gains = dataclasses.replace(g, **new)
+    return dataclasses.replace(batch, controller=dataclasses.replace(batch.controller, gains=gains))
+
+
+def batch_loss(theta: dict, batch: Params, cfg: SimConfig, loss: LossSpec):
+    res = jax.vmap(rollout, in_axes=(0, None))(with_gains(batch, theta), cfg)
+    return aggregate(sample_loss(res.metrics, loss, cfg.horizon), loss)
+
+
+def initial_theta(p: Params, names=GAINS) -> dict:
+    """Log-gains of a (single, unbatched) params pytree."""
+    return {k: jnp.log(getattr(p.controller.gains, k)) for k in names}
+
+
+# ----------------------------------------------------------------------------- setup
+
+
+@dataclasses.dataclass
+class Problem:
+    spec: TuneSpec
+    sweep: sampling.Sweep
+    cfg: SimConfig
+    train: Params
+    val: Params
+    theta0: dict
+
+
+def _draw_batch(sw: sampling.Sweep, n: int, seed: int) -> Params:
+    s = sampling.Sweep(sw.spec.model_copy(update={"n": n, "seed": seed}), sw.run, sw.source, sw.text)
+    values, _ = sampling.draw(s)
+    return jax.tree.map(jnp.asarray, sweep.params_for(s, values, np.arange(s.n_samples)))
+
+
+def load(path: str | Path) -> TuneSpec:
+    path = Path(path)
+    raw = config.read_toml(path)
+    try:
+        spec = TuneSpec.model_validate(raw)
+    except ValidationError as e:
+        raise ConfigError(format_validation_error(e, str(path))) from None
+    sweep_path = Path(spec.sweep)
+    if not sweep_path.is_absolute() and not sweep_path.is_file():
+        sweep_path = path.parent / sweep_path
+    return spec.model_copy(update={"sweep": str(sweep_path)})
+
+
+def problem(spec: TuneSpec, dtype: str | None = None) -> Problem:
+    over = {"controllers": [spec.controller], "horizon": spec.horizon}
+    sw = sampling.load(spec.sweep, over)
+    if dtype is not None:
+        run = config.validate({**sw.run.model_dump(mode="json"), "sim": {**sw.run.sim.model_dump(mode="json"), "dtype": dtype}})
+        sw = sampling.Sweep(sw.spec, run, sw.source, sw.text)
+    cfg = dataclasses.replace(
+        sw.sim_config(), trace_every=0, checkpoint_every=spec.checkpoint_every, tilt_bound=math.radians(spec.tilt_bound_deg)
+    )
+    train = _draw_batch(sw, spec.n_train, spec.seed_train)
+    val = _draw_batch(sw, spec.n_val, spec.seed_val)
+    theta0 = initial_theta(config.unstack(train, 0), spec.gains)
+    return Problem(spec, sw, cfg, train, val, theta0)
+
+
+# ----------------------------------------------------------------------------- optimisation
+
+
+def evaluate(theta: dict, batch: Params, cfg: SimConfig, loss: LossSpec):
+    """Aggregate loss and the number of unacceptable rollouts (diverged, non-finite, or tilted
+    beyond ``cfg.tilt_bound``): gains with any are never selected as the best."""
+    res = jax.vmap(rollout, in_axes=(0, None))(with_gains(batch, theta), cfg)
+    m = res.metrics
+    bad = m.diverged | m.non_finite | (m.min_cos_tilt < jnp.cos(cfg.tilt_bound)) | ~jnp.isfinite(res.final_position_error)
+    return aggregate(sample_loss(m, loss, cfg.horizon), loss), jnp.sum(bad)
+
+
+def optimize(pb: Problem, log=print) -> dict:
+    """Adam on log-gains with global-norm clipping. A step whose loss or gradient is not finite
+    is undone: the gains go back to the last finite point and the learning rate is halved."""
+    import optax
+
+    spec = pb.spec
+    opt = optax.chain(optax.clip_by_global_norm(spec.clip_norm), optax.inject_hyperparams(optax.adam)(learning_rate=spec.learning_rate))
+    value_and_grad = jax.jit(jax.value_and_grad(batch_loss), static_argnums=(2, 3))
+    val_eval = jax.jit(evaluate, static_argnums=(2, 3))
+
+    theta, state = pb.theta0, opt.init(pb.theta0)
+    t0 = time.perf_counter()
+    v0, bad0 = (float(x) for x in val_eval(theta, pb.val, pb.cfg, spec.loss))
+    best = {"val": v0 if bad0 == 0 else math.inf, "theta": theta, "step": 0}
+    history, skipped, bad_evals, train0, good = [], 0, 0, None, None
+    for step in range(1, spec.steps + 1):
+        value, grad = value_and_grad(theta, pb.train, pb.cfg, spec.loss)
+        flat = jnp.concatenate([jnp.ravel(g) for g in jax.tree.leaves(grad)])
+        finite = bool(jnp.all(jnp.isfinite(flat))) and math.isfinite(float(value))
+        train0 = float(value) if train0 is None else train0
+        entry = {"step": step, "train": float(value), "grad_norm": float(jnp.linalg.norm(flat)), "skipped": not finite}
+        if finite:
+            good = (theta, state, grad)
+        elif good is not None:
+            skipped += 1
+            theta, state, grad = good
+            state[1].hyperparams["learning_rate"] = state[1].hyperparams["learning_rate"] * 0.5
+            entry["learning_rate"] = float(state[1].hyperparams["learning_rate"])
+        else:
+            raise ConfigError("tune: the loss or its gradient is not finite at the initial gains; shorten the horizon or soften the perturbations")
+        updates, state = opt.update(grad, state, theta)
+        theta = optax.apply_updates(theta, updates)
+        if step % spec.eval_every == 0 or step == spec.steps:
+            v, n_bad = (float(x) for x in val_eval(theta, pb.val, pb.cfg, spec.loss))
+            entry["val"], entry["val_bad"] = v, int(n_bad)
+            if n_bad == 0 and math.isfinite(v) and v < best["val"]:
+                best, bad_evals = {"val": v, "theta": theta, "step": step}, 0
+            else:
+                bad_evals += 1
+            log(f"step {step:>4}: train {entry['train']:.4g}, val {v:.4g} ({int(n_bad)} bad; best {best['val']:.4g} at {best['step']})")
+            if bad_evals >= spec.patience:
+                history.append(entry)
+                log(f"early stop: no validation improvement in {spec.patience} evaluations")
+                break
+        history.append(entry)
+    if not math.isfinite(best["val"]):
+        best["val"] = v0
+    final_train = float(val_eval(best["theta"], pb.train, pb.cfg, spec.loss)[0])
+    return {
+        "initial": {"train": train0, "val": v0},
+        "final": {"train": final_train, "val": best["val"]},
+        "best_step": best["step"],
+        "steps_run": len(history),
+        "skipped_steps": skipped,
+        "wall_s": time.perf_counter() - t0,
+        "gains_before": gains_dict(pb.theta0),
+        "gains_after": gains_dict(best["theta"]),
+        "history": history,
+        "theta": best["theta"],
+    }
+
+
+def gains_dict(theta: dict) -> dict:
+    out = {}
+    for k, v in theta.items():
+        g = np.exp(np.asarray(v, float))
+        out[k] = float(g) if g.ndim == 0 else [float(x) for x in g]
+    return out
+
+
+def write_gains_toml(gains: dict, path: Path) -> None:
+    """``[gains]`` table, usable as ``--override FILE`` for ``qjax run`` and ``qjax sweep``."""
+    lines = ["# gains tuned by qjax tune; use with: qjax run CONFIG --override THIS_FILE", "[gains]"]
+    for k, v in gains.items():
+        val = f"[{', '.join(repr(x) for x in v)}]" if isinstance(v, list) else repr(v)
+        lines.append(f"{k} = {val}")
+    path.write_text("\n".join(lines) + "\n")
+
+
+def loss_of_gains(pb: Problem, gains: dict, batch: Params) -> float:
+    theta = {k: jnp.log(jnp.asarray(v, batch.controller.gains.k_pz.dtype)) for k, v in gains.items()}
+    return float(jax.jit(batch_loss, static_argnums=(2, 3))(theta, batch, pb.cfg, pb.spec.loss))
+
+
+# ----------------------------------------------------------------------------- CLI job
+
+
+def loss_curve(result: dict, path: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    h = result["history"]
+    fig, ax = plt.subplots(figsize=(7, 4))
+    ax.plot([e["step"] for e in h], [e["train"] for e in h], label="train batch")
+    ev = [e for e in h if "val" in e]
+    ax.plot([0] + [e["step"] for e in ev], [result["initial"]["val"]] + [e["val"] for e in ev], "o-", label="validation batch")
+    ax.axvline(result["best_step"], color="gray", ls=":", label=f"best validation (step {result['best_step']})")
+    ax.set_yscale("log")
+    ax.set(xlabel="optimiser step", ylabel="loss", title="Gain tuning: loss per step (log scale)")
+    ax.grid(alpha=0.3)
+    ax.legend()
+    fig.tight_layout()
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
+
+
+def compare(pb: Problem, gains_after: dict, out: Path) -> dict:
+    """Held-out before/after sweep (same draws), written as a sweep folder with its report."""
+    import pandas as pd
+
+    from qjax import report
+
+    spec = pb.spec
+    over = {"controllers": [spec.controller], "n": spec.holdout_n, "seed": spec.holdout_seed, "keep_traces": 8}
+    if spec.holdout_horizon is not None:
+        over["horizon"] = spec.holdout_horizon
+    tables, manifest = [], None
+    for name, gains in (("tuned", gains_after), ("table_ii", None)):
+        sw = sampling.load(spec.sweep, over)
+        if gains is not None:
+            raw = sw.run.model_dump(mode="json")
+            raw["gains"] = {**raw["gains"], **gains}
+            sw = sampling.Sweep(sw.spec, config.validate(raw), sw.source, sw.text)
+        res = sweep.run(sw, out / name, quiet=True)
+        tables.append(res.table.assign(controller=name))
+        manifest = manifest or res.manifest
+    out.mkdir(parents=True, exist_ok=True)
+    table = pd.concat(tables, ignore_index=True)
+    table.to_parquet(out / "results.parquet", index=False)
+    traces = [pd.read_parquet(out / n / "traces.parquet").assign(controller=n) for n in ("tuned", "table_ii") if (out / n / "traces.parquet").is_file()]
+    if traces:
+        pd.concat(traces, ignore_index=True).to_parquet(out / "traces.parquet", index=False)
+    manifest = {**manifest, "controllers": ["tuned", "table_ii"], "sweep_file": f"{manifest['sweep_file']} (held out: tuned vs Table II gains)"}
+    (out / "manifest.json").write_text(json.dumps(manifest, indent=2, default=str))
+    report.build(out)
+    g = table.groupby("controller")
+    return {
+        "mean_ise": g.ise_position.mean().to_dict(),
+        "diverged": g.status.apply(lambda s: int((s == "diverged").sum() + (s == "non_finite").sum())).to_dict(),
+        "max_peak_tilt_deg": g.peak_tilt_deg.max().to_dict(),
+        "convergence_rate": g.status.apply(lambda s: float((s == "ok").mean())).to_dict(),
+    }
+
+
+def run(path: str | Path, out_dir: str | Path, log=print) -> dict:
+    spec = load(path)
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    pb = problem(spec)
+    result = optimize(pb, log=log)
+    write_gains_toml(result["gains_after"], out / "tuned_gains.toml")
+    loss_curve(result, out / "loss_curve.png")
+    summary = {k: v for k, v in result.items() if k != "theta"}
+    if spec.holdout_n > 0:
+        summary["holdout"] = compare(pb, result["gains_after"], out / "compare")
+        ise = summary["holdout"]["mean_ise"]
+        summary["holdout"]["ise_reduction"] = ise["table_ii"] / ise["tuned"]
+    (out / "tune.json").write_text(json.dumps(summary, indent=2) + "\n")
+    return summary
+
+
+# ----------------------------------------------------------------------------- bench --grad
+
+
+def bench_grad(n: int = 256, horizon: float = 20.0, checkpoint_every: int = 1000, log=print) -> dict:
+    """value_and_grad time over forward time, and XLA's memory estimate, for N rollouts."""
+    import os
+
+    base = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), "sweeps", "wind_com.toml")
+    spec = TuneSpec(sweep=base, horizon=horizon, n_train=n, n_val=1, checkpoint_every=checkpoint_every)
+    pb = problem(spec, dtype="float32")
+    args = (pb.theta0, pb.train)
+    fwd = jax.jit(batch_loss, static_argnums=(2, 3)).lower(*args, pb.cfg, spec.loss).compile()
+    vg = jax.jit(jax.value_and_grad(batch_loss), static_argnums=(2, 3)).lower(*args, pb.cfg, spec.loss).compile()
+    out = {"n": n, "horizon_s": horizon, "checkpoint_every": checkpoint_every}
+    for name, f in (("forward", fwd), ("value_and_grad", vg)):
+        jax.block_until_ready(f(*args))
+        t0 = time.perf_counter()
+        jax.block_until_ready(f(*args))
+        out[f"{name}_s"] = time.perf_counter() - t0
+        mem = f.memory_analysis()
+        out[f"{name}_temp_mb"] = getattr(mem, "temp_size_in_bytes", 0) / 2**20 if mem is not None else None
+    out["grad_over_forward"] = out["value_and_grad_s"] / out["forward_s"]
+    log(f"grad N={n}, {horizon:g} s: forward {out['forward_s']:.2f} s, value_and_grad {out['value_and_grad_s']:.2f} s "
+        f"({out['grad_over_forward']:.2f}x), temp memory {out['forward_temp_mb']:.0f} MB / {out['value_and_grad_temp_mb']:.0f} MB")  # fmt: skip
+    return out

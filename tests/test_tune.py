@@ -1,0 +1,117 @@
+"""Gradients through whole rollouts, and the tuning loop."""
+
+import dataclasses
+import os
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from qjax import config, tune
+from qjax.config import ConfigError
+
+BASE = os.path.abspath("configs/paper.toml")
+
+
+def tune_file(tmp_path, body="", sweep_extra=""):
+    sweep = tmp_path / "perturb.toml"
+    sweep.write_text(f"""
+base = "{BASE}"
+n = 4
+[set]
+"reference.kind" = "min_jerk"
+"reference.duration" = 2.0
+{sweep_extra}
+[axes."wind.force"]
+dist = "horizontal"
+magnitude = {{ dist = "uniform", low = 0.2, high = 1.0 }}
+[axes."vehicle.com"]
+dist = "disk"
+radius = 0.04
+""")
+    path = tmp_path / "tune.toml"
+    path.write_text(f'sweep = "{sweep}"\n' + body)
+    return path
+
+
+@pytest.fixture(scope="module")
+def fd_problem(tmp_path_factory):
+    # float64, 0.3 s of a smooth (min_jerk) reference, so that no rotor command is clipped (clips
+    # are straight-through in the gradient, so finite differences would differ there by design)
+    path = tune_file(tmp_path_factory.mktemp("fd"), "horizon = 0.3\nn_train = 3\nn_val = 2\ncheckpoint_every = 0\nholdout_n = 0\n")
+    return tune.problem(tune.load(path), dtype="float64")
+
+
+def test_gradient_matches_central_finite_differences(fd_problem):
+    pb = fd_problem
+    f = lambda th: tune.batch_loss(th, pb.train, pb.cfg, pb.spec.loss)  # noqa: E731
+    res = jax.jit(jax.vmap(tune.rollout, in_axes=(0, None)), static_argnums=1)(tune.with_gains(pb.train, pb.theta0), pb.cfg)
+    assert float(res.metrics.clipped_steps.max()) == 0.0
+    grad = jax.jit(jax.grad(f))(pb.theta0)
+    f_jit = jax.jit(f)
+    h = 1e-5
+    for name, g in grad.items():
+        g = np.atleast_1d(np.asarray(g))
+        assert np.all(np.isfinite(g)) and np.all(g != 0), name  # finite and non-zero for every gain
+        for i in range(g.size):
+            def shifted(d):
+                v = pb.theta0[name]
+                return {**pb.theta0, name: v + d if v.ndim == 0 else v.at[i].add(d)}
+            fd = (float(f_jit(shifted(h))) - float(f_jit(shifted(-h)))) / (2 * h)
+            assert abs(g[i] - fd) <= 1e-4 * abs(fd), (name, i, g[i], fd)
+
+
+def test_batch_gradient_is_mean_of_sample_gradients(fd_problem):
+    pb = fd_problem
+    g_batch = jax.grad(tune.batch_loss)(pb.theta0, pb.train, pb.cfg, pb.spec.loss)
+    singles = [jax.grad(tune.batch_loss)(pb.theta0, jax.tree.map(lambda x: x[i : i + 1], pb.train), pb.cfg, pb.spec.loss) for i in range(3)]
+    for k in g_batch:
+        np.testing.assert_allclose(g_batch[k], np.mean([s[k] for s in singles], axis=0), rtol=1e-10)
+
+
+def test_checkpointed_and_plain_gradients_agree(fd_problem):
+    pb = fd_problem
+    cfg_ck = dataclasses.replace(pb.cfg, checkpoint_every=64)
+    g0 = jax.grad(tune.batch_loss)(pb.theta0, pb.train, pb.cfg, pb.spec.loss)
+    g1 = jax.grad(tune.batch_loss)(pb.theta0, pb.train, cfg_ck, pb.spec.loss)
+    for k in g0:
+        np.testing.assert_allclose(g1[k], g0[k], rtol=1e-11)
+
+
+def test_cvar_is_the_mean_of_the_tail():
+    x = jnp.arange(10.0)
+    assert float(tune.aggregate(x, tune.LossSpec(aggregate="cvar", alpha=0.8))) == pytest.approx(8.5)
+    assert float(tune.aggregate(x, tune.LossSpec())) == pytest.approx(4.5)
+
+
+def test_tuning_lowers_validation_loss_and_gains_round_trip(tmp_path):
+    path = tune_file(tmp_path, "horizon = 2.0\nn_train = 4\nn_val = 4\nsteps = 4\neval_every = 2\npatience = 5\nholdout_n = 0\nlearning_rate = 0.1\n")
+    out = tmp_path / "out"
+    summary = tune.run(path, out, log=lambda *_: None)
+    assert summary["final"]["val"] < summary["initial"]["val"]
+    assert summary["skipped_steps"] == 0 and summary["gains_after"] != summary["gains_before"]
+    assert (out / "loss_curve.png").stat().st_size > 10_000
+    # tuned_gains.toml is a config override that reproduces the final loss
+    spec = tune.load(path)
+    pb = tune.problem(spec)
+    run_spec = config.load(BASE, ["reference.kind='min_jerk'", "reference.duration=2.0"], [out / "tuned_gains.toml"])
+    theta = tune.initial_theta(config.to_params(run_spec), spec.gains)
+    loss = float(jax.jit(tune.batch_loss, static_argnums=(2, 3))(theta, pb.val, pb.cfg, spec.loss))
+    assert loss == pytest.approx(summary["final"]["val"], rel=1e-5)
+
+
+@pytest.mark.parametrize(
+    "body, needle",
+    [
+        ("steps = 0\n", "steps: Input should be greater than 0"),
+        ('gains = ["k_pxy", "k_foo"]\n', "gains"),
+        ("[loss]\naggregate = 'max'\n", "loss.aggregate: Input should be 'mean' or 'cvar'"),
+        ("learning_rate = -1.0\n", "learning_rate: Input should be greater than 0"),
+        ("stepz = 3\n", "stepz: Extra inputs are not permitted"),
+    ],
+)
+def test_bad_tune_config_names_the_key(tmp_path, body, needle):
+    with pytest.raises(ConfigError) as e:
+        tune.load(tune_file(tmp_path, body))
+    assert needle in str(e.value) and "\n" not in str(e.value)
