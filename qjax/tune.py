@@ -292,6 +292,10 @@ def compare(pb: Problem, gains_after: dict, out: Path) -> dict:
     over = {"controllers": [spec.controller], "n": spec.holdout_n, "seed": spec.holdout_seed, "keep_traces": 8}
     if spec.holdout_horizon is not None:
         over["horizon"] = spec.holdout_horizon
+    import shutil
+
+    if out.exists():
+        shutil.rmtree(out)  # derived from this tuning run: rebuilt every time
     tables, manifest = [], None
     for name, gains in (("tuned", gains_after), ("table_ii", None)):
         sw = sampling.load(spec.sweep, over)
