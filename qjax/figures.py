@@ -94,7 +94,7 @@ def run_figures(traces, summary: dict, out_dir: Path, first_seconds: float = 5.0
     paths.append(_save(fig, out_dir / "fig7_estimates.png"))
 
     fig, ax = plt.subplots(3, 1, figsize=(8, 7), sharex=True)
-    target = summary["config"]["reference"]["position"]
+    target = truth["target_position"]
     for name, df in groups.items():
         for a, col, tgt in zip(ax, "xyz", target):
             a.plot(df.t, df[col], **_style(name))

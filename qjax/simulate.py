@@ -82,6 +82,7 @@ def simulate_params(params, controllers: list[str], cfg, config_dump: dict) -> R
             "gamma_xy": list(force[:2]),
             "com_m": list(com),
             "wind_force_norm_xy": float(np.hypot(*force[:2])),
+            "target_position": [float(x) for x in np.asarray(p0.reference.position)],
         },
         "controllers": {},
     }

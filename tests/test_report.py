@@ -89,6 +89,12 @@ def test_report_has_every_figure_and_table(tiny_report):
     assert "McNemar" in html and "Wilson" in html and "qjax replay" in html
     conv = __import__("pandas").read_csv(out / "convergence.csv")
     assert set(conv.controller) == {"adaptive", "non_adaptive"} and (conv.n == 48).all()
+    # the replay command of a listed rollout reproduces its row
+    row = __import__("pandas").read_parquet(out / "results.parquet").iloc[5]
+    assert main(["replay", str(out), "--sample", str(row["sample"]), "--controller", row["controller"]]) == 0
+    replay = json.loads((out / f"replay-{row['sample']}" / "summary.json").read_text())["controllers"][row["controller"]]
+    assert replay["final_position_error_m"] == pytest.approx(row["final_position_error_m"], rel=1e-5)
+    assert (out / f"replay-{row['sample']}" / "fig4_errors.png").is_file()
     # rebuilding from the files alone gives the same page
     before = html
     assert main(["report", str(out)]) == 0
