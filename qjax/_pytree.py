@@ -17,7 +17,3 @@ def pytree(cls):
     names = [f.name for f in dataclasses.fields(cls)]
     return jax.tree_util.register_dataclass(cls, data_fields=names, meta_fields=[])
 
-
-def replace(obj, **changes):
-    """``dataclasses.replace`` re-exported for pytree dataclasses."""
-    return dataclasses.replace(obj, **changes)

@@ -9,7 +9,7 @@ from scipy.integrate import solve_ivp
 from qjax import allocation, config, plant, rotations
 from qjax.params import GRAVITY
 from qjax.plant import PlantState
-from qjax.rotations import V3, Quat
+from qjax.rotations import V3
 
 from conftest import spec_with
 
