@@ -249,10 +249,10 @@ def run(
             run_s += time.perf_counter() - t0
             n_real = len(idx) * c
             new_rollouts += n_real
-            res = jax.tree.map(lambda x: np.asarray(x)[:n_real], jax.device_get(res._replace(trace=None)))
+            res = jax.tree.map(lambda x: np.asarray(x)[:n_real], _to_host(res._replace(trace=None)))
             host = jax.tree.map(lambda x: x[:n_real], host)
             frames[i] = _frame(sweep, res, cfg, host, idx, values, cell, shapes, controllers)
-            if out is not None:
+            if out is not None and jax.process_index() == 0:
                 _write_atomic(frames[i], chunk_path(i))
             progress.update(n_real, i, n_chunks)
     finally:
@@ -272,13 +272,24 @@ def run(
         rollouts_per_s=new_rollouts / run_s if run_s > 0 else None,
         env_steps_per_s=new_rollouts * cfg.n_steps / run_s if run_s > 0 else None,
     )
-    if out is not None:
+    if out is not None and jax.process_index() == 0:
         if complete:
             _write_atomic(table, out / "results.parquet")
             if sweep.spec.keep_traces > 0:
                 _write_atomic(kept_traces(sweep, values, controllers), out / "traces.parquet")
         _write_json(manifest, out / "manifest.json")
     return SweepResult(table, manifest, out)
+
+
+def _to_host(tree):
+    """Fetch a (possibly multi-process) sharded result: with ``jax.distributed`` initialised,
+    every process gathers the whole batch (only process 0 writes files). Single-process runs,
+    the only ones tested here, take the plain ``device_get`` path."""
+    if jax.process_count() == 1:
+        return jax.device_get(tree)
+    from jax.experimental import multihost_utils
+
+    return multihost_utils.process_allgather(tree, tiled=True)
 
 
 def _frame(sweep, res, cfg, host, idx, values, cell, shapes, controllers) -> pd.DataFrame:

@@ -69,7 +69,7 @@ class TuneSpec(BaseModel):
     clip_norm: Positive = 1.0
     eval_every: Count = 5
     patience: Count = 4
-    checkpoint_every: Annotated[int, Field(strict=True, ge=0)] = 1000
+    checkpoint_every: Annotated[int, Field(strict=True, ge=0)] = 25
     tilt_bound_deg: Annotated[float, Field(strict=True, gt=0, lt=90)] = 30.0
     loss: LossSpec = LossSpec()
     holdout_n: Annotated[int, Field(strict=True, ge=0)] = 512  # before/after comparison draws
@@ -344,7 +344,7 @@ def run(path: str | Path, out_dir: str | Path, log=print) -> dict:
 # ----------------------------------------------------------------------------- bench --grad
 
 
-def bench_grad(n: int = 256, horizon: float = 20.0, checkpoint_every: int = 1000, log=print) -> dict:
+def bench_grad(n: int = 256, horizon: float = 20.0, checkpoint_every: int = 25, log=print) -> dict:
     """value_and_grad time over forward time, and XLA's memory estimate, for N rollouts."""
     import os
 
@@ -363,6 +363,13 @@ def bench_grad(n: int = 256, horizon: float = 20.0, checkpoint_every: int = 1000
         mem = f.memory_analysis()
         out[f"{name}_temp_mb"] = getattr(mem, "temp_size_in_bytes", 0) / 2**20 if mem is not None else None
     out["grad_over_forward"] = out["value_and_grad_s"] / out["forward_s"]
+    # the same gradient without checkpointing: compiled (not run) for XLA's memory estimate
+    plain_cfg = dataclasses.replace(pb.cfg, checkpoint_every=0)
+    plain = jax.jit(jax.value_and_grad(batch_loss), static_argnums=(2, 3)).lower(*args, plain_cfg, spec.loss).compile()
+    mem = plain.memory_analysis()
+    out["value_and_grad_unchecked_temp_mb"] = getattr(mem, "temp_size_in_bytes", 0) / 2**20 if mem is not None else None
     log(f"grad N={n}, {horizon:g} s: forward {out['forward_s']:.2f} s, value_and_grad {out['value_and_grad_s']:.2f} s "
-        f"({out['grad_over_forward']:.2f}x), temp memory {out['forward_temp_mb']:.0f} MB / {out['value_and_grad_temp_mb']:.0f} MB")  # fmt: skip
+        f"({out['grad_over_forward']:.2f}x); XLA temporaries: forward {out['forward_temp_mb']:.2f} MB, value_and_grad "
+        f"{out['value_and_grad_temp_mb']:.1f} MB checkpointed every {checkpoint_every} steps, "
+        f"{out['value_and_grad_unchecked_temp_mb']:.0f} MB without")  # fmt: skip
     return out
