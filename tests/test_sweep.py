@@ -206,3 +206,13 @@ def test_numpy_twin_matches_jax(plant_model, alloc):
     tw = Twin(jax.device_get(batch), cfg).run()
     for k in ("final_position_error_m", "ise_position", "gamma_z_hat", "gamma_xy_hat", "com_hat_m", "peak_tilt_deg", "clipped_fraction"):
         np.testing.assert_allclose(np.asarray(jx[k], float), tw[k], rtol=1e-9, atol=1e-12, err_msg=k)
+
+
+def test_bench_runs_and_its_twin_agrees(tmp_path):
+    from qjax import bench
+
+    rep = bench.run(sizes=(1, 8), horizon=0.02, numpy_horizon=0.01, tmp=str(tmp_path), log=lambda *_: None)
+    assert {(r["n"], r["dtype"]) for r in rep["results"]} == {(1, "float32"), (8, "float32"), (1, "float64"), (8, "float64")}
+    assert all(r["env_steps_per_s"] > 0 and r["compile_s"] >= 0 for r in rep["results"])
+    assert rep["numpy_twin"]["max_rel_diff_vs_jax"] < 1e-9
+    assert "jax_float32_all_devices_vs_numpy_float64_n8" in rep["ratios"]
