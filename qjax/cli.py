@@ -88,6 +88,8 @@ def _replay(args) -> int:
 
 
 def _tune(args) -> int:
+    if args.devices != 1:
+        qjax.use_cpu_devices(args.devices or None)
     from qjax import tune
 
     summary = tune.run(args.config, args.out)
@@ -177,6 +179,7 @@ def build_parser() -> argparse.ArgumentParser:
     t = sub.add_parser("tune", help="tune the gains with gradients through whole rollouts")
     t.add_argument("config", help="tune file (TOML), e.g. configs/tune.toml")
     t.add_argument("--out", required=True, help="output folder")
+    t.add_argument("--devices", type=int, default=0, help="CPU devices to shard the batches over (default: all cores)")
     t.set_defaults(func=_tune)
 
     rp = sub.add_parser("report", help="rebuild DIR/report.html from DIR/results.parquet and DIR/manifest.json")

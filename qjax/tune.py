@@ -129,9 +129,15 @@ class Problem:
 
 
 def _draw_batch(sw: sampling.Sweep, n: int, seed: int) -> Params:
+    """A batch drawn with the sweep sampler; sharded over the devices when they divide it (the
+    loss's batch mean then becomes one all-reduce), else on one device."""
     s = sampling.Sweep(sw.spec.model_copy(update={"n": n, "seed": seed}), sw.run, sw.source, sw.text)
     values, _ = sampling.draw(s)
-    return jax.tree.map(jnp.asarray, sweep.params_for(s, values, np.arange(s.n_samples)))
+    host = sweep.params_for(s, values, np.arange(s.n_samples))
+    n_dev = len(jax.devices())
+    if n_dev > 1 and n % n_dev == 0:
+        return jax.device_put(host, sweep._sharding(n_dev))
+    return jax.tree.map(jnp.asarray, host)
 
 
 def load(path: str | Path) -> TuneSpec:
