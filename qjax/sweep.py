@@ -29,8 +29,9 @@ from qjax.config import ConfigError
 from qjax.params import GRAVITY, Params
 from qjax.rollout import STATUS_NAMES, rollout_batch, summarize
 
-# rough device memory per rollout row in a chunk (carry, params, per-step temporaries, outputs),
-# measured with /usr/bin/time on CPU for float32 and doubled for safety
+# device memory per rollout row of a chunk: XLA's memory_analysis() of the compiled rollout
+# gives 0.80 KB (float32) and 1.61 KB (float64) of arguments, temporaries and outputs per row,
+# independent of N and of the horizon; the budget uses 5x that for host copies and tables
 BYTES_PER_ROW = {"float32": 4096, "float64": 8192}
 # XLA's CPU runtime deadlocked here (jax 0.10.2, 2 host devices) once a sharded call held more
 # than ~6k rows per device (8192 hung, 6144 ran); 4096 per device is as fast per row
