@@ -22,30 +22,11 @@ from qjax import config, sampling, sweep
 from qjax.numpy_twin import Twin
 from qjax.rollout import rollout_batch, summarize
 
-BENCH_SWEEP = """
-base = "{base}"
-n = 16384
-seed = 7
-[axes."wind.force"]
-dist = "horizontal"
-magnitude = {{ dist = "uniform", low = 0.0, high = 1.5 }}
-[axes."vehicle.com"]
-dist = "disk"
-radius = 0.05
-[axes."vehicle.mass"]
-dist = "relative"
-spread = 0.1
-"""
-
-
-def _sweep(dtype: str, horizon: float, tmp: str) -> sampling.Sweep:
-    base = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), "configs", "paper.toml")
-    path = os.path.join(tmp, "bench.toml")
-    with open(path, "w") as f:
-        f.write(BENCH_SWEEP.format(base=base))
-    sw = sampling.load(path, {"horizon": horizon, "controllers": ["adaptive"]})
-    run = config.validate({**sw.run.model_dump(mode="json"), "sim": {**sw.run.sim.model_dump(mode="json"), "dtype": dtype, "trace_every": 0}})
-    return sampling.Sweep(sw.spec, run, sw.source, sw.text)
+def _sweep(dtype: str, horizon: float) -> sampling.Sweep:
+    """The main job's distributions (sweeps/wind_com.toml), adaptive controller, fixed seed."""
+    path = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), "sweeps", "wind_com.toml")
+    over = {"n": 16384, "seed": 7, "horizon": horizon, "controllers": ["adaptive"], "keep_traces": 0}
+    return sampling.load(path, over).with_sim(dtype=dtype, trace_every=0)
 
 
 def _batch(sw, values, n, offset, n_devices):
@@ -94,13 +75,13 @@ def measure_numpy(sw, n: int, horizon: float) -> dict:
     return {"n": n, "dtype": "float64", "horizon_s": horizon, "run_s": run_s, "env_steps_per_s": n * cfg.n_steps / run_s, "max_rel_diff_vs_jax": err}
 
 
-def run(sizes=(1, 1024, 4096, 16384), horizon: float = 10.0, numpy_horizon: float = 0.5, dtypes=("float32", "float64"), tmp: str = "/tmp", log=print) -> dict:
+def run(sizes=(1, 1024, 4096, 16384), horizon: float = 10.0, numpy_horizon: float = 0.5, dtypes=("float32", "float64"), log=print) -> dict:
     all_dev = len(jax.devices())
     counts = sorted({1, all_dev})
     results = []
     for dtype in dtypes:
         config.set_precision(dtype)
-        sw = _sweep(dtype, horizon, tmp)
+        sw = _sweep(dtype, horizon)
         for n in sizes:
             for nd in counts:
                 r = measure(sw, n, nd)
@@ -108,7 +89,7 @@ def run(sizes=(1, 1024, 4096, 16384), horizon: float = 10.0, numpy_horizon: floa
                 log(f"N={n:>6} {dtype} devices={nd}: {r['env_steps_per_s'] / 1e6:7.2f} M env-steps/s (compile {r['compile_s']:.1f} s, run {r['run_s']:.2f} s)")
     config.set_precision("float64")
     ref = 4096 if 4096 in sizes else max(sizes)
-    np_res = measure_numpy(_sweep("float64", horizon, tmp), ref, numpy_horizon)
+    np_res = measure_numpy(_sweep("float64", horizon), ref, numpy_horizon)
     log(f"NumPy twin N={ref} float64: {np_res['env_steps_per_s'] / 1e6:.2f} M env-steps/s, metrics max rel diff vs JAX {np_res['max_rel_diff_vs_jax']:.1e}")
 
     def rate(n, dtype, nd):

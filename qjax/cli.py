@@ -125,18 +125,15 @@ def _plan(args) -> int:
 def _bench(args) -> int:
     if args.devices != 1:
         qjax.use_cpu_devices(args.devices or None)
-    import tempfile
-
     from qjax import bench
 
     sizes = tuple(args.sizes) if args.sizes else ((1, 256, 1024) if args.quick else (1, 1024, 4096, 16384))
     horizon = args.horizon or (1.0 if args.quick else 10.0)
-    with tempfile.TemporaryDirectory() as tmp:
-        report = bench.run(sizes=sizes, horizon=horizon, numpy_horizon=0.05 if args.quick else 0.5, tmp=tmp)
-        if args.grad:
-            from qjax import tune
+    report = bench.run(sizes=sizes, horizon=horizon, numpy_horizon=0.05 if args.quick else 0.5)
+    if args.grad:
+        from qjax import tune
 
-            report["grad"] = tune.bench_grad(n=64 if args.quick else 256, horizon=2.0 if args.quick else 20.0)
+        report["grad"] = tune.bench_grad(n=64 if args.quick else 256, horizon=2.0 if args.quick else 20.0)
     if args.json:
         bench.write_json(report, args.json)
         print(f"wrote {args.json}")

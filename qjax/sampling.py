@@ -233,6 +233,12 @@ class Sweep:
         blob = json.dumps({"sweep": self.spec.model_dump(mode="json"), "run": self.run.model_dump(mode="json")}, sort_keys=True)
         return hashlib.sha256(blob.encode()).hexdigest()[:16]
 
+    def with_sim(self, **changes) -> "Sweep":
+        """The same sweep with ``sim`` settings of the base run config changed (e.g. dtype)."""
+        raw = self.run.model_dump(mode="json")
+        raw["sim"] = {**raw["sim"], **changes}
+        return Sweep(self.spec, config.validate(raw, self.source), self.source, self.text)
+
     def sim_config(self, trace_every: int = 0):
         return self.run.sim_config(trace_every=trace_every)
 

@@ -157,8 +157,7 @@ def problem(spec: TuneSpec, dtype: str | None = None) -> Problem:
     over = {"controllers": [spec.controller], "horizon": spec.horizon}
     sw = sampling.load(spec.sweep, over)
     if dtype is not None:
-        run = config.validate({**sw.run.model_dump(mode="json"), "sim": {**sw.run.sim.model_dump(mode="json"), "dtype": dtype}})
-        sw = sampling.Sweep(sw.spec, run, sw.source, sw.text)
+        sw = sw.with_sim(dtype=dtype)
     cfg = dataclasses.replace(
         sw.sim_config(), trace_every=0, checkpoint_every=spec.checkpoint_every, tilt_bound=math.radians(spec.tilt_bound_deg)
     )

@@ -208,10 +208,10 @@ def test_numpy_twin_matches_jax(plant_model, alloc):
         np.testing.assert_allclose(np.asarray(jx[k], float), tw[k], rtol=1e-9, atol=1e-12, err_msg=k)
 
 
-def test_bench_runs_and_its_twin_agrees(tmp_path):
+def test_bench_runs_and_its_twin_agrees():
     from qjax import bench
 
-    rep = bench.run(sizes=(1, 8), horizon=0.02, numpy_horizon=0.01, tmp=str(tmp_path), log=lambda *_: None)
+    rep = bench.run(sizes=(1, 8), horizon=0.02, numpy_horizon=0.01, log=lambda *_: None)
     assert {(r["n"], r["dtype"]) for r in rep["results"]} == {(1, "float32"), (8, "float32"), (1, "float64"), (8, "float64")}
     assert all(r["env_steps_per_s"] > 0 and r["compile_s"] >= 0 for r in rep["results"])
     assert rep["numpy_twin"]["max_rel_diff_vs_jax"] < 1e-9
