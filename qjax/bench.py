@@ -9,6 +9,7 @@ checked against the JAX rollout's.
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import os
 import platform
@@ -19,6 +20,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from qjax import config
+from qjax.controllers import CONTROLLERS, family_of
 from qjax.study import sampling, sweep
 from qjax.numpy_twin import Twin
 from qjax.sim.rollout import rollout_batch, summarize
@@ -64,10 +66,38 @@ def scenarios(names=("all-off", "turbulence", "all-on"), n: int = 4096, horizon:
     return out
 
 
-def _sweep(dtype: str, horizon: float) -> sampling.Sweep:
-    """The main job's distributions (sweeps/wind_com.toml), adaptive controller, fixed seed."""
+def controllers(names=tuple(CONTROLLERS), n: int = 4096, horizon: float = 2.0, rounds: int = 6, log=print) -> dict:
+    """env-steps/s of each controller at N float32 on all devices on the paper's task (the
+    draws of sweeps/wind_com.toml), and each one's ratio to the reduced adaptive law, measured
+    in one run: every controller is compiled first, then the passes are interleaved over
+    ``rounds`` rounds, each in a rotated order (so that a drift of the machine, or a
+    position in the round, hits all of them alike) and the median
+    pass counts."""
+    config.set_precision("float32")
+    nd = len(jax.devices())
+    names = ["adaptive", *[x for x in dict.fromkeys(names) if x != "adaptive"]]
+    preps = {name: prepare(_sweep("float32", horizon, name), n, nd) for name in names}
+    times: dict = {name: [] for name in names}
+    for r in range(rounds):
+        for name in names[r % len(names):] + names[: r % len(names)]:  # a rotated order per round
+            times[name].append(time_pass(preps[name]))
+    out = {}
+    for name in names:
+        r = result(preps[name], float(np.median(times[name])))
+        r["run_s_all"] = times[name]
+        out[name] = r
+        log(f"controller {name:>18}: N={n} float32 devices={nd}: {r['env_steps_per_s'] / 1e6:6.2f} M env-steps/s "
+            f"(median of {rounds}; compile {r['compile_s']:.1f} s)")  # fmt: skip
+    for name in names[1:]:
+        out[name]["vs_adaptive"] = out[name]["env_steps_per_s"] / out["adaptive"]["env_steps_per_s"]
+        log(f"{name} vs adaptive: {out[name]['vs_adaptive']:.2f}x")
+    return out
+
+
+def _sweep(dtype: str, horizon: float, controller: str = "adaptive") -> sampling.Sweep:
+    """The main job's distributions (sweeps/wind_com.toml), one controller, fixed seed."""
     path = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), "sweeps", "wind_com.toml")
-    over = {"n": 65536, "seed": 7, "horizon": horizon, "controllers": ["adaptive"], "keep_traces": 0}
+    over = {"n": 65536, "seed": 7, "horizon": horizon, "controllers": [controller], "keep_traces": 0}
     return sampling.load(path, over).with_sim(dtype=dtype, trace_every=0)
 
 
@@ -79,10 +109,11 @@ def _batch(sw, n, offset, n_devices):
     return jax.device_put(host, sweep._sharding(n_devices)), host
 
 
-def measure(sw, n: int, n_devices: int) -> dict:
-    """Compile once, then time one pass over N rollouts. On CPU a pass is split into calls of at
-    most ``sweep.MAX_ROWS_PER_DEVICE`` rows per device, as ``qjax sweep`` runs them."""
-    cfg = sw.sim_config()
+def prepare(sw, n: int, n_devices: int) -> dict:
+    """Compile once (timed) and draw fresh inputs for one pass over N rollouts. On CPU a pass is
+    split into calls of at most ``sweep.MAX_ROWS_PER_DEVICE`` rows per device, as ``qjax
+    sweep`` runs them."""
+    cfg = dataclasses.replace(sw.sim_config(), controller=family_of(sw.spec.controllers[0]))
     per_call = min(n, sweep.MAX_ROWS_PER_DEVICE * n_devices) if jax.devices()[0].platform == "cpu" else n
     calls = -(-n // per_call)
     batch, _ = _batch(sw, per_call, 0, n_devices)
@@ -92,14 +123,30 @@ def measure(sw, n: int, n_devices: int) -> dict:
     if n * cfg.n_steps <= 20_000_000:  # warm-up for short cases, where first-call costs would show
         jax.block_until_ready(compiled(batch))
     batches = [_batch(sw, per_call, n + i * per_call, n_devices)[0] for i in range(calls)]  # fresh draws
+    return {"compiled": compiled, "batches": batches, "cfg": cfg, "per_call": per_call, "calls": calls, "compile_s": compile_s,
+            "n": n, "dtype": sw.run.sim.dtype, "devices": n_devices}  # fmt: skip
+
+
+def time_pass(prep: dict) -> float:
+    """Seconds of one pass over the prepared inputs."""
     t0 = time.perf_counter()
-    for b in batches:
-        jax.block_until_ready(compiled(b))
-    run_s = time.perf_counter() - t0
+    for b in prep["batches"]:
+        jax.block_until_ready(prep["compiled"](b))
+    return time.perf_counter() - t0
+
+
+def result(prep: dict, run_s: float) -> dict:
+    cfg = prep["cfg"]
     return {
-        "n": n, "dtype": sw.run.sim.dtype, "devices": n_devices, "calls": calls, "horizon_s": cfg.horizon,
-        "compile_s": compile_s, "run_s": run_s, "env_steps_per_s": calls * per_call * cfg.n_steps / run_s,
+        "n": prep["n"], "dtype": prep["dtype"], "devices": prep["devices"], "calls": prep["calls"], "horizon_s": cfg.horizon,
+        "compile_s": prep["compile_s"], "run_s": run_s, "env_steps_per_s": prep["calls"] * prep["per_call"] * cfg.n_steps / run_s,
     }  # fmt: skip
+
+
+def measure(sw, n: int, n_devices: int) -> dict:
+    """Compile once, then time one pass over N rollouts."""
+    prep = prepare(sw, n, n_devices)
+    return result(prep, time_pass(prep))
 
 
 def measure_numpy(sw, n: int, horizon: float) -> dict:
@@ -117,7 +164,17 @@ def measure_numpy(sw, n: int, horizon: float) -> dict:
     return {"n": n, "dtype": "float64", "horizon_s": horizon, "run_s": run_s, "env_steps_per_s": n * cfg.n_steps / run_s, "max_rel_diff_vs_jax": err}
 
 
+def machine(log=print) -> dict:
+    """Where the numbers come from (printed, so that a log names its device)."""
+    d = jax.devices()
+    info = {"platform": d[0].platform, "device_kind": d[0].device_kind, "devices": [str(x) for x in d], "cpu_count": os.cpu_count(),
+            "processor": platform.processor() or platform.machine()}  # fmt: skip
+    log(f"device: {len(d)} x {d[0].device_kind} ({d[0].platform}), {os.cpu_count()} CPU cores, {info['processor']}")
+    return info
+
+
 def run(sizes=(1, 1024, 4096, 16384), horizon: float = 10.0, numpy_horizon: float = 0.5, dtypes=("float32", "float64"), log=print) -> dict:
+    info = machine(log)
     all_dev = len(jax.devices())
     counts = sorted({1, all_dev})
     results = []
@@ -148,7 +205,7 @@ def run(sizes=(1, 1024, 4096, 16384), horizon: float = 10.0, numpy_horizon: floa
     for k, v in ratios.items():
         log(f"{k}: {v:.2f}x")
     return {
-        "machine": {"platform": jax.devices()[0].platform, "devices": [str(d) for d in jax.devices()], "cpu_count": os.cpu_count(), "processor": platform.processor() or platform.machine()},
+        "machine": info,
         "versions": sweep.versions(),
         "results": results,
         "numpy_twin": np_res,

@@ -7,6 +7,7 @@ import sys
 from pathlib import Path
 
 import qjax
+import qjax.controllers
 
 
 def _run(args) -> int:
@@ -110,7 +111,7 @@ def _tune(args) -> int:
           f"({summary['steps_run']} steps, {summary['skipped_steps']} skipped, {summary['wall_s']:.0f} s)")  # fmt: skip
     if "holdout" in summary:
         h = summary["holdout"]
-        print(f"held out: mean ISE {h['mean_ise']['table_ii']:.4g} -> {h['mean_ise']['tuned']:.4g} ({h['ise_reduction']:.2f}x), "
+        print(f"held out: mean ISE {h['mean_ise']['initial']:.4g} -> {h['mean_ise']['tuned']:.4g} ({h['ise_reduction']:.2f}x), "
               f"diverged {h['diverged']['tuned']}, max peak tilt {h['max_peak_tilt_deg']['tuned']:.1f} deg")  # fmt: skip
     print(f"wrote {args.out}/tuned_gains.toml, tune.json, loss_curve.png" + (", compare/report.html" if "holdout" in summary else ""))
     return 0
@@ -164,8 +165,12 @@ def _bench(args) -> int:
         from qjax.study import storage
 
         storage.check_writable(Path(args.json).parent or Path("."), "--json")
-    if args.scenario:
-        report = {"scenarios": bench.scenarios(args.scenario, horizon=args.horizon or 2.0)}
+    if args.scenario or args.controllers:
+        if args.scenario:
+            report = {"scenarios": bench.scenarios(args.scenario, horizon=args.horizon or 2.0)}
+        else:
+            report = {"controllers": bench.controllers(args.controllers, horizon=args.horizon or 2.0)}
+        report["machine"] = bench.machine()
         if args.json:
             bench.write_json(report, args.json)
             print(f"wrote {args.json}")
@@ -261,6 +266,8 @@ def build_parser() -> argparse.ArgumentParser:
     b.add_argument("--horizon", type=float, help="seconds simulated per case (default: 2; --full: 10)")
     b.add_argument("--devices", type=int, default=0, help="CPU devices (default: all cores)")
     b.add_argument("--grad", action="store_true", help="also time value_and_grad vs forward (N = 256, 20 s)")
+    b.add_argument("--controllers", nargs="+", choices=tuple(qjax.controllers.CONTROLLERS),
+                   help="instead: throughput of these controllers at N = 4096 float32, each against adaptive, in one run")
     b.add_argument("--scenario", nargs="+", choices=("all-off", "turbulence", "all-on"),
                    help="instead: throughput of these scenarios at N = 4096 float32, each against all-off, in one run")  # fmt: skip
     return ap

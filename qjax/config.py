@@ -18,7 +18,9 @@ import jax.numpy as jnp
 import numpy as np
 from pydantic import AfterValidator, BaseModel, ConfigDict, Field, ValidationError, model_validator
 
-from qjax.sim.params import GRAVITY, Actuator, Controller, Gains, Gust, Initial, Noise, Params, Payload, Reference, Sensors, Turbulence, Vehicle, Wind
+from qjax import controllers
+from qjax.sim.params import (GRAVITY, Actuator, Controller, FullGains, Gains, GeometricGains, Gust, Initial, Noise, Params, Payload, PidGains,
+                             Reference, Sensors, Turbulence, Vehicle, Wind)  # fmt: skip
 from qjax.sim.rollout import SimConfig, n_steps_for
 
 
@@ -41,11 +43,12 @@ Vec3 = tuple[Finite, Finite, Finite]
 PosVec3 = tuple[Positive, Positive, Positive]
 StrictInt = Annotated[int, Field(strict=True)]
 
-# named controllers: the adaptation switches (altitude, horizontal, CoM). The baseline
-# `non_adaptive` still adapts gamma_z (the thrust's mass-times-g estimate, eq. 12): it switches
-# off only the horizontal wind estimate (14) and the CoM estimate (15).
-CONTROLLERS = {"adaptive": (1.0, 1.0, 1.0), "non_adaptive": (1.0, 0.0, 0.0)}
-ControllerName = Literal["adaptive", "non_adaptive"]
+# named controllers (qjax.controllers): a law family and its switches (altitude, horizontal,
+# CoM). The baseline `non_adaptive` still adapts gamma_z (the thrust's mass-times-g estimate,
+# eq. 12): it switches off only the horizontal wind estimate (14) and the CoM estimate (15).
+CONTROLLERS = {name: flags for name, (_, flags) in controllers.CONTROLLERS.items()}
+ControllerName = Literal["adaptive", "non_adaptive", "adaptive_full", "pid", "geometric", "geometric_integral"]
+assert set(ControllerName.__args__) == set(CONTROLLERS)
 
 # the longest rollout: t = k dt is formed in the state's dtype, and in float32 its resolution
 # at 1e4 s (2^-10 s ~ 1 ms) reaches a 1 ms control period
@@ -224,6 +227,48 @@ class GainsSpec(_Section):
     k_rc: Positive = 5.0
 
 
+class _GainSection(_Section):
+    """A controller's gains table: a key of another controller's table is named as such."""
+
+    @model_validator(mode="before")
+    @classmethod
+    def _own_keys(cls, data):
+        if isinstance(data, dict):
+            unknown = [k for k in data if k not in cls.model_fields]
+            if unknown:
+                raise ValueError(f"{unknown[0]}: not a gain of this controller; allowed: {', '.join(cls.model_fields)}")
+        return data
+
+
+class FullGainsSpec(_GainSection):
+    """adaptive_full's mass adaptation (it reads the Table II gains of [gains] too)."""
+
+    k_mass_z: Positive = 100.0
+    k_mass_xy: Positive = 5.0  # 0.5 diverged at 2 m/s on the circle: the adaptation outran the attitude loop
+
+
+class PidSpec(_GainSection):
+    """Defaults: the linear part of the paper's reduced law written as a PID, so that the two
+    differ only in what the PID lacks (the CoM estimate) and adds (feedforward, the clamp):
+    k_p = k_p,xy lambda_xy + 1/k_gamma,xy, k_d = k_p,xy, k_i = lambda_xy / k_gamma,xy (z alike)."""
+
+    k_p: Positive | PosVec3 = (4.0, 4.0, 3.3 + 1 / 0.3)  # N/m
+    k_d: Positive | PosVec3 = (2.0, 2.0, 3.0)  # N s/m
+    k_i: NonNegative | NonNegVec3 = (2.0, 2.0, 1.1 / 0.3)  # N/(m s)
+    i_max: Positive | PosVec3 = 5.0  # N
+
+
+class GeometricSpec(_GainSection):
+    """Defaults: the PID's position gains and Table II's attitude gains (in moment units)."""
+
+    k_x: Positive | PosVec3 = (4.0, 4.0, 3.3 + 1 / 0.3)  # N/m
+    k_v: Positive | PosVec3 = (2.0, 2.0, 3.0)  # N s/m
+    k_i: NonNegative | NonNegVec3 = (2.0, 2.0, 1.1 / 0.3)  # N/(m s), geometric_integral
+    i_max: Positive | PosVec3 = 5.0  # N
+    k_r: Positive | PosVec3 = 40.0  # N m/rad
+    k_w: Positive | PosVec3 = 10.0  # N m s/rad
+
+
 class ControllerSpec(_Section):
     mass_estimate: Positive = 1.49  # kg: gamma_z_hat(0) = mass_estimate * g
     gamma_xy0: Vec2 = (0.0, 0.0)  # N
@@ -232,12 +277,13 @@ class ControllerSpec(_Section):
     assumed_thrust_coeff: Positive | None = None  # b the allocation uses (default: the vehicle's)
     assumed_drag_coeff: Positive | None = None  # d
     assumed_arm_length: Positive | None = None  # l
+    inertia_estimate: PosVec3 | None = None  # kg m^2, diagonal (default: the vehicle's diagonal)
 
 
 class ReferenceSpec(_Section):
     """See :mod:`qjax.sim.reference` for each kind."""
 
-    kind: Literal["step", "min_jerk", "circle", "helix", "figure8", "waypoints"] = "step"
+    kind: Literal["step", "min_jerk", "circle", "helix", "figure8", "lissajous", "waypoints"] = "step"
     position: Vec3 = (1.0, 1.0, 1.0)  # m
     yaw_deg: Finite = 20.0
     yaw_mode: Literal["constant", "tangent"] = "constant"
@@ -248,6 +294,7 @@ class ReferenceSpec(_Section):
     radius: Positive = 1.0  # m
     period: Positive = 2 * math.pi  # s
     climb_rate: Finite = 0.0  # m/s, helix
+    shape: tuple[Positive, Positive, Finite] = (1.0, 1.0, math.pi / 2)  # lissajous (k, b, delta): the circle; (2, 0.5, 0): figure-eight
     waypoints: Annotated[list[Vec3], Field(min_length=2)] = [(0.0, 0.0, 0.0), (1.0, 1.0, 1.0)]  # m
     segment_time: Positive = 5.0  # s per waypoint segment
 
@@ -290,6 +337,9 @@ class RunSpec(_Section):
     vehicle: VehicleSpec = VehicleSpec()
     wind: WindSpec = WindSpec()
     gains: GainsSpec = GainsSpec()
+    adaptive_full: FullGainsSpec = FullGainsSpec()
+    pid: PidSpec = PidSpec()
+    geometric: GeometricSpec = GeometricSpec()
     controller: ControllerSpec = ControllerSpec()
     reference: ReferenceSpec = ReferenceSpec()
     initial: InitialSpec = InitialSpec()
@@ -516,6 +566,10 @@ def to_params(spec: RunSpec, controller: str = "adaptive") -> Params:
             thrust_coeff=a(c.assumed_thrust_coeff or v.thrust_coeff),
             drag_coeff=a(c.assumed_drag_coeff or v.drag_coeff),
             arm_length=a(c.assumed_arm_length or v.arm_length),
+            inertia=a(c.inertia_estimate or np.diag(v.inertia_matrix())),
+            adaptive_full=FullGains(k_mass_z=a(spec.adaptive_full.k_mass_z), k_mass_xy=a(spec.adaptive_full.k_mass_xy)),
+            pid=PidGains(k_p=vec3(spec.pid.k_p), k_d=vec3(spec.pid.k_d), k_i=vec3(spec.pid.k_i), i_max=vec3(spec.pid.i_max)),
+            geometric=GeometricGains(**{k: vec3(getattr(spec.geometric, k)) for k in ("k_x", "k_v", "k_i", "i_max", "k_r", "k_w")}),
         ),
         reference=Reference(
             position=a(r.position),
@@ -527,6 +581,7 @@ def to_params(spec: RunSpec, controller: str = "adaptive") -> Params:
             radius=a(r.radius),
             period=a(r.period),
             climb_rate=a(r.climb_rate),
+            shape=a(r.shape),
             waypoints=a(r.waypoints),
             segment_time=a(r.segment_time),
         ),

@@ -37,9 +37,19 @@ from qjax import config
 from qjax.study import constraints, sampling, sweep
 from qjax.config import ConfigError, NonNegative, Positive, format_validation_error
 from qjax.sim.params import Params
+from qjax.controllers import family_of
 from qjax.sim.rollout import SimConfig, rollout
 
 GAINS = ("lambda_z", "k_pz", "k_gamma_z", "lambda_xy", "k_pxy", "k_gamma_xy", "k_p_att", "k_v_att", "k_rc")
+# the tunable gains of each controller and the Params section (of `controller`) holding them
+TUNABLE = {
+    "adaptive": {k: "gains" for k in GAINS},
+    "non_adaptive": {k: "gains" for k in GAINS if k not in ("k_gamma_xy", "k_rc")},
+    "adaptive_full": {**{k: "gains" for k in GAINS}, "k_mass_z": "adaptive_full", "k_mass_xy": "adaptive_full"},
+    "pid": {"k_p": "pid", "k_d": "pid", "k_i": "pid", "k_p_att": "gains", "k_v_att": "gains"},
+    "geometric": {k: "geometric" for k in ("k_x", "k_v", "k_r", "k_w")},
+    "geometric_integral": {k: "geometric" for k in ("k_x", "k_v", "k_i", "k_r", "k_w")},
+}
 Count = Annotated[int, Field(strict=True, gt=0)]
 
 
@@ -60,7 +70,7 @@ class TuneSpec(BaseModel):
     model_config = ConfigDict(extra="forbid", frozen=True)
     sweep: str = "../sweeps/wind_com.toml"  # perturbations (base config and axes), relative to this file
     controller: config.ControllerName = "adaptive"
-    gains: Annotated[tuple[Literal[GAINS], ...], Field(min_length=1)] = GAINS
+    gains: Annotated[tuple[str, ...], Field(min_length=1)] | None = None  # default: all of the controller's (TUNABLE)
     horizon: Positive = 10.0  # s, training horizon
     n_train: Count = 64
     n_val: Count = 128
@@ -102,23 +112,34 @@ def aggregate(per_sample, loss: LossSpec):
     return jnp.mean(jnp.sort(per_sample)[-k:])  # CVaR_alpha: mean of the worst k
 
 
-def with_gains(batch: Params, theta: dict) -> Params:
+def section_of(name: str, family: str = "adaptive") -> str:
+    """The Params section of ``controller`` that holds gain ``name`` for a law family."""
+    table = {"adaptive": TUNABLE["adaptive"], "adaptive_full": TUNABLE["adaptive_full"], "pid": TUNABLE["pid"],
+             "geometric": TUNABLE["geometric_integral"]}[family]  # fmt: skip
+    return table[name]
+
+
+def with_gains(batch: Params, theta: dict, family: str = "adaptive") -> Params:
     """Replace the tuned gains of a batch by ``exp(theta)`` (broadcast over the batch)."""
-    g = batch.controller.gains
-    n = g.k_pz.shape[0]
-    new = {k: jnp.broadcast_to(jnp.exp(v), (n,) + jnp.shape(v)).astype(getattr(g, k).dtype) for k, v in theta.items()}
-    gains = dataclasses.replace(g, **new)
-    return dataclasses.replace(batch, controller=dataclasses.replace(batch.controller, gains=gains))
+    c = batch.controller
+    n = c.gamma_z0.shape[0]
+    sections: dict = {}
+    for k, v in theta.items():
+        sec = section_of(k, family)
+        old = getattr(getattr(c, sec), k)
+        sections.setdefault(sec, {})[k] = jnp.broadcast_to(jnp.exp(v), (n,) + jnp.shape(v)).astype(old.dtype)
+    new = {sec: dataclasses.replace(getattr(c, sec), **vals) for sec, vals in sections.items()}
+    return dataclasses.replace(batch, controller=dataclasses.replace(c, **new))
 
 
 def batch_loss(theta: dict, batch: Params, cfg: SimConfig, loss: LossSpec):
-    res = jax.vmap(rollout, in_axes=(0, None))(with_gains(batch, theta), cfg)
+    res = jax.vmap(rollout, in_axes=(0, None))(with_gains(batch, theta, cfg.controller), cfg)
     return aggregate(sample_loss(res.metrics, loss, cfg.horizon), loss)
 
 
-def initial_theta(p: Params, names=GAINS) -> dict:
+def initial_theta(p: Params, names=GAINS, family: str = "adaptive") -> dict:
     """Log-gains of a (single, unbatched) params pytree."""
-    return {k: jnp.log(getattr(p.controller.gains, k)) for k in names}
+    return {k: jnp.log(getattr(getattr(p.controller, section_of(k, family)), k)) for k in names}
 
 
 # ----------------------------------------------------------------------------- setup
@@ -155,9 +176,14 @@ def load(path: str | Path) -> TuneSpec:
     except ValidationError as e:
         raise ConfigError(format_validation_error(e, str(path))) from None
     sweep_path = sampling.resolve(spec.sweep, path)  # relative to the tune file, never the cwd
-    if len(set(spec.gains)) != len(spec.gains):
+    allowed = TUNABLE[spec.controller]
+    gains = spec.gains if spec.gains is not None else tuple(allowed)
+    if len(set(gains)) != len(gains):
         raise ConfigError(f"{path}: gains: a gain is listed twice")
-    return spec.model_copy(update={"sweep": str(sweep_path)})
+    for g in gains:
+        if g not in allowed:
+            raise ConfigError(f"{path}: gains: {g!r} is not a tunable gain of {spec.controller}; allowed: {', '.join(allowed)}")
+    return spec.model_copy(update={"sweep": str(sweep_path), "gains": gains})
 
 
 def problem(spec: TuneSpec, dtype: str | None = None) -> Problem:
@@ -166,11 +192,11 @@ def problem(spec: TuneSpec, dtype: str | None = None) -> Problem:
     if dtype is not None:
         sw = sw.with_sim(dtype=dtype)
     cfg = dataclasses.replace(
-        sw.sim_config(), trace_every=0, checkpoint_every=spec.checkpoint_every, tilt_bound=math.radians(spec.tilt_bound_deg)
+        sw.sim_config(), controller=family_of(spec.controller), trace_every=0, checkpoint_every=spec.checkpoint_every, tilt_bound=math.radians(spec.tilt_bound_deg)
     )
     train = _draw_batch(sw, spec.n_train, spec.seed_train)
     val = _draw_batch(sw, spec.n_val, spec.seed_val)
-    theta0 = initial_theta(config.unstack(train, 0), spec.gains)
+    theta0 = initial_theta(config.unstack(train, 0), spec.gains, cfg.controller)
     return Problem(spec, sw, cfg, train, val, theta0)
 
 
@@ -180,7 +206,7 @@ def problem(spec: TuneSpec, dtype: str | None = None) -> Problem:
 def evaluate(theta: dict, batch: Params, cfg: SimConfig, loss: LossSpec):
     """Aggregate loss and the number of unacceptable rollouts (diverged, non-finite, or tilted
     beyond ``cfg.tilt_bound``): gains with any are never selected as the best."""
-    res = jax.vmap(rollout, in_axes=(0, None))(with_gains(batch, theta), cfg)
+    res = jax.vmap(rollout, in_axes=(0, None))(with_gains(batch, theta, cfg.controller), cfg)
     m = res.metrics
     bad = m.diverged | m.non_finite | (m.min_cos_tilt < jnp.cos(cfg.tilt_bound)) | ~jnp.isfinite(res.final_position_error)
     return aggregate(sample_loss(m, loss, cfg.horizon), loss), jnp.sum(bad)
@@ -256,17 +282,28 @@ def gains_dict(theta: dict) -> dict:
     return out
 
 
-def write_gains_toml(gains: dict, path: Path) -> None:
-    """``[gains]`` table, usable as ``--override FILE`` for ``qjax run`` and ``qjax sweep``."""
-    lines = ["# gains tuned by qjax tune; use with: qjax run CONFIG --override THIS_FILE", "[gains]"]
+def gains_tables(gains: dict, family: str = "adaptive") -> dict:
+    """``{section: {gain: value}}`` of the run config (``[gains]``, ``[pid]``, ...)."""
+    out: dict = {}
     for k, v in gains.items():
-        val = f"[{', '.join(repr(x) for x in v)}]" if isinstance(v, list) else repr(v)
-        lines.append(f"{k} = {val}")
+        out.setdefault(section_of(k, family), {})[k] = v
+    return out
+
+
+def write_gains_toml(gains: dict, path: Path, family: str = "adaptive") -> None:
+    """The tuned gains as run-config tables, usable as ``--override FILE`` for ``qjax run``
+    and ``qjax sweep``."""
+    lines = ["# gains tuned by qjax tune; use with: qjax run CONFIG --override THIS_FILE"]
+    for section, table in gains_tables(gains, family).items():
+        lines.append(f"[{section}]")
+        for k, v in table.items():
+            val = f"[{', '.join(repr(x) for x in v)}]" if isinstance(v, list) else repr(v)
+            lines.append(f"{k} = {val}")
     path.write_text("\n".join(lines) + "\n")
 
 
 def loss_of_gains(pb: Problem, gains: dict, batch: Params) -> float:
-    theta = {k: jnp.log(jnp.asarray(v, batch.controller.gains.k_pz.dtype)) for k, v in gains.items()}
+    theta = {k: jnp.log(jnp.asarray(v, batch.controller.gamma_z0.dtype)) for k, v in gains.items()}
     return float(jax.jit(batch_loss, static_argnums=(2, 3))(theta, batch, pb.cfg, pb.spec.loss))
 
 
@@ -309,11 +346,12 @@ def compare(pb: Problem, gains_after: dict, out: Path) -> dict:
     if out.exists():
         shutil.rmtree(out)  # derived from this tuning run: rebuilt every time
     tables, manifest = [], None
-    for name, gains in (("tuned", gains_after), ("table_ii", None)):
+    for name, gains in (("tuned", gains_after), ("initial", None)):
         sw = sampling.load(spec.sweep, over)
         if gains is not None:
             raw = sw.run.model_dump(mode="json")
-            raw["gains"] = {**raw["gains"], **gains}
+            for section, table in gains_tables(gains, family_of(spec.controller)).items():
+                raw[section] = {**raw[section], **table}
             sw = sampling.Sweep(sw.spec, config.validate(raw), sw.source, sw.text)
         res = sweep.run(sw, out / name, quiet=True)
         tables.append(res.table.assign(controller=name))
@@ -321,10 +359,10 @@ def compare(pb: Problem, gains_after: dict, out: Path) -> dict:
     out.mkdir(parents=True, exist_ok=True)
     table = pd.concat(tables, ignore_index=True)
     table.to_parquet(out / "results.parquet", index=False)
-    traces = [pd.read_parquet(out / n / "traces.parquet").assign(controller=n) for n in ("tuned", "table_ii") if (out / n / "traces.parquet").is_file()]
+    traces = [pd.read_parquet(out / n / "traces.parquet").assign(controller=n) for n in ("tuned", "initial") if (out / n / "traces.parquet").is_file()]
     if traces:
         pd.concat(traces, ignore_index=True).to_parquet(out / "traces.parquet", index=False)
-    manifest = {**manifest, "controllers": ["tuned", "table_ii"], "sweep_file": f"{manifest['sweep_file']} (held out: tuned vs Table II gains)"}
+    manifest = {**manifest, "controllers": ["tuned", "initial"], "sweep_file": f"{manifest['sweep_file']} (held out: tuned vs initial {spec.controller} gains)"}
     (out / "manifest.json").write_text(json.dumps(manifest, indent=2, default=str))
     report.build(out)
     g = table.groupby("controller")
@@ -343,13 +381,13 @@ def run(path: str | Path, out_dir: str | Path, log=print) -> dict:
     out = storage.check_writable(out_dir)
     pb = problem(spec)
     result = optimize(pb, log=log)
-    write_gains_toml(result["gains_after"], out / "tuned_gains.toml")
+    write_gains_toml(result["gains_after"], out / "tuned_gains.toml", family_of(spec.controller))
     loss_curve(result, out / "loss_curve.png")
     summary = {k: v for k, v in result.items() if k != "theta"}
     if spec.holdout_n > 0:
         summary["holdout"] = compare(pb, result["gains_after"], out / "compare")
         ise = summary["holdout"]["mean_ise"]
-        summary["holdout"]["ise_reduction"] = ise["table_ii"] / ise["tuned"]
+        summary["holdout"]["ise_reduction"] = ise["initial"] / ise["tuned"]
     (out / "tune.json").write_text(json.dumps(summary, indent=2) + "\n")
     return summary
 

@@ -20,7 +20,7 @@ from conftest import PAPER
         ("gains.k_pxy=0", "gains.k_pxy"),
         ("sim.plant='toy'", "sim.plant: Input should be 'physical' or 'paper'"),
         ("sim.horizon=0.0105", "sim.horizon: must be a positive multiple of sim.dt"),
-        ("sim.controllers=['adaptive', 'pid']", "sim.controllers"),
+        ("sim.controllers=['adaptive', 'lqr']", "sim.controllers"),
         ("simulation.dt=0.01", "simulation: Extra inputs are not permitted"),
         ("sim.substeps=1.5", "sim.substeps"),
     ],

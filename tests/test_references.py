@@ -1,5 +1,7 @@
 """References: analytic derivatives against automatic differentiation, and bad input."""
 
+import dataclasses
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -16,7 +18,7 @@ SETS = ["sim.dtype='float64'", "reference.centre=[0.5, -0.2, 1.0]", "reference.r
         "reference.climb_rate=0.2", "reference.waypoints=[[0,0,0],[1,0,1],[1,2,1],[0,1,2]]", "reference.segment_time=2.0"]  # fmt: skip
 
 
-@pytest.mark.parametrize("kind", ["min_jerk", "circle", "helix", "figure8", "waypoints"])
+@pytest.mark.parametrize("kind", ["min_jerk", "circle", "helix", "figure8", "lissajous", "waypoints"])
 def test_velocity_acceleration_and_jerk_are_the_time_derivatives(kind):
     p = config.to_params(config.load(PAPER, SETS)).reference
     f = lambda t, i: reference.evaluate(kind, p, t)[i].array()  # noqa: E731
@@ -38,6 +40,11 @@ def test_shapes_and_the_tangent_yaw():
     assert eight[:, 0].max() == pytest.approx(0.5 + 1.3, rel=1e-4) and eight[:, 1].max() == pytest.approx(-0.2 + 0.65, rel=1e-4)
     wp = [reference.evaluate("waypoints", p, jnp.asarray(t)).position.array() for t in (0.0, 2.0, 4.0, 6.0, 9.0)]
     np.testing.assert_allclose(wp, [[0, 0, 0], [1, 0, 1], [1, 2, 1], [0, 1, 2], [0, 1, 2]], atol=1e-12)
+    for shape, kind in (((1.0, 1.0, np.pi / 2), "circle"), ((2.0, 0.5, 0.0), "figure8")):  # lissajous covers both
+        q = dataclasses.replace(p, shape=jnp.asarray(shape))
+        for t in (0.4, 2.2):
+            np.testing.assert_allclose(reference.evaluate("lissajous", q, jnp.asarray(t)).position.array(),
+                                       reference.evaluate(kind, p, jnp.asarray(t)).position.array(), atol=1e-12)  # fmt: skip
     r = reference.evaluate("circle", p, jnp.asarray(1.0), yaw_mode="tangent")
     assert float(r.yaw) == pytest.approx(float(jnp.arctan2(r.velocity.y, r.velocity.x)))
 

@@ -131,3 +131,36 @@ def test_report_in_headless_chromium(tiny_report, tmp_path):
     shot = tmp_path / "report.png"
     subprocess.run([_chromium(), *flags, "--window-size=1280,3000", f"--screenshot={shot}", page], capture_output=True, timeout=120)
     assert shot.stat().st_size > 50_000
+
+
+def test_holm_corrected_mcnemar_and_ranking_on_a_hand_made_table():
+    """Three controllers on 40 paired draws with chosen discordant counts. By hand:
+    A-B: only A 10, only B 2 -> p = 2 (1 + 12 + 66) / 2^12 = 0.038574; A-C: 5 and 5 -> p = 1;
+    B-C: 0 and 8 -> p = 2 / 2^8 = 0.0078125. Holm over m = 3 (sorted ascending, times 3, 2, 1,
+    running max): B-C 0.0234375, A-B 0.0771484, A-C 1. Only B-C is significant at 0.05."""
+    import pandas as pd
+
+    from qjax.study import report
+
+    # (A, B, C) outcome patterns and their counts, solved from the discordant counts below
+    patterns = {(1, 0, 0): 5, (1, 0, 1): 5, (0, 0, 1): 3, (0, 1, 1): 2, (1, 1, 1): 20, (0, 0, 0): 5}
+    out = np.array([pat for pat, k in patterns.items() for _ in range(k)], bool)
+    a, b, c = out.T
+    n = len(out)
+    rows = []
+    for name, conv in (("A", a), ("B", b), ("C", c)):
+        for i in range(n):
+            rows.append({"controller": name, "sample": i, "status": "ok" if conv[i] else "not_settled", "converged": conv[i], "ise_position": 1.0})
+    table = pd.DataFrame(rows)
+    counts = {("A", "B"): (10, 2), ("A", "C"): (5, 5), ("B", "C"): (0, 8)}
+    pw = report.pairwise(table, ["A", "B", "C"])
+    for r in pw.itertuples():
+        assert (r.only_a, r.only_b) == counts[(r.a, r.b)]
+    want = {("A", "B"): 2 * 79 / 4096 * 2, ("A", "C"): 1.0, ("B", "C"): 2 / 256 * 3}
+    for r in pw.itertuples():
+        assert r.p_holm == pytest.approx(want[(r.a, r.b)], rel=1e-9), (r.a, r.b)
+        assert r.significant == ((r.a, r.b) == ("B", "C"))
+    rank = report.ranking(table, report.convergence(table), pw)
+    assert list(rank.controller) == ["A", "C", "B"]  # rates 30, 30, 22 of 40 (A, C tie; stable)
+    assert dict(zip(rank.controller, rank.tied_with)) == {"A": "C, B", "C": "A", "B": "A"}
+    assert list(rank.group) == [1, 1, 1]  # B differs from C but not from A: no clean split

@@ -109,9 +109,31 @@ def test_tuning_lowers_validation_loss_and_gains_round_trip(tmp_path):
         ("[loss]\naggregate = 'max'\n", "loss.aggregate: Input should be 'mean' or 'cvar'"),
         ("learning_rate = -1.0\n", "learning_rate: Input should be greater than 0"),
         ("stepz = 3\n", "stepz: Extra inputs are not permitted"),
+        ('controller = "pid"\ngains = ["k_p", "k_rc"]\n', "gains: 'k_rc' is not a tunable gain of pid; allowed: k_p, k_d, k_i, k_p_att, k_v_att"),
+        ('controller = "lqr"\n', "controller: Input should be"),
     ],
 )
 def test_bad_tune_config_names_the_key(tmp_path, body, needle):
     with pytest.raises(ConfigError) as e:
         tune.load(tune_file(tmp_path, body))
     assert needle in str(e.value) and "\n" not in str(e.value)
+
+
+@pytest.mark.parametrize("controller", ["pid", "geometric_integral"])
+def test_any_controller_tunes_its_own_gains_and_they_round_trip(tmp_path, controller):
+    """qjax tune on another law: its gains are the ones that move (the Table II gains it does
+    not use stay), and tuned_gains.toml writes them into that law's own table."""
+    path = tune_file(tmp_path, f'controller = "{controller}"\nhorizon = 2.0\nn_train = 4\nn_val = 4\nsteps = 3\neval_every = 3\n'
+                     "holdout_n = 0\nlearning_rate = 0.1\n")  # fmt: skip
+    out = tmp_path / "out"
+    summary = tune.run(path, out, log=lambda *_: None)
+    spec = tune.load(path)
+    assert set(summary["gains_after"]) == set(tune.TUNABLE[controller]) and summary["final"]["val"] < summary["initial"]["val"]
+    section = "pid" if controller == "pid" else "geometric"
+    text = (out / "tuned_gains.toml").read_text()
+    assert f"[{section}]" in text
+    run_spec = config.load(BASE, ["reference.kind='min_jerk'", "reference.duration=2.0"], [out / "tuned_gains.toml"])
+    pb = tune.problem(spec)
+    theta = tune.initial_theta(config.to_params(run_spec, controller), spec.gains, pb.cfg.controller)
+    loss = float(jax.jit(tune.batch_loss, static_argnums=(2, 3))(theta, pb.val, pb.cfg, spec.loss))
+    assert loss == pytest.approx(summary["final"]["val"], rel=1e-5)

@@ -17,7 +17,8 @@ velocity, the attitude and the body rates):
   estimate away. (The printed law is consistent only with the printed eq. (6), whose two r_C
   terms have the same sign, which no right-handed frame gives.)
 
-Estimates are integrated with forward Euler at T (Kahan-compensated, see :func:`_kahan_add`);
+Estimates are integrated with forward Euler at T (Kahan-compensated, see
+:func:`qjax.controllers.common.kahan_add`);
 the command uses the estimates held at the start of the step. The adaptation switches multiply
 the update rates, so the non-adaptive baseline (``adapt_xy = adapt_com = 0``, altitude
 adaptive) is the same traced function.
@@ -31,7 +32,8 @@ import jax.numpy as jnp
 
 from qjax.sim.params import Controller
 from qjax.sim.reference import RefPoint
-from qjax.sim.rotations import V3, Attitude, asin, clip_st, euler_rates, wrap_angle
+from qjax.controllers.common import Command, Estimates, Measured, attitude_pd, force_command, integrate
+from qjax.sim.rotations import V3
 
 
 class Law(NamedTuple):
@@ -74,14 +76,7 @@ class ControllerState(NamedTuple):
     comp: tuple  # Kahan compensations of the five estimates
 
 
-class Command(NamedTuple):
-    z: Any  # N, Z_c
-    k: Any  # N m, K_c, M_c, N_c (about the CoM estimate)
-    m: Any
-    n: Any
-    phi_d: Any  # rad
-    theta_d: Any
-    psi_d: Any
+State = ControllerState
 
 
 def initial_state(c: Controller) -> ControllerState:
@@ -89,39 +84,22 @@ def initial_state(c: Controller) -> ControllerState:
     return ControllerState(c.gamma_z0, c.gamma_xy0[0], c.gamma_xy0[1], c.com0[0], c.com0[1], (zero,) * 5)
 
 
-def _kahan_add(x, comp, dx):
-    """x + dx with Kahan compensation. In float32 an estimate of ~15 N stops moving once its
-    1 ms increments fall under half an ulp (~1e-6 N); compensated summation keeps the
-    integral exact to rounding, so float32 rollouts converge as far as float64 ones do."""
-    y = dx - comp
-    t = x + y
-    return t, (t - x) - y
+def estimates(cs: ControllerState, lw: Law) -> Estimates:
+    return Estimates(cs.gamma_z, cs.gamma_x, cs.gamma_y, cs.com_x, cs.com_y, jnp.full_like(cs.gamma_z, jnp.nan))
 
 
-def control(cs: ControllerState, lw: Law, ref: RefPoint, position: V3, velocity: V3, att: Attitude, omega: V3, dt):
-    """One step: returns ``(Command, next ControllerState)``. ``velocity`` is inertial."""
-    e = ref.position - position
-    de = ref.velocity - velocity
-    tilt_cos = clip_st(att.cphi * att.ctheta, lw.cos_max_tilt, 1.0)
-
+def control(cs: ControllerState, lw: Law, ref: RefPoint, meas: Measured, dt, ref_at=None, t=None):
+    """One step: returns ``(Command, next ControllerState)``."""
+    att = meas.att
+    e = ref.position - meas.position
+    de = ref.velocity - meas.velocity
     s_z = de.z + lw.lambda_z * e.z
-    z_c = (cs.gamma_z + lw.k_pz * s_z) / tilt_cos  # (11)
-
     s_x = de.x + lw.lambda_xy * e.x
     s_y = de.y + lw.lambda_xy * e.y
-    a_x = cs.gamma_x + lw.k_pxy * s_x
-    a_y = cs.gamma_y + lw.k_pxy * s_y
-    inv_z = 1.0 / z_c
-    v1 = (att.cpsi * a_x + att.spsi * a_y) * inv_z  # R_z(psi) a / Z, (13)
-    v2 = clip_st((att.cpsi * a_y - att.spsi * a_x) * inv_z, -lw.sin_max_tilt, lw.sin_max_tilt)
-    phi_d = -asin(v2)
-    theta_d = asin(clip_st(v1 / jnp.sqrt(1.0 - v2 * v2), -lw.sin_max_tilt, lw.sin_max_tilt))
-
-    err = V3(phi_d - att.phi, theta_d - att.theta, wrap_angle(ref.yaw - att.psi))
-    rates = euler_rates(att, omega)
-    k_c = lw.k_p.x * err.x - lw.k_v.x * rates.x
-    m_c = lw.k_p.y * err.y - lw.k_v.y * rates.y
-    n_c = lw.k_p.z * err.z - lw.k_v.z * rates.z
+    # (11) and (13): the force gamma_hat + k_p s
+    f = (cs.gamma_x + lw.k_pxy * s_x, cs.gamma_y + lw.k_pxy * s_y, cs.gamma_z + lw.k_pz * s_z)
+    z_c, phi_d, theta_d = force_command(*f, att, lw.sin_max_tilt, lw.cos_max_tilt)
+    err, (k_c, m_c, n_c) = attitude_pd(lw.k_p, lw.k_v, phi_d, theta_d, ref.yaw, att, meas.omega)
 
     increments = (
         dt * lw.adapt_z * lw.inv_k_gamma_z * s_z,  # (12)
@@ -130,7 +108,5 @@ def control(cs: ControllerState, lw: Law, ref: RefPoint, position: V3, velocity:
         -dt * lw.adapt_com * lw.k_rc * err.y,  # (15), x: -k_rC (theta_d - theta)
         dt * lw.adapt_com * lw.k_rc * err.x,  # (15), y: +k_rC (phi_d - phi)
     )
-    values = (cs.gamma_z, cs.gamma_x, cs.gamma_y, cs.com_x, cs.com_y)
-    new = [_kahan_add(x, c, dx) for x, c, dx in zip(values, cs.comp, increments)]
-    nxt = ControllerState(*(v for v, _ in new), tuple(c for _, c in new))
-    return Command(z_c, k_c, m_c, n_c, phi_d, theta_d, ref.yaw), nxt
+    values, comps = integrate((cs.gamma_z, cs.gamma_x, cs.gamma_y, cs.com_x, cs.com_y), cs.comp, increments)
+    return Command(z_c, k_c, m_c, n_c, phi_d, theta_d, ref.yaw), ControllerState(*values, comps)

@@ -123,3 +123,83 @@ def offset_small_angle(p: Params) -> jnp.ndarray:
     r_i = jnp.stack([jnp.cos(psi) * r[0] - jnp.sin(psi) * r[1], jnp.sin(psi) * r[0] + jnp.cos(psi) * r[1]])
     k_att = g.k_p_att[:2][::-1]  # pitch gain holds r_x, roll gain holds r_y
     return (p.wind.force[:2] - mg**2 / k_att * r_i) / (g.k_pxy * g.lambda_xy)
+
+
+# ----------------------------------------------------------------------------- tracking
+
+# (acceleration feedforward, attitude feedforward of rates and moment) per controller name
+FEEDFORWARD = {
+    "adaptive": (False, False),
+    "non_adaptive": (False, False),
+    "adaptive_full": (True, True),
+    "pid": (True, False),
+    "geometric": (True, True),
+    "geometric_integral": (True, True),
+}
+
+
+def horizontal_loop(controller: str, p: Params):
+    """The linearised horizontal closed loop of one controller about the hover (small tilt,
+    ``Z ~ m g``, CoM at O_b, estimates converged to their true values), per axis:
+
+    * plant ``m s^2 X = m g theta``; attitude ``J s^2 theta = P(s) (theta_d - theta)
+      + k_v (s theta_ff c - s theta) + J s^2 theta_ff c`` with ``c = 1`` where the law feeds
+      the reference's rates and moment forward (``theta_ff = F_ff / (m g)``), and
+      ``P(s) = k_p + k_I / s``: the CoM estimate (15) is an integral action in the attitude loop,
+      ``k_I = m g k_rC`` (the allocation about ``r_C_hat`` applies ``-Z r_hat``);
+    * ``m g theta_d = F_ff + C(s) E`` with ``E = X_d - X``, ``F_ff = m s^2 X_d`` where the law
+      feeds the acceleration forward, and the position feedback ``C(s)``: reduced adaptive
+      ``(k_pxy + 1/(k_gamma s))(s + lambda)``, non-adaptive ``k_pxy (s + lambda)``, PID
+      ``k_p + k_d s + k_i / s``, geometric ``k_x + k_v s (+ k_i / s)``.
+
+    Solving gives ``E / X_d = m s^2 (D - P a - c (k_v s + J s^2) a) / (m s^2 D + P C)`` with
+    ``D = J s^2 + k_v s + P`` and ``a = 1`` for acceleration feedforward. Returns
+    ``(transfer(s), characteristic polynomial coefficients)`` (numpy, host side)."""
+    import numpy as np
+
+    c = jax.device_get(p.controller)
+    f = lambda x: float(np.asarray(x).reshape(-1)[0])  # noqa: E731
+    m = float(p.vehicle.mass)
+    g = c.gains
+    accel, att_ff = FEEDFORWARD[controller]
+    if controller.startswith("geometric"):
+        kp, kv, j = f(c.geometric.k_r[1:]), f(c.geometric.k_w[1:]), f(c.inertia[1:])
+    else:
+        kp, kv, j = f(g.k_p_att[1:]), f(g.k_v_att[1:]), f(c.inertia[1:])
+    # position feedback as polynomial numerator / s^k: C(s) = num(s) / s
+    if controller in ("adaptive", "adaptive_full"):
+        kpx, lam, kg = float(g.k_pxy), float(g.lambda_xy), float(g.k_gamma_xy)
+        num = np.polymul([kpx, 1 / kg], [1.0, lam])  # (k_pxy s + 1/k_gamma)(s + lambda) / s
+    elif controller == "non_adaptive":
+        num = np.polymul([float(g.k_pxy), 0.0], [1.0, float(g.lambda_xy)])
+    elif controller == "pid":
+        num = [f(c.pid.k_d), f(c.pid.k_p), f(c.pid.k_i)]
+    else:
+        ki = f(c.geometric.k_i) if controller == "geometric_integral" else 0.0
+        num = [f(c.geometric.k_v), f(c.geometric.k_x), ki]
+    # attitude stiffness P(s) / s: k_p, plus the CoM estimate's integral action m g k_rC / s
+    # (the allocation about r_C_hat adds -Z r_hat, and r_hat integrates the attitude error)
+    k_int = m * GRAVITY * float(g.k_rc) * float(c.adapt_com) if controller in ("adaptive", "adaptive_full") else 0.0
+    stiff = np.array([kp, k_int])
+    d = np.polyadd([j, kv, 0.0, 0.0], stiff)  # D(s) s = J s^3 + k_v s^2 + k_p s + k_I
+    # characteristic polynomial of (m s^2 D + P C) s^2 = m s^3 (D s) + (P s) num
+    char = np.polyadd(np.polymul([m, 0.0, 0.0, 0.0], d), np.polymul(stiff, np.asarray(num, float)))
+    resid = np.polysub(d, stiff) if accel else d
+    if att_ff and accel:
+        resid = np.polysub(resid, [j, kv, 0.0, 0.0])
+
+    def transfer(s):
+        return m * s**4 * np.polyval(resid, s) / np.polyval(char, s)
+
+    return transfer, char
+
+
+def circle_tracking_rms(controller: str, p: Params) -> float:
+    """Predicted steady RMS of |e_p| on the circle of ``p.reference`` (radius R, period T):
+    both horizontal axes see a sinusoid of amplitude R at w = 2 pi / T, a quarter period apart,
+    so |e_p| is constant and equal to ``R |E/X_d (j w)|``."""
+    import math
+
+    transfer, _ = horizontal_loop(controller, p)
+    w = 2 * math.pi / float(p.reference.period)
+    return float(p.reference.radius) * abs(transfer(1j * w))

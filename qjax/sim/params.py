@@ -89,6 +89,37 @@ class Gains:
 
 
 @pytree
+class FullGains:
+    """Mass adaptation of ``adaptive_full``: ``d(m_hat)/dt = a_r . s / k_mass`` per channel, with
+    the regressor ``a_r`` in m/s^2 and ``s`` in m/s (see :mod:`qjax.controllers.adaptive_full`)."""
+
+    k_mass_z: jnp.ndarray  # () vertical channel, regressor z''_d + lambda_z e'_z + g
+    k_mass_xy: jnp.ndarray  # () horizontal channel, regressor p''_d + lambda_xy e'
+
+
+@pytree
+class PidGains:
+    """Position PID over the Table II attitude PD (:mod:`qjax.controllers.pid`)."""
+
+    k_p: jnp.ndarray  # (3,) N/m
+    k_d: jnp.ndarray  # (3,) N s/m
+    k_i: jnp.ndarray  # (3,) N/(m s)
+    i_max: jnp.ndarray  # (3,) N, clamp of the integral term (anti-windup)
+
+
+@pytree
+class GeometricGains:
+    """SE(3) tracking (:mod:`qjax.controllers.geometric`), in force and moment units."""
+
+    k_x: jnp.ndarray  # (3,) N/m
+    k_v: jnp.ndarray  # (3,) N s/m
+    k_i: jnp.ndarray  # (3,) N/(m s), geometric_integral only
+    i_max: jnp.ndarray  # (3,) N, clamp of the integral term
+    k_r: jnp.ndarray  # (3,) N m/rad, attitude
+    k_w: jnp.ndarray  # (3,) N m s/rad, body rates
+
+
+@pytree
 class Controller:
     """Controller settings. The adaptation switches are data (0 or 1), so the adaptive law and
     its non-adaptive baseline run side by side in one ``vmap`` batch."""
@@ -104,6 +135,10 @@ class Controller:
     thrust_coeff: jnp.ndarray  # () b the allocation assumes (default: the vehicle's)
     drag_coeff: jnp.ndarray  # () d the allocation assumes
     arm_length: jnp.ndarray  # () l the allocation assumes
+    inertia: jnp.ndarray  # (3,) kg m^2, the diagonal inertia the feedforward laws assume
+    adaptive_full: FullGains
+    pid: PidGains
+    geometric: GeometricGains
 
 
 @pytree
@@ -119,6 +154,7 @@ class Reference:
     radius: jnp.ndarray  # () m
     period: jnp.ndarray  # () s, one lap
     climb_rate: jnp.ndarray  # () m/s, of a helix
+    shape: jnp.ndarray  # (3,) (k, b, delta) of a lissajous curve
     waypoints: jnp.ndarray  # (K, 3) m, flown as min-jerk segments
     segment_time: jnp.ndarray  # () s per waypoint segment
 

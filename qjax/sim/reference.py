@@ -7,6 +7,9 @@
 * ``helix``: the circle climbing at ``climb_rate`` (m/s).
 * ``figure8``: the lemniscate of Gerono, ``c + r (sin wt, sin wt cos wt, 0)`` (a figure-eight
   through the centre, ``r`` wide in x, ``r / 2`` in y).
+* ``lissajous``: ``c + r (sin(wt + delta), b sin(k wt), 0)`` with ``shape = (k, b, delta)``:
+  ``(1, 1, pi/2)`` is the circle, ``(2, 1/2, 0)`` the figure-eight above, so a sweep can draw
+  the shape as data (a grid or choice axis over ``reference.shape``) in one compiled rollout.
 * ``waypoints``: min-jerk segments of ``segment_time`` seconds through the rows of
   ``waypoints`` (K x 3), then the last one held.
 
@@ -24,7 +27,7 @@ import jax.numpy as jnp
 from qjax.sim.params import Reference
 from qjax.sim.rotations import V3, atan2
 
-KINDS = ("step", "min_jerk", "circle", "helix", "figure8", "waypoints")
+KINDS = ("step", "min_jerk", "circle", "helix", "figure8", "lissajous", "waypoints")
 YAW_MODES = ("constant", "tangent")
 
 
@@ -73,6 +76,19 @@ def _path(kind: str, ref: Reference, t) -> tuple[V3, V3, V3, V3]:
         vel = V3(-r * w * sw, r * w * cw, climb)
         acc = V3(-r * w**2 * cw, -r * w**2 * sw, z)
         jerk = V3(r * w**3 * sw, -r * w**3 * cw, z)
+        return pos, vel, acc, jerk
+    if kind == "lissajous":
+        c, r = V3.of(ref.centre), ref.radius
+        w = 2 * math.pi / ref.period
+        k, b, delta = ref.shape[0], ref.shape[1], ref.shape[2]
+        cx, sx = jnp.cos(w * t + delta), jnp.sin(w * t + delta)
+        wy = k * w
+        cy, sy = jnp.cos(wy * t), jnp.sin(wy * t)
+        rb = r * b
+        pos = c + V3(r * sx, rb * sy, z)
+        vel = V3(r * w * cx, rb * wy * cy, z)
+        acc = V3(-r * w**2 * sx, -rb * wy**2 * sy, z)
+        jerk = V3(-r * w**3 * cx, -rb * wy**3 * cy, z)
         return pos, vel, acc, jerk
     if kind == "waypoints":
         pts = ref.waypoints  # (K, 3)

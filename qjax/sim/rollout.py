@@ -18,10 +18,11 @@ import jax.numpy as jnp
 
 from qjax.sim import allocation, plant, reference, scenarios
 from qjax.sim._pytree import pytree
-from qjax.controllers.adaptive import ControllerState, Law, control, initial_state, law
+from qjax import controllers
+from qjax.controllers.common import Measured
 from qjax.sim.params import Params
 from qjax.sim.plant import PlantState
-from qjax.sim.rotations import V3, attitude, attitude_of, clip_st, euler_to_quat, quat_to_rot, wrap_angle
+from qjax.sim.rotations import V3, attitude, attitude_of, clip_st, euler_to_quat, quat_to_rot, rot_of, wrap_angle
 
 # status codes of a rollout (per-rollout data, never an exception inside a batch)
 OK, NOT_SETTLED, DIVERGED, NON_FINITE = 0, 1, 2, 3
@@ -38,6 +39,7 @@ class SimConfig:
     substeps: int = 1  # RK4 steps per control period
     plant: str = "physical"  # "physical" | "paper"
     allocation: str = "exact"  # "exact" | "paper"
+    controller: str = "adaptive"  # the control law's family: qjax.controllers.FAMILIES
     reference: str = "step"  # qjax.sim.reference.KINDS
     yaw_mode: str = "constant"  # "constant" | "tangent"
     trace_every: int = 0  # record a trace sample every k steps; 0: no traces
@@ -92,7 +94,7 @@ class Model(NamedTuple):
 
     body: plant.Body
     dist: plant.Disturbance
-    law: Law
+    law: Any  # the controller family's Law
     body_after: plant.Body | None = None  # after the payload event
     dryden: scenarios.Dryden | None = None
     motor: tuple | None = None  # (decay, mean gain)
@@ -115,7 +117,7 @@ class Extra(NamedTuple):
 
 class Carry(NamedTuple):
     plant: PlantState
-    ctrl: ControllerState
+    ctrl: Any  # the controller family's State
     metrics: Metrics
     k: jnp.ndarray  # int32 step index
     position_comp: V3  # Kahan compensation of the position (see plant.rk4)
@@ -127,6 +129,7 @@ class Trace(NamedTuple):
 
     t: jnp.ndarray
     position: jnp.ndarray  # (3,)
+    position_d: jnp.ndarray  # (3,) the reference
     euler: jnp.ndarray  # (3,)
     euler_d: jnp.ndarray  # (3,)
     wrench: jnp.ndarray  # (4,) commanded Z, K, M, N
@@ -134,6 +137,7 @@ class Trace(NamedTuple):
     gamma_z: jnp.ndarray
     gamma_xy: jnp.ndarray  # (2,)
     com: jnp.ndarray  # (2,)
+    mass: jnp.ndarray  # () kg, the law's mass estimate (NaN: none)
     position_error: jnp.ndarray  # () m
     yaw_error: jnp.ndarray  # () rad
 
@@ -147,6 +151,7 @@ class Result(NamedTuple):
     gamma_z: jnp.ndarray  # () final gamma_z_hat
     gamma_xy: jnp.ndarray  # (2,) final gamma_xy_hat
     com: jnp.ndarray  # (2,) final r_C_hat
+    mass: jnp.ndarray  # () kg, final mass estimate (NaN: the law has none)
     final_position_error: jnp.ndarray  # () m
     final_yaw_error: jnp.ndarray  # () rad, signed
     status: jnp.ndarray  # () int32, see STATUS_NAMES
@@ -163,7 +168,7 @@ def _scalars(a) -> tuple:
 
 def model(p: Params, cfg: SimConfig | None = None) -> Model:
     cfg = cfg or SimConfig()
-    md = Model(plant.body(p.vehicle), plant.disturbance(p.wind), law(p.controller))
+    md = Model(plant.body(p.vehicle), plant.disturbance(p.wind), controllers.family(cfg.controller).law(p.controller))
     flat = _scalars
     if cfg.air:
         md = md._replace(dist=md.dist._replace(drag_linear=V3.of(p.wind.drag_linear), drag_quadratic=V3.of(p.wind.drag_quadratic)),
@@ -203,7 +208,7 @@ def initial_carry(p: Params, cfg: SimConfig | None = None, md: Model | None = No
         extra = extra._replace(motor=(hover,) * 4)
     if cfg.max_delay > 0:
         extra = extra._replace(delay=((hover,) * 4,) * cfg.max_delay)
-    return Carry(ps, initial_state(p.controller), metrics, jnp.array(0, jnp.int32), V3(z, z, z), extra)
+    return Carry(ps, controllers.family(cfg.controller).initial_state(p.controller), metrics, jnp.array(0, jnp.int32), V3(z, z, z), extra)
 
 
 def _measure(cfg: SimConfig, md: Model, ex: Extra, k, truth: tuple):
@@ -237,16 +242,17 @@ def step(cfg: SimConfig, p: Params, md: Model, carry: Carry):
     yaw_err = wrap_angle(ref.yaw - att.psi)
 
     ex = carry.extra
-    pos_m, vel_m, att_m, omega_m = ps.position, rot @ ps.velocity, att, ps.omega
+    meas = Measured(ps.position, rot @ ps.velocity, att, ps.omega, rot)
     if cfg.sensors:
-        truth = (*pos_m, *vel_m, att.phi, att.theta, att.psi, *omega_m)
-        meas, ex = _measure(cfg, md, ex, carry.k, truth)
-        pos_m, vel_m, omega_m = V3(*meas[0:3]), V3(*meas[3:6]), V3(*meas[9:12])
-        att_m = attitude_of(*meas[6:9])
-    lw = md.law
-    cmd, ctrl_next = control(carry.ctrl, lw, ref, pos_m, vel_m, att_m, omega_m, cfg.dt)
-    cs = carry.ctrl
-    u_cmd = allocation.allocate(cfg.allocation, cmd.z, cmd.k, cmd.m, cmd.n, cs.com_x, cs.com_y, lw.b, lw.d, lw.l)
+        truth = (*meas.position, *meas.velocity, att.phi, att.theta, att.psi, *meas.omega)
+        y, ex = _measure(cfg, md, ex, carry.k, truth)
+        att_m = attitude_of(*y[6:9])
+        meas = Measured(V3(*y[0:3]), V3(*y[3:6]), att_m, V3(*y[9:12]), rot_of(att_m))
+    lw, law_mod = md.law, controllers.family(cfg.controller)
+    ref_at = lambda s: reference.evaluate(cfg.reference, p.reference, s, cfg.yaw_mode)  # noqa: E731
+    cmd, ctrl_next = law_mod.control(carry.ctrl, lw, ref, meas, cfg.dt, ref_at, t)
+    est = law_mod.estimates(carry.ctrl, lw)
+    u_cmd = allocation.allocate(cfg.allocation, cmd.z, cmd.k, cmd.m, cmd.n, est.com_x, est.com_y, lw.b, lw.d, lw.l)
     u = tuple(clip_st(x, p.vehicle.min_rotor_speed_sq, bd.u_max) for x in u_cmd)
     clipped = _max(*(jnp.abs(a - b) for a, b in zip(u, u_cmd))) > 0
     u_act = u
@@ -315,13 +321,15 @@ def step(cfg: SimConfig, p: Params, md: Model, carry: Carry):
     sample = Trace(
         t=t,
         position=ps.position.array(),
+        position_d=ref.position.array(),
         euler=jnp.stack([att.phi, att.theta, att.psi]),
         euler_d=jnp.stack([cmd.phi_d, cmd.theta_d, cmd.psi_d]),
         wrench=jnp.stack([cmd.z, cmd.k, cmd.m, cmd.n]),
         rotor=jnp.stack(u),
-        gamma_z=cs.gamma_z,
-        gamma_xy=jnp.stack([cs.gamma_x, cs.gamma_y]),
-        com=jnp.stack([cs.com_x, cs.com_y]),
+        gamma_z=est.gamma_z,
+        gamma_xy=jnp.stack([est.gamma_x, est.gamma_y]),
+        com=jnp.stack([est.com_x, est.com_y]),
+        mass=est.mass,
         position_error=e,
         yaw_error=yaw_err,
     )
@@ -379,7 +387,8 @@ def rollout(p: Params, cfg: SimConfig) -> Result:
     else:
         carry = _scan_steps(body, carry0, cfg.n_steps, cfg.checkpoint_every)
         window_e = None
-    ps, cs, m = carry.plant, carry.ctrl, carry.metrics
+    ps, m = carry.plant, carry.metrics
+    cs = controllers.family(cfg.controller).estimates(carry.ctrl, md.law)
     t_end = (carry.k * cfg.dt).astype(p.vehicle.mass.dtype)
     ref = reference.evaluate(cfg.reference, p.reference, t_end, cfg.yaw_mode)
     e = (ref.position - ps.position).norm()
@@ -398,6 +407,7 @@ def rollout(p: Params, cfg: SimConfig) -> Result:
         gamma_z=cs.gamma_z,
         gamma_xy=jnp.stack([cs.gamma_x, cs.gamma_y]),
         com=jnp.stack([cs.com_x, cs.com_y]),
+        mass=cs.mass,
         final_position_error=e,
         final_yaw_error=yaw,
         status=status,
@@ -432,6 +442,29 @@ def rollout_batch(params: Params, cfg: SimConfig) -> Result:
 rollout_jit = jax.jit(rollout, static_argnames="cfg")
 
 
+def family_rows(families) -> dict[str, "np.ndarray"]:
+    """Row indices of each controller family, in order of first appearance."""
+    import numpy as np
+
+    families = np.asarray(families, dtype=object)
+    return {f: np.flatnonzero(families == f) for f in dict.fromkeys(families.tolist())}
+
+
+def rollout_mixed(params: Params, cfg: SimConfig, families, run=None) -> Result:
+    """A batch whose rows use different control laws (``families[i]`` for row i): each family
+    runs as its own compiled ``rollout_batch`` (static dispatch) and the results come back on
+    the host in row order. ``run(batch, cfg)`` replaces ``rollout_batch`` (e.g. AOT-compiled)."""
+    import numpy as np
+
+    run = run or (lambda b, c: jax.device_get(rollout_batch(b, c)))
+    groups = family_rows(families)
+    if len(groups) == 1:
+        return run(params, dataclasses.replace(cfg, controller=next(iter(groups))))
+    parts = [run(jax.tree.map(lambda x: x[rows], params), dataclasses.replace(cfg, controller=f)) for f, rows in groups.items()]
+    inv = np.argsort(np.concatenate(list(groups.values())), kind="stable")
+    return jax.tree.map(lambda *xs: np.concatenate([np.asarray(x) for x in xs])[inv], *parts)
+
+
 def summarize(res: Result, cfg: SimConfig) -> dict:
     """Per-rollout scalar summary (arrays; batched results give arrays with a leading axis).
 
@@ -451,6 +484,7 @@ def summarize(res: Result, cfg: SimConfig) -> dict:
         "gamma_z_hat": res.gamma_z,
         "gamma_xy_hat": res.gamma_xy,
         "com_hat_m": res.com,
+        "mass_hat_kg": res.mass,
         "peak_tilt_deg": jnp.degrees(jnp.arccos(jnp.clip(m.min_cos_tilt, -1.0, 1.0))),
         "max_rotor_speed_sq": jnp.where(horizon > cfg.peak_after, m.peak_rotor, jnp.nan),
         "clipped_fraction": m.clipped_steps / cfg.n_steps,

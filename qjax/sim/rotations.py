@@ -229,6 +229,16 @@ def attitude_of(phi, theta, psi) -> Attitude:
     return Attitude(phi, theta, psi, jnp.sin(phi), jnp.cos(phi), jnp.sin(theta), jnp.cos(theta), jnp.sin(psi), jnp.cos(psi))
 
 
+def rot_of(att: Attitude) -> M3:
+    """R = Rz(psi) Ry(theta) Rx(phi) from an :class:`Attitude`'s sines and cosines."""
+    sf, cf, st, ct, sp, cp = att.sphi, att.cphi, att.stheta, att.ctheta, att.spsi, att.cpsi
+    return M3(
+        V3(cp * ct, cp * st * sf - sp * cf, cp * st * cf + sp * sf),
+        V3(sp * ct, sp * st * sf + cp * cf, sp * st * cf - cp * sf),
+        V3(-st, ct * sf, ct * cf),
+    )
+
+
 def euler_rates(att: Attitude, w: V3) -> V3:
     """d(eta2)/dt from body rates: the inverse of eq. (2)'s Jacobian."""
     tth = att.stheta / att.ctheta

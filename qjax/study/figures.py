@@ -13,14 +13,26 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
-STYLE = {
-    "adaptive": dict(color="tab:blue", ls="-", label="adaptive"),
-    "non_adaptive": dict(color="tab:red", ls="--", label="non-adaptive"),
-}
+# one colour and line style per controller, the same on every figure of qjax run and of the
+# report (colour-blind-safe Okabe-Ito hues; the line style tells them apart in grayscale too)
+STYLES = {
+    "adaptive": ("#0072B2", "-"), "non_adaptive": ("#D55E00", "--"), "adaptive_full": ("#009E73", "-."),
+    "pid": ("#CC79A7", ":"), "geometric": ("#E69F00", (0, (5, 1, 1, 1))), "geometric_integral": ("#56B4E9", (0, (3, 1, 1, 1, 1, 1))),
+    "tuned": ("#0072B2", "-"), "initial": ("#D55E00", "--"),
+}  # fmt: skip
+LINESTYLES = ("-", "--", "-.", ":", (0, (5, 1, 1, 1)), (0, (3, 1, 1, 1, 1, 1)))
 
 
-def _style(name):
-    return STYLE.get(name, dict(label=name))
+def color_of(name, i=0):
+    return STYLES[name][0] if name in STYLES else f"C{i % 10}"
+
+
+def linestyle_of(name, i=0):
+    return STYLES[name][1] if name in STYLES else LINESTYLES[i % len(LINESTYLES)]
+
+
+def _style(name, i=0):
+    return dict(color=color_of(name, i), ls=linestyle_of(name, i), lw=1.6, label=name)
 
 
 DPI = 200
@@ -87,15 +99,15 @@ def run_figures(traces, summary: dict, out_dir: Path, first_seconds: float = 5.0
         st = _style(name)
         ax[0].plot(df.t, df.gamma_z_hat, **st)
         ax[1].plot(df.t, df.gamma_x_hat, color=st.get("color"), ls=st.get("ls", "-"), label=f"x {st['label']}")
-        ax[1].plot(df.t, df.gamma_y_hat, color=st.get("color"), ls=":", label=f"y {st['label']}")
+        ax[1].plot(df.t, df.gamma_y_hat, color=st.get("color"), ls=st.get("ls", "-"), alpha=0.5, label=f"y {st['label']}")
         ax[2].plot(df.t, 100 * df.com_x_hat, color=st.get("color"), ls=st.get("ls", "-"), label=f"x {st['label']}")
-        ax[2].plot(df.t, 100 * df.com_y_hat, color=st.get("color"), ls=":", label=f"y {st['label']}")
+        ax[2].plot(df.t, 100 * df.com_y_hat, color=st.get("color"), ls=st.get("ls", "-"), alpha=0.5, label=f"y {st['label']}")
     ax[0].axhline(truth["gamma_z"], color="gray", lw=2, alpha=0.6, label=f"true m g + wind_z = {truth['gamma_z']:.4g} N")
     for v, axis, ls in zip(truth["gamma_xy"], "xy", ("-", ":")):
         ax[1].axhline(v, color="gray", lw=2, alpha=0.6, ls=ls, label=f"true {axis} = {v:.3g} N")
     for v, axis, ls in zip(truth["com_m"][:2], "xy", ("-", ":")):
         ax[2].axhline(100 * v, color="gray", lw=2, alpha=0.6, ls=ls, label=f"true {axis} = {100 * v:.3g} cm")
-    ax[0].set(ylabel="gamma_z_hat [N]", title="Fig. 7: estimates (colour) and true values (gray)")
+    ax[0].set(ylabel="gamma_z_hat [N]", title="Fig. 7: estimates (colour; y paler) and true values (gray)")
     ax[1].set(ylabel="gamma_xy_hat [N]")
     ax[2].set(xlabel="time [s]", ylabel="r_C_hat [cm]")
     for a in ax:
@@ -104,16 +116,18 @@ def run_figures(traces, summary: dict, out_dir: Path, first_seconds: float = 5.0
     paths.append(_save(fig, out_dir / "fig7_estimates.png"))
 
     fig, ax = plt.subplots(3, 1, figsize=(8, 7), sharex=True)
-    target = truth["target_position"]
+    first = next(iter(groups.values()))
+    for a, col in zip(ax, "xyz"):
+        if f"{col}_d" in first:
+            a.plot(first.t, first[f"{col}_d"], color="gray", lw=2.5, alpha=0.6, label="reference")
     for name, df in groups.items():
-        for a, col, tgt in zip(ax, "xyz", target):
+        for a, col in zip(ax, "xyz"):
             a.plot(df.t, df[col], **_style(name))
-            a.axhline(tgt, color="gray", lw=1)
     for a, col in zip(ax, "xyz"):
         a.set(ylabel=f"{col} [m]")
         a.grid(True, alpha=0.3)
         a.legend(fontsize=8)
-    ax[0].set_title("Position of O_b (gray: set-point)")
+    ax[0].set_title("Position of O_b (gray: the reference)")
     ax[-1].set_xlabel("time [s]")
     paths.append(_save(fig, out_dir / "position.png"))
     return paths

@@ -22,11 +22,20 @@ import numpy as np  # noqa: E402
 import pandas as pd  # noqa: E402
 
 from qjax.study import stats, storage  # noqa: E402
+from qjax.study.figures import color_of, linestyle_of
 from qjax.study.figures import save as _save_fig  # noqa: E402
 from qjax.config import ConfigError  # noqa: E402
 
 BASELINE_NOTE = ("non_adaptive is the same law with the horizontal wind estimate (14) and the CoM estimate (15) "
                  "switched off; it still adapts gamma_z, the altitude loop's m g estimate (12).")  # fmt: skip
+LAW_NOTES = {
+    "adaptive": "the paper's reduced law (11)-(15): gamma_z, gamma_xy and the CoM adapt; no feedforward",
+    "non_adaptive": "the reduced law with (14) and (15) off; it still adapts gamma_z (12)",
+    "adaptive_full": "the full-regressor law: mass, wind and CoM adapt; acceleration and attitude feedforward",
+    "pid": "position PID (clamped integral) with acceleration feedforward over the Table II attitude PD; no CoM estimate",
+    "geometric": "Lee et al. (2010) SE(3) tracking with feedforward; no integral, no CoM estimate",
+    "geometric_integral": "the geometric law with a clamped integral of the position error",
+}
 UNITS = {
     "wind.force": "N", "wind.moment": "N m", "vehicle.com": "m", "vehicle.mass": "kg", "vehicle.inertia": "kg m^2",
     "vehicle.arm_length": "m", "vehicle.max_rotor_speed_sq": "rad^2/s^2", "controller.max_tilt": "rad",
@@ -63,12 +72,10 @@ QUANTILE_METRICS = {
     "gamma_z_error_N": "gamma_z_hat - (m g + wind_z) [N]",
 }
 PAIRED_METRICS = ("final_position_error_m", "ise_position", "settling_time_s", "peak_tilt_deg", "max_rotor_speed_sq")
-COLORS = {"adaptive": "tab:blue", "non_adaptive": "tab:red"}
-LINESTYLES = ("-", "--", "-.", ":", (0, (5, 1, 1, 1)))
+ALPHA = 0.05  # family-wise level of the pairwise tests
 
 
-def _color(name, i):
-    return COLORS.get(name, f"C{i + 2}")
+_color, _ls = color_of, linestyle_of
 
 
 def load(out_dir: str | Path) -> tuple[pd.DataFrame, dict, pd.DataFrame | None]:
@@ -169,6 +176,70 @@ def paired(table: pd.DataFrame, a: str, b: str, seed: int = 0) -> tuple[pd.DataF
     return pd.DataFrame(rows), test
 
 
+def pairwise(table: pd.DataFrame, ctrls: list[str]) -> pd.DataFrame:
+    """McNemar's exact test on convergence for every pair of controllers (same draws), with
+    Holm's correction over the k (k - 1) / 2 tests."""
+    rows = []
+    for i, a in enumerate(ctrls):
+        for b in ctrls[i + 1 :]:
+            da = table[table.controller == a].set_index("sample")
+            db = table[table.controller == b].set_index("sample").loc[da.index]
+            ran = ((da.status != "rejected") & (db.status != "rejected")).to_numpy()
+            ca, cb = converged(da).to_numpy()[ran], converged(db).to_numpy()[ran]
+            only_a, only_b = int((ca & ~cb).sum()), int((~ca & cb).sum())
+            rows.append({"a": a, "b": b, "pairs": int(ran.sum()), "rate_a": float(ca.mean()) if ran.any() else math.nan,
+                         "rate_b": float(cb.mean()) if ran.any() else math.nan, "only_a": only_a, "only_b": only_b,
+                         "log10_p": stats.mcnemar_log10(only_a, only_b)})  # fmt: skip
+    df = pd.DataFrame(rows, columns=["a", "b", "pairs", "rate_a", "rate_b", "only_a", "only_b", "log10_p"])
+    if len(df):
+        df["p"] = 10.0 ** df.log10_p
+        df["log10_p_holm"] = stats.holm_log10(df.log10_p.to_numpy())
+        df["p_holm"] = 10.0 ** df.log10_p_holm
+        df["p_holm_text"] = [stats.format_p(v) for v in df.log10_p_holm]
+        df["significant"] = df.log10_p_holm < math.log10(ALPHA)
+    return df
+
+
+def ranking(table: pd.DataFrame, conv: pd.DataFrame, pw: pd.DataFrame) -> pd.DataFrame:
+    """Controllers ranked by convergence rate (ties: lower median ISE first). ``tied_with``
+    names the controllers whose difference from this one is *not* significant (Holm-corrected
+    McNemar, family-wise alpha = 0.05); ``group`` numbers the ranks a significant difference
+    separates (a new group starts below a controller only when it differs significantly from
+    every controller of the group above)."""
+    ise = table[table.status.isin(METRIC_STATUSES)].groupby("controller").ise_position.median()
+    df = conv[["controller", "n", "converged", "rate", "wilson_low", "wilson_high"]].copy()
+    df["median_ise"] = df.controller.map(ise)
+    df = df.sort_values(["rate", "median_ise"], ascending=[False, True], kind="stable").reset_index(drop=True)
+    df.insert(0, "rank", np.arange(1, len(df) + 1))
+    sig = {}
+    for r in pw.itertuples():
+        sig[(r.a, r.b)] = sig[(r.b, r.a)] = bool(r.significant)
+    tied, groups, group, members = [], [], 1, []
+    for c in df.controller:
+        tied.append(", ".join(o for o in df.controller if o != c and not sig.get((c, o), False)))
+        if members and all(sig.get((c, o), False) for o in members):
+            group, members = group + 1, []
+        members.append(c)
+        groups.append(group)
+    df["tied_with"] = tied
+    df["group"] = groups
+    return df
+
+
+def versus_reference(table: pd.DataFrame, ctrls: list[str], ref: str, seed: int = 0) -> tuple[pd.DataFrame, list[dict]]:
+    """Paired differences ``controller - ref`` (with CIs) for every other controller."""
+    frames, tests = [], []
+    for c in ctrls:
+        if c == ref:
+            continue
+        df, test = paired(table, c, ref, seed=seed)
+        df = df.rename(columns={f"fraction_{c}_lower": "fraction_lower"})
+        df.insert(0, "controller", c)
+        frames.append(df)
+        tests.append(test)
+    return (pd.concat(frames, ignore_index=True) if frames else pd.DataFrame()), tests
+
+
 def worst(table: pd.DataFrame, manifest: dict, out_dir: Path, k: int = 10) -> pd.DataFrame:
     """The ``k`` worst rollouts of *each* controller, ranked within it (``rank`` 1 = worst):
     non-finite, then diverged, then unsettled, then settled; within a status by final error."""
@@ -202,7 +273,7 @@ def fig_ecdf(table, path, horizon):
         y = np.arange(1, x.size + 1) / x.size
         fin = np.isfinite(x)
         xs, ys = np.concatenate([[0], x[fin], [horizon]]), np.concatenate([[0], y[fin], [y[fin][-1] if fin.any() else 0]])
-        line = ax.step(xs, ys, where="post", color=_color(ctrl, i), ls=LINESTYLES[i % len(LINESTYLES)], lw=1.8,
+        line = ax.step(xs, ys, where="post", color=_color(ctrl, i), ls=_ls(ctrl, i), lw=1.8,
                        label=f"{ctrl} ({fin.mean():.1%} settled, n = {x.size})")[0]  # fmt: skip
         # a curve that stays near 0 would hide under the axis: mark where it ends
         ax.plot([horizon], [ys[-1]], marker=">", ms=9, color=line.get_color(), clip_on=False)
@@ -224,7 +295,7 @@ def fig_hist(table, path):
     bins = np.logspace(np.log10(lo), np.log10(max(hi, lo * 10)), 50)
     for i, (ctrl, df) in enumerate(table.groupby("controller", sort=False)):
         x = df.final_position_error_m.to_numpy(float)
-        ax.hist(x[np.isfinite(x) & (x > 0)], bins=bins, alpha=0.6, color=_color(ctrl, i), label=ctrl)
+        ax.hist(x[np.isfinite(x) & (x > 0)], bins=bins, histtype="step", lw=1.8, color=_color(ctrl, i), ls=_ls(ctrl, i), label=ctrl)
     ax.set_xscale("log")
     ax.set(xlabel="final position error |p_d - p| [m] (log scale)", ylabel="rollouts", title="Final position error")
     ax.grid(alpha=0.3)
@@ -238,7 +309,7 @@ def fig_traces(traces, path, tol):
         piv = df.pivot_table(index="t", columns="sample", values="position_error")
         t, v = piv.index.to_numpy(), piv.to_numpy()
         ax.fill_between(t, np.quantile(v, 0.05, axis=1), np.quantile(v, 0.95, axis=1), color=_color(ctrl, i), alpha=0.2)
-        ax.plot(t, np.median(v, axis=1), color=_color(ctrl, i), label=f"{ctrl}: median, 5-95 % band ({v.shape[1]} rollouts)")
+        ax.plot(t, np.median(v, axis=1), color=_color(ctrl, i), ls=_ls(ctrl, i), lw=1.8, label=f"{ctrl}: median, 5-95 % band ({v.shape[1]} rollouts)")
     ax.axhline(tol, color="gray", ls=":", label=f"tolerance {tol:g} m")
     ax.set_yscale("log")
     ax.set(xlabel="time [s]", ylabel="|p_d - p| [m] (log scale)", title="Position-error norm of the kept rollouts")
@@ -357,7 +428,7 @@ def fig_estimates(table, path):
     fig, ax = plt.subplots(1, len(pairs), figsize=(4 * len(pairs), 4), squeeze=False)
     for a, (true, est, label) in zip(ax[0], pairs):
         for i, (ctrl, df) in enumerate(table.groupby("controller", sort=False)):
-            a.scatter(df[true], df[est], s=3, alpha=0.4, color=_color(ctrl, i), label=ctrl)
+            a.scatter(df[true], df[est], s=4, alpha=0.4, color=_color(ctrl, i), marker="os^vDP"[i % 6], label=ctrl)
         lim = [table[true].min(), table[true].max()]
         a.plot(lim, lim, color="gray", lw=1, label="estimate = truth")
         a.set(xlabel=f"true {label}", ylabel=f"final estimate of {label}", title=f"Estimated vs true {label.split(' ')[0]}")
@@ -380,8 +451,8 @@ def fig_grid(table, manifest, path):
             rate = g.apply(lambda d: converged(d).mean(), include_groups=False).to_numpy()
             ci = np.array([stats.wilson(int(converged(d).sum()), len(d)) for _, d in g])
             yerr = np.clip([rate - ci[:, 0], ci[:, 1] - rate], 0, None)
-            ax[0].errorbar(x, rate, yerr=yerr, marker="o", capsize=3, color=_color(ctrl, i), label=ctrl)
-            ax[1].plot(x, g.apply(lambda d: np.median(_settling(d)), include_groups=False), marker="o", color=_color(ctrl, i), label=ctrl)
+            ax[0].errorbar(x, rate, yerr=yerr, marker="o", capsize=3, color=_color(ctrl, i), ls=_ls(ctrl, i), label=ctrl)
+            ax[1].plot(x, g.apply(lambda d: np.median(_settling(d)), include_groups=False), marker="o", color=_color(ctrl, i), ls=_ls(ctrl, i), label=ctrl)
         ax[0].set(xlabel=cols[0], ylabel="convergence rate (95 % Wilson)", title="Convergence over the grid")
         ax[1].set(xlabel=cols[0], ylabel="median settling time [s]", title="Speed over the grid")
         for a in ax:
@@ -408,9 +479,13 @@ def build(out_dir: str | Path, k_worst: int = 10, formats: tuple[str, ...] = ())
     conv = convergence(table)
     quant = quantiles(table, seed=manifest.get("seed", 0))
     ctrls = list(dict.fromkeys(table.controller))
-    pair_df, mcnemar = (None, None)
+    ref = manifest.get("sweep", {}).get("reference_controller") or ctrls[0]
+    ref = ref if ref in ctrls else ctrls[0]
+    pair_df, tests, pw, rank_df = None, [], None, None
     if len(ctrls) >= 2:
-        pair_df, mcnemar = paired(table, ctrls[0], ctrls[1], seed=manifest.get("seed", 0))
+        pair_df, tests = versus_reference(table, ctrls, ref, seed=manifest.get("seed", 0))
+        pw = pairwise(table, ctrls)
+        rank_df = ranking(table, conv, pw)
     worst_df = worst(table, manifest, out, k_worst)
 
     figs = {"ecdf": fig_ecdf(table, out / "ecdf_settling.png", manifest["horizon_s"]), "hist": fig_hist(table, out / "hist_final_error.png")}
@@ -425,7 +500,7 @@ def build(out_dir: str | Path, k_worst: int = 10, formats: tuple[str, ...] = ())
 
     tables = {"convergence": conv, "quantiles": quant, "worst": worst_df}
     if pair_df is not None:
-        tables["paired"] = pair_df
+        tables.update(paired=pair_df, pairwise=pw, ranking=rank_df)
     for name, df in tables.items():
         storage.write_atomic(out / f"{name}.csv", lambda tmp, df=df: df.to_csv(tmp, index=False))
 
@@ -441,7 +516,9 @@ def build(out_dir: str | Path, k_worst: int = 10, formats: tuple[str, ...] = ())
     env.filters["num"] = _num
     html = env.get_template("report.html").render(
         manifest=manifest, conv=conv.to_dict("records"), quant=quant.to_dict("records"),
-        paired=None if pair_df is None else pair_df.to_dict("records"), mcnemar=mcnemar,
+        paired=None if pair_df is None else pair_df.to_dict("records"), tests=tests, reference=ref,
+        pairwise=None if pw is None else pw.to_dict("records"), ranking=None if rank_df is None else rank_df.to_dict("records"),
+        alpha=ALPHA, laws=LAW_NOTES,
         worst=worst_df.to_dict("records"), worst_cols=list(worst_df.columns), figs=figs, tol=tol, plan=plan,
         n_rows=len(table), status_names=("ok", "not_settled", "diverged", "non_finite"), k_worst=k_worst,
         baseline_note=BASELINE_NOTE if "non_adaptive" in ctrls else None, n_rejected=int((table.status == "rejected").sum()),

@@ -53,7 +53,8 @@ from qjax.sim.params import Params
 
 Number = Finite
 Value = Union[Finite, list[Finite], list[list[Finite]]]
-ALIASES = {"gains.": "controller.gains."}
+ALIASES = {"gains.": "controller.gains.", "pid.": "controller.pid.", "geometric.": "controller.geometric.",
+           "adaptive_full.": "controller.adaptive_full."}  # fmt: skip
 FROZEN = {"controller.adapt_z", "controller.adapt_xy", "controller.adapt_com", "noise.seed", "noise.sample"}  # set by the sweep
 # a swept path under one of these prefixes compiles its scenario in (see qjax.sim.scenarios)
 FEATURE_OF = {
@@ -180,6 +181,7 @@ class SweepSpec(BaseModel):
     final_window: Positive | None = None  # s, overrides sim.final_window (window metrics)
     criterion: Literal["settled", "bounded"] = "settled"  # convergence: settled at the end, or final-window max |e| <= tol
     controllers: tuple[config.ControllerName, ...] = ("adaptive", "non_adaptive")
+    reference_controller: config.ControllerName | None = None  # the report's paired differences are against it (default: the first)
     keep_traces: Annotated[int, Field(strict=True, ge=0)] = 8  # rollouts per controller with traces
     trace_every: Annotated[int, Field(strict=True, ge=1)] = 20  # steps between trace samples
     chunk_size: Annotated[int, Field(strict=True, ge=1)] | None = None  # draws per chunk (default: memory)
@@ -191,6 +193,8 @@ class SweepSpec(BaseModel):
     @model_validator(mode="after")
     def _controllers(self):
         config.check_controllers(self.controllers)
+        if self.reference_controller is not None and self.reference_controller not in self.controllers:
+            raise ValueError(f"reference_controller: {self.reference_controller!r} is not in controllers ({', '.join(self.controllers)})")
         return self
 
 

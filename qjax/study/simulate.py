@@ -16,7 +16,8 @@ from qjax.sim import analysis
 from qjax.study import storage
 from qjax.config import RunSpec
 from qjax.sim.params import GRAVITY
-from qjax.sim.rollout import STATUS_NAMES, rollout_batch, summarize
+from qjax.controllers import family_of
+from qjax.sim.rollout import STATUS_NAMES, rollout_mixed, summarize
 
 
 @dataclass
@@ -42,6 +43,7 @@ def trace_frame(trace, controllers) -> pd.DataFrame:
         cols = {"controller": name, "t": t["t"][i]}
         for key, names in (
             ("position", ("x", "y", "z")),
+            ("position_d", ("x_d", "y_d", "z_d")),
             ("euler", ("phi", "theta", "psi")),
             ("euler_d", ("phi_d", "theta_d", "psi_d")),
             ("wrench", ("Z", "K", "M", "N")),
@@ -52,6 +54,7 @@ def trace_frame(trace, controllers) -> pd.DataFrame:
             for j, n in enumerate(names):
                 cols[n] = t[key][i][:, j]
         cols["gamma_z_hat"] = t["gamma_z"][i]
+        cols["mass_hat"] = t["mass"][i]
         cols["position_error"] = t["position_error"][i]
         cols["yaw_error"] = t["yaw_error"][i]
         frames.append(pd.DataFrame(cols))
@@ -71,7 +74,7 @@ def simulate_params(params, controllers: list[str], cfg, config_dump: dict) -> R
     if cfg.trace_every <= 0:
         raise ValueError("simulate needs traces: sim.trace_every must be > 0")
     params = jax.tree.map(jnp.asarray, params)
-    res = jax.block_until_ready(rollout_batch(params, cfg))
+    res = rollout_mixed(params, cfg, [family_of(c) for c in controllers])
     summ = summarize(res, cfg)
     p0 = config.unstack(params, 0)
     m, force, com = float(p0.vehicle.mass), np.asarray(p0.wind.force, float), np.asarray(p0.vehicle.com, float)

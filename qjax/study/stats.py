@@ -115,3 +115,18 @@ def median_ci(x, level: float = 0.95, seed: int = 0, bootstrap_max_n: int = 20_0
     j = int(_st.binom.ppf(a, n, 0.5))
     k = int(_st.binom.isf(a, n, 0.5))
     return (float(x[max(j - 1, 0)]), float(x[min(k, n - 1)]), "order statistics")
+
+
+def holm_log10(log10_p) -> np.ndarray:
+    """Holm's step-down adjustment of m p-values, on log10 (exact McNemar p-values underflow a
+    float64 for large samples): with the p-values sorted ascending, ``p_adj(i) = max_{j <= i}
+    min(1, (m - j + 1) p(j))`` (1-based j). Controls the family-wise error rate at alpha for
+    any dependence between the tests."""
+    lp = np.asarray(log10_p, float)
+    m = lp.size
+    order = np.argsort(lp, kind="stable")
+    adj = np.minimum(0.0, lp[order] + np.log10(m - np.arange(m)))
+    adj = np.maximum.accumulate(adj)
+    out = np.empty(m)
+    out[order] = adj
+    return out

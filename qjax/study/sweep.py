@@ -29,7 +29,8 @@ from qjax import config
 from qjax.study import constraints, sampling, storage
 from qjax.config import ConfigError
 from qjax.sim.params import GRAVITY, Params
-from qjax.sim.rollout import STATUS_NAMES, rollout_batch, summarize
+from qjax.controllers import family_of
+from qjax.sim.rollout import STATUS_NAMES, rollout_batch, rollout_mixed, summarize
 
 # device memory per rollout row of a chunk: XLA's memory_analysis() of the compiled rollout
 # gives 0.80 KB (float32) and 1.61 KB (float64) of arguments, temporaries and outputs per row,
@@ -65,6 +66,11 @@ def chunk_rows(sweep: sampling.Sweep, n_devices: int) -> int:
         draws = max(1, budget_rows // c)
     cap = MAX_ROWS_PER_DEVICE * n_devices if jax.devices()[0].platform == "cpu" else 16384
     return max(1, min(draws, cap // c, sweep.n_samples))
+
+
+def row_families(controllers, k: int) -> list[str]:
+    """The law family of each row of a chunk of ``k`` draws (rows ``i * C + c``)."""
+    return [family_of(c) for c in controllers] * k
 
 
 def params_for(sweep: sampling.Sweep, values: dict, idx: np.ndarray, pad_to: int | None = None, rejected: np.ndarray | None = None) -> Params:
@@ -357,7 +363,8 @@ def _run(sweep, out, resume, n_devices, quiet, max_chunks) -> SweepResult:
                 metas[i] = meta
     todo = [i for i in range(plan.n_chunks) if i not in metas]
     sharding = _sharding(n_devices)
-    compiled, compile_s = None, 0.0
+    compiled: dict = {}  # family -> AOT-compiled rollout (static dispatch: one compile each)
+    compile_s = 0.0
     frames: dict[int, pd.DataFrame] = {}
     done_before = sum(int(m["stop"]) - int(m["start"]) for m in metas.values()) * c
     progress = _Progress(sweep.n_samples * c, done_before, quiet)
@@ -371,19 +378,26 @@ def _run(sweep, out, resume, n_devices, quiet, max_chunks) -> SweepResult:
             values, cell = sampling.draw(sweep, idx)
             rejected = _validate(sweep, values, idx)
             host = params_for(sweep, values, idx, pad_to=plan.pad_draws, rejected=rejected)
-            batch = jax.device_put(host, sharding)
-            chunk_compile = 0.0
-            if compiled is None:
+            chunk_compile, chunk_run = 0.0, 0.0
+
+            def run(sub, fcfg):
+                nonlocal chunk_compile, chunk_run
+                batch = jax.device_put(sub, sharding)
+                if fcfg.controller not in compiled:
+                    t0 = time.perf_counter()
+                    compiled[fcfg.controller] = rollout_batch.lower(batch, fcfg).compile()
+                    chunk_compile += time.perf_counter() - t0
                 t0 = time.perf_counter()
-                compiled = rollout_batch.lower(batch, cfg).compile()
-                compile_s = chunk_compile = time.perf_counter() - t0
-            t0 = time.perf_counter()
-            res = jax.block_until_ready(compiled(batch))
-            chunk_run = time.perf_counter() - t0
+                out = jax.block_until_ready(compiled[fcfg.controller](batch))
+                chunk_run += time.perf_counter() - t0
+                return _to_host(out._replace(trace=None))
+
+            res = rollout_mixed(host, cfg, row_families(controllers, plan.pad_draws), run)
+            compile_s += chunk_compile
             run_s += chunk_run
             n_real = len(idx) * c
             new_rollouts += n_real
-            res = jax.tree.map(lambda x: np.asarray(x)[:n_real], _to_host(res._replace(trace=None)))
+            res = jax.tree.map(lambda x: np.asarray(x)[:n_real], res)
             host = jax.tree.map(lambda x: x[:n_real], host)
             frame = _frame(sweep, res, cfg, host, idx, values, cell, shapes, controllers, rejected)
             if folder is None:
@@ -524,7 +538,7 @@ def kept_traces(sweep: sampling.Sweep, controllers: list[str]) -> pd.DataFrame:
     cfg = sweep.sim_config(trace_every=sweep.spec.trace_every)
     values, _ = sampling.draw(sweep, idx)
     host = params_for(sweep, values, idx, rejected=constraints.invalid(sweep, values, k)[0])
-    res = jax.device_get(rollout_batch(jax.tree.map(jnp.asarray, host), cfg))
+    res = rollout_mixed(jax.tree.map(jnp.asarray, host), cfg, row_families(controllers, k))
     tr = res.trace
     n_t = np.asarray(tr.t).shape[1]
     return pd.DataFrame(

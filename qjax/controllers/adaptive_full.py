@@ -1,0 +1,148 @@
+"""The paper's unreduced adaptive law (Sec. III A-B) with the translational regressor in full:
+mass, constant wind force and the feedforward ``m (p''_d + lambda e')``, plus the CoM estimate
+(15) and feedforward in the attitude loop.
+
+From ``m s' = m (p''_d + lambda e' + g e_z) + gamma - F`` (``s = e' + lambda e``, ``e = p_d - p``,
+per channel), the regressor of (m, gamma) is ``(a_r, 1)`` with ``a_r = p''_d + lambda e'`` (plus
+``g`` vertically). As in the paper, each channel has its own estimates ("each estimate is used
+for its respective controller"):
+
+* vertical: ``F_z = m_z (a_r,z + g) + gamma_z + k_pz s_z``;
+  ``m_z' = (a_r,z + g) s_z / k_mass_z``, ``gamma_z' = s_z / k_gamma_z``;
+* horizontal: ``F_xy = m_xy a_r,xy + gamma_xy + k_pxy s_xy``;
+  ``m_xy' = a_r,xy . s_xy / k_mass_xy``, ``gamma_xy' = s_xy / k_gamma_xy``;
+
+with Lyapunov function ``m s^2 / 2 + (m~^2 k_mass + gamma~^2 k_gamma) / 2`` per channel, whose
+derivative is ``-k_p s^2`` (the tilt and the attitude lag aside, as in the paper). In a hover the
+vertical mass and wind are identifiable only together (their regressors ``g`` and ``1`` are
+constant); a trajectory that accelerates horizontally excites ``m_xy``.
+
+Then (11), (13) give ``Z_c`` and the desired roll and pitch. The attitude loop is Table II's PD on
+the Euler angles with the reference's feedforward: the desired angles along the reference at
+zero error (the force ``m (p''_d(t) + g e_z) + gamma`` with the estimates held, its ZYX angles
+for ``psi_d(t)``), differentiated twice in time (:func:`.common.time_derivatives`), give
+``eta_d'`` for the rate term and the moment ``J W_d' + W_d x J W_d`` (``J``:
+``controller.inertia``, which Table I lists as unused only by the reduced law). The CoM estimate
+is eq. (15) as in :mod:`.adaptive`. ``m_z(0) = m_xy(0) = gamma_z0 / g``, ``gamma_z(0) = 0``.
+"""
+
+from __future__ import annotations
+
+from typing import Any, NamedTuple
+
+import jax
+import jax.numpy as jnp
+
+from qjax.controllers.common import (Command, Estimates, Measured, attitude_pd, flat_rates, force_command, integrate,
+                                     reference_force, rigid_moment, time_derivatives, yaw_frame)  # fmt: skip
+from qjax.sim.params import GRAVITY, Controller
+from qjax.sim.reference import RefPoint
+from qjax.sim.rotations import V3, attitude, attitude_of
+
+
+class Law(NamedTuple):
+    lambda_z: Any
+    k_pz: Any
+    inv_k_gamma_z: Any
+    lambda_xy: Any
+    k_pxy: Any
+    inv_k_gamma_xy: Any
+    k_p: V3
+    k_v: V3
+    k_rc: Any
+    inv_k_mass_z: Any
+    inv_k_mass_xy: Any
+    inertia: V3
+    adapt_z: Any
+    adapt_xy: Any
+    adapt_com: Any
+    sin_max_tilt: Any
+    cos_max_tilt: Any
+    b: Any
+    d: Any
+    l: Any  # noqa: E741
+
+
+class State(NamedTuple):
+    gamma_z: Any  # N, vertical wind (gravity is in m_z g)
+    gamma_x: Any  # N
+    gamma_y: Any
+    com_x: Any  # m
+    com_y: Any
+    mass_z: Any  # kg
+    mass_xy: Any
+    comp: tuple  # Kahan compensations of the seven estimates
+
+
+def law(c: Controller) -> Law:
+    g, f = c.gains, c.adaptive_full
+    return Law(
+        g.lambda_z, g.k_pz, 1.0 / g.k_gamma_z, g.lambda_xy, g.k_pxy, 1.0 / g.k_gamma_xy, V3.of(g.k_p_att), V3.of(g.k_v_att), g.k_rc,
+        1.0 / f.k_mass_z, 1.0 / f.k_mass_xy, V3.of(c.inertia), c.adapt_z, c.adapt_xy, c.adapt_com,
+        jnp.sin(c.max_tilt), jnp.cos(c.max_tilt), c.thrust_coeff, c.drag_coeff, c.arm_length,
+    )  # fmt: skip
+
+
+def initial_state(c: Controller) -> State:
+    z = jnp.zeros_like(c.gamma_z0)
+    m0 = c.gamma_z0 / GRAVITY
+    return State(z, c.gamma_xy0[0], c.gamma_xy0[1], c.com0[0], c.com0[1], m0, m0, (z,) * 7)
+
+
+def estimates(st: State, lw: Law) -> Estimates:
+    return Estimates(st.mass_z * GRAVITY + st.gamma_z, st.gamma_x, st.gamma_y, st.com_x, st.com_y, st.mass_xy)
+
+
+def flat_euler(f: V3, psi) -> V3:
+    """ZYX angles of the attitude with thrust along ``f`` and yaw ``psi`` (what (11), (13) give
+    at zero error)."""
+    att = attitude(yaw_frame(f, psi))
+    return V3(att.phi, att.theta, att.psi)
+
+
+def control(st: State, lw: Law, ref: RefPoint, meas: Measured, dt, ref_at, t):
+    att = meas.att
+    e = ref.position - meas.position
+    de = ref.velocity - meas.velocity
+    s = V3(de.x + lw.lambda_xy * e.x, de.y + lw.lambda_xy * e.y, de.z + lw.lambda_z * e.z)
+    a = ref.acceleration
+    a_r = V3(a.x + lw.lambda_xy * de.x, a.y + lw.lambda_xy * de.y, a.z + lw.lambda_z * de.z + GRAVITY)
+    fx = st.mass_xy * a_r.x + st.gamma_x + lw.k_pxy * s.x
+    fy = st.mass_xy * a_r.y + st.gamma_y + lw.k_pxy * s.y
+    fz = st.mass_z * a_r.z + st.gamma_z + lw.k_pz * s.z
+    z_c, phi_d, theta_d = force_command(fx, fy, fz, att, lw.sin_max_tilt, lw.cos_max_tilt)
+
+    bias = V3(st.gamma_x, st.gamma_y, st.gamma_z)
+
+    def angles(v):  # the desired angles along the reference at zero error
+        r = ref_at(v)
+        return flat_euler(reference_force(r, st.mass_xy, st.mass_z, bias), r.yaw)
+
+    eta, d_eta, dd_eta = time_derivatives(angles, t)
+    body = lambda ang, rate: euler_body_rates(attitude_of(*ang), rate)  # noqa: E731
+    w_d, dj = jax.jvp(lambda ang: body(ang, d_eta), (eta,), (d_eta,))  # W_d and J(eta)' eta'
+    dw_d = dj + body(eta, dd_eta)
+    moment_ff = rigid_moment(lw.inertia, w_d, dw_d)
+    err, (k_c, m_c, n_c) = attitude_pd(lw.k_p, lw.k_v, phi_d, theta_d, ref.yaw, att, meas.omega, (d_eta, moment_ff))
+
+    increments = (
+        dt * lw.adapt_z * lw.inv_k_gamma_z * s.z,
+        dt * lw.adapt_xy * lw.inv_k_gamma_xy * s.x,
+        dt * lw.adapt_xy * lw.inv_k_gamma_xy * s.y,
+        -dt * lw.adapt_com * lw.k_rc * err.y,  # (15)
+        dt * lw.adapt_com * lw.k_rc * err.x,
+        dt * lw.adapt_z * lw.inv_k_mass_z * a_r.z * s.z,
+        dt * lw.adapt_xy * lw.inv_k_mass_xy * (a_r.x * s.x + a_r.y * s.y),
+    )
+    values, comps = integrate(st[:7], st.comp, increments)
+    return Command(z_c, k_c, m_c, n_c, phi_d, theta_d, ref.yaw), State(*values, comps)
+
+
+def euler_body_rates(att, d_eta: V3) -> V3:
+    """Body rates from ZYX angle rates: eq. (2), ``nu2 = J(eta2) d(eta2)/dt``."""
+    return V3(
+        d_eta.x - att.stheta * d_eta.z,
+        att.cphi * d_eta.y + att.ctheta * att.sphi * d_eta.z,
+        -att.sphi * d_eta.y + att.ctheta * att.cphi * d_eta.z,
+    )
+

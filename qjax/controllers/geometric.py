@@ -1,0 +1,110 @@
+"""The geometric SE(3) tracking controller of Lee, Leok & McClamroch (2010), in qjax's z-up
+frame, with feedforward; ``geometric_integral`` adds an integral of the position error.
+
+With ``e_x = p - p_d``, ``e_v = v - v_d`` (inertial):
+
+* ``F = -k_x e_x - k_v e_v - I + m_hat (p''_d + g e_z)``, thrust ``f = F . R e_z``;
+* ``R_d = [b1, b3 x b1, b3]`` with ``b3 = F / |F|`` and ``b1`` in the vertical plane of the
+  heading psi_d (:func:`qjax.controllers.common.yaw_frame`);
+* ``e_R = vee(R_d^T R - R^T R_d) / 2``, ``e_W = W - R^T R_d W_d``;
+* ``M = -k_R e_R - k_W e_W + W x J W - J (hat(W) R^T R_d W_d - R^T R_d W_d')``.
+
+The feedforward ``W_d, W_d'`` is taken along the reference at zero error: the frame of
+``m_hat (p''_d(t) + g e_z) - I`` and ``psi_d(t)``, differentiated twice in time by
+:func:`qjax.controllers.common.time_derivatives` (so it needs no snap formula). At zero error
+``R_d`` is that frame and the law commands exactly the flat wrench ``f = m_hat |p''_d + g e_z|``,
+``M = J W_d' + W_d x J W_d`` (tested). ``m_hat = gamma_z0 / g``; ``J`` is ``controller.inertia``.
+The integral ``I = int k_i e_x dt`` (N) is clamped per axis to ``i_max`` and is on only where
+``adapt_z``/``adapt_xy`` are (``geometric_integral``). No CoM estimate.
+
+Gains are in force and moment units (N/m, N s/m, N m/rad, N m s/rad), as in Table II, rather
+than Lee's per-unit-mass/inertia form.
+"""
+
+from __future__ import annotations
+
+from typing import Any, NamedTuple
+
+import jax.numpy as jnp
+
+from qjax.controllers.common import (Command, Estimates, Measured, flat_rates, mat_tmul, reference_force,
+                                     time_derivatives, vee_skew, yaw_frame)  # fmt: skip
+from qjax.controllers.pid import clamped_integrate
+from qjax.sim.params import GRAVITY, Controller
+from qjax.sim.reference import RefPoint
+from qjax.sim.rotations import V3, attitude
+
+
+class Law(NamedTuple):
+    k_x: V3
+    k_v: V3
+    k_i: V3
+    i_max: V3
+    k_r: V3
+    k_w: V3
+    inertia: V3
+    mass: Any
+    adapt_z: Any
+    adapt_xy: Any
+    b: Any
+    d: Any
+    l: Any  # noqa: E741
+
+
+class State(NamedTuple):
+    i_x: Any  # N, integral terms (of e_x = p - p_d)
+    i_y: Any
+    i_z: Any
+    comp: tuple
+
+
+def law(c: Controller) -> Law:
+    g = c.geometric
+    return Law(V3.of(g.k_x), V3.of(g.k_v), V3.of(g.k_i), V3.of(g.i_max), V3.of(g.k_r), V3.of(g.k_w), V3.of(c.inertia),
+               c.gamma_z0 / GRAVITY, c.adapt_z, c.adapt_xy, c.thrust_coeff, c.drag_coeff, c.arm_length)  # fmt: skip
+
+
+def initial_state(c: Controller) -> State:
+    z = jnp.zeros_like(c.gamma_z0)
+    return State(-c.gamma_xy0[0], -c.gamma_xy0[1], z, (z, z, z))
+
+
+def estimates(st: State, lw: Law) -> Estimates:
+    z = jnp.zeros_like(st.i_x)
+    return Estimates(lw.mass * GRAVITY - st.i_z, -st.i_x, -st.i_y, z, z, lw.mass)
+
+
+def _mul(a: V3, b: V3) -> V3:
+    return V3(a.x * b.x, a.y * b.y, a.z * b.z)
+
+
+def control(st: State, lw: Law, ref: RefPoint, meas: Measured, dt, ref_at, t):
+    e_x = meas.position - ref.position
+    e_v = meas.velocity - ref.velocity
+    integral = V3(st.i_x, st.i_y, st.i_z)
+    ff = reference_force(ref, lw.mass, lw.mass, -integral)
+    f = ff - _mul(lw.k_x, e_x) - _mul(lw.k_v, e_v)
+    rot = meas.rot
+    thrust = f.dot(V3(rot.r0.z, rot.r1.z, rot.r2.z))
+    r_d = yaw_frame(f, ref.yaw)
+
+    def frame_at(s):
+        r = ref_at(s)
+        return yaw_frame(reference_force(r, lw.mass, lw.mass, -integral), r.yaw)
+
+    rf, drf, ddrf = time_derivatives(frame_at, t)
+    w_d, dw_d = flat_rates(rf, drf, ddrf)
+    rtrd = mat_tmul(rot, r_d)
+    e_r = vee_skew(rtrd) * -1.0  # vee(R_d^T R - R^T R_d) / 2 = -vee(skew(R^T R_d))
+    w_ref = rtrd @ w_d
+    w = meas.omega
+    e_w = w - w_ref
+    jw = _mul(lw.inertia, w)
+    # -J (hat(W) R^T R_d W_d - R^T R_d W_d') = -J (W x w_ref - R^T R_d W_d')
+    ffm = w.cross(jw) - _mul(lw.inertia, w.cross(w_ref) - rtrd @ dw_d)
+    m = ffm - _mul(lw.k_r, e_r) - _mul(lw.k_w, e_w)
+    inc = (dt * lw.adapt_xy * lw.k_i.x * e_x.x, dt * lw.adapt_xy * lw.k_i.y * e_x.y, dt * lw.adapt_z * lw.k_i.z * e_x.z)
+    values, comps = clamped_integrate((st.i_x, st.i_y, st.i_z), st.comp, inc, (lw.i_max.x, lw.i_max.y, lw.i_max.z))
+    att_d = attitude(r_d)
+    return Command(thrust, m.x, m.y, m.z, att_d.phi, att_d.theta, att_d.psi), State(*values, comps)
+
