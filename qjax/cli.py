@@ -51,13 +51,29 @@ def _sweep(args) -> int:
         qjax.use_cpu_devices(args.devices or None)
     from qjax.study import sampling, sweep
 
-    sw = sampling.load(args.sweep, {"n": args.n, "seed": args.seed, "horizon": args.horizon}, args.override or [])
+    shard = sweep.parse_shard(args.shard) if args.shard is not None else None
+    if args.until_half_width is not None and not 0 < args.until_half_width < 0.5:
+        raise qjax.ConfigError(f"--until-half-width: must be in (0, 0.5), got {args.until_half_width}")
+    if args.max_n is not None and args.until_half_width is None:
+        raise qjax.ConfigError("--max-n: only with --until-half-width (otherwise use --n)")
+    if args.max_n is not None and args.max_n < 1:
+        raise qjax.ConfigError(f"--max-n: must be >= 1, got {args.max_n}")
+    n = args.max_n if args.max_n is not None else args.n
+    sw = sampling.load(args.sweep, {"n": n, "seed": args.seed, "horizon": args.horizon}, args.override or [])
     out = Path(args.out)
-    res = sweep.run(sw, out, resume=args.resume, quiet=args.quiet)
+    res = sweep.run(sw, out, resume=args.resume, quiet=args.quiet, shard=shard, until_half_width=args.until_half_width)
     m = res.manifest
+    if m.get("sequential"):
+        q = m["sequential"]
+        state = f"stopped at n = {q['n_used']}" if q["stopped"] else f"reached --max-n = {q['max_n']} before the half-width"
+        print(f"--until-half-width {q['half_width']}: {state}; " + ", ".join(
+            f"{c} {v['converged']}/{v['n']} in [{v['interval'][0]:.4f}, {v['interval'][1]:.4f}]" for c, v in q["controllers"].items()))
+    if shard is not None and not m.get("complete"):
+        print(f"shard {shard[0]}/{shard[1]}: its chunks are in {out / 'chunks'}; the last shard to finish merges (or: qjax report {out})")
+        return 0
     rate = m.get("rollouts_per_s")
     print(
-        f"{m['n_samples']} draws x {len(m['controllers'])} controllers on {len(m['devices'])} device(s): "
+        f"{(m.get('sequential') or {}).get('n_used', m['n_samples'])} draws x {len(m['controllers'])} controllers on {len(m['devices'])} device(s): "
         f"compile {m.get('compile_s') or 0:.1f} s, run {m.get('run_s') or 0:.1f} s"
         + (f", {rate:,.0f} rollouts/s ({m['env_steps_per_s'] / 1e6:.1f} M env-steps/s)" if rate else "")
     )
@@ -122,6 +138,12 @@ def _report(args) -> int:
 
     if args.worst < 0:
         raise qjax.ConfigError(f"--worst: must be >= 0 (rollouts listed per controller), got {args.worst}")
+    d = Path(args.dir)
+    if not (d / "results.parquet").is_file() and (d / "manifest.json").is_file() and (d / "chunks").is_dir():
+        from qjax.study import sweep
+
+        sweep.merge(d)  # a sharded folder: merge its chunks first (or name the missing ones)
+        print(f"merged the chunks of {d}")
     print(f"report: {report.build(args.dir, k_worst=args.worst, formats=_formats(args))}")
     return 0
 
@@ -186,6 +208,33 @@ def _bench(args) -> int:
     return 0
 
 
+def _worst(args) -> int:
+    from qjax.study import worst
+
+    r = worst.run(args.sweep, args.out, args.metric, args.budget, args.controller, starts=args.starts)
+    mc = r["monte_carlo_same_budget"]
+    print(f"worst {r['column']} of {r['controller']}: {r['value']:.6g} (found by {r['found_by']}, {r['used']:.0f} of {r['budget']} rollouts); "
+          f"plain Monte-Carlo with the same budget: {mc['max']:.6g}")  # fmt: skip
+    print(f"replay: {r['replay']}")
+    print(f"wrote {Path(args.out) / 'worst.json'}")
+    return 0
+
+
+def _stress(args) -> int:
+    from qjax.study import stress
+
+    low, high = args.range if args.range else (None, None)
+    r = stress.run(args.sweep, args.axis, args.out, low, high, args.levels, args.n, args.rounds, tuple(args.threshold))
+    for c, e in r["controllers"].items():
+        parts = []
+        for q, b in e["boundaries"].items():
+            lev = b.get("level")
+            parts.append(f"{float(q):.0%}: {b['note']}" if lev is None or not b.get("inside_range", True) else f"{float(q):.0%} at {lev:.4g} [{b['ci_low']:.4g}, {b['ci_high']:.4g}]")
+        print(f"{c:>18}: " + "; ".join(parts))
+    print(f"{r['draws']} draws per controller along {r['axis']}; wrote {Path(args.out) / 'stress.json'}")
+    return 0
+
+
 def _command(sub, name: str, summary: str, description: str, func):
     p = sub.add_parser(name, help=summary, description=description)
     p.set_defaults(func=func)
@@ -224,6 +273,10 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--override", action="append", metavar="FILE", help="TOML file merged into the base config (e.g. tuned_gains.toml)")
     s.add_argument("--resume", action="store_true", help="finish an interrupted sweep in --out (sound chunks are kept)")
     s.add_argument("--devices", type=int, default=0, help="CPU devices to shard over (default: all cores; 1: one)")
+    s.add_argument("--until-half-width", type=float, metavar="H",
+                   help="add chunks until every controller's 95 %% confidence sequence on its rate is within +-H (0 < H < 0.5)")
+    s.add_argument("--max-n", type=int, metavar="N", help="with --until-half-width: the most draws (default: the sweep's n)")
+    s.add_argument("--shard", metavar="I/K", help="a job-array task: compute only the chunks i = I (mod K) into the shared --out; the last shard merges")
     s.add_argument("--no-report", action="store_true", help="skip the HTML report")
     s.add_argument("--quiet", action="store_true", help="no progress output")
     _format_option(s)
@@ -255,6 +308,28 @@ def build_parser() -> argparse.ArgumentParser:
     pl.add_argument("--half-width", type=float, required=True, help="95 %% half-width, in [1e-6, 0.5], e.g. 0.01 for +-1 point")
     pl.add_argument("--p", type=float, default=0.5, help="expected rate in [0, 1] (default 0.5, the worst case)")
     pl.add_argument("--from", dest="from_dir", metavar="DIR", help="instead of --p: each controller's rate in a sweep folder, by the sweep's criterion")
+
+    w = _command(sub, "worst", "the worst case inside a sweep's supports, by projected gradient ascent",
+                 "Search the draw that maximises a metric within the sweep's supports: Monte-Carlo starts, then projected "
+                 "gradient ascent (optax) through whole rollouts; the same budget on plain Monte-Carlo is reported beside it.", _worst)  # fmt: skip
+    w.add_argument("sweep", help="sweep file (TOML)")
+    w.add_argument("--out", required=True, help="output folder (a sweep folder gets a section in its report)")
+    w.add_argument("--metric", default="final_position_error", help="final_position_error (default), ise, final_window_rms or peak_tilt")
+    w.add_argument("--budget", type=int, default=1024, help="rollouts to spend (a gradient counts at its measured cost; default 1024)")
+    w.add_argument("--controller", help="controller of the sweep to attack (default: its first)")
+    w.add_argument("--starts", type=int, default=4, help="gradient ascents from the worst Monte-Carlo draws (default 4)")
+
+    st = _command(sub, "stress", "each controller's failure boundary along one axis, with a CI",
+                  "Raise one axis of a sweep (the other axes drawn as the sweep draws them) and find, per controller, the "
+                  "level where the convergence rate crosses each threshold: probit fit, adaptive levels, delta-method CI.", _stress)  # fmt: skip
+    st.add_argument("sweep", help="sweep file (TOML)")
+    st.add_argument("--axis", required=True, help="an axis of the sweep, e.g. wind.force (vector axes: the level is the norm)")
+    st.add_argument("--out", required=True, help="output folder")
+    st.add_argument("--range", type=float, nargs=2, metavar=("LOW", "HIGH"), help="levels to search (default: from the axis's support; twice its radius)")
+    st.add_argument("--levels", type=int, default=8, help="levels of the first round (default 8)")
+    st.add_argument("--n", type=int, default=32, help="draws per level (default 32)")
+    st.add_argument("--rounds", type=int, default=2, help="rounds that add levels at the boundaries (default 2)")
+    st.add_argument("--threshold", type=float, nargs="+", default=[0.5, 0.95], help="convergence rates to locate (default 0.5 0.95)")
 
     b = _command(sub, "bench", "closed-loop env-steps/s vs N, dtype and devices, and vs the NumPy twin",
                  "Closed-loop throughput (env-steps/s) by batch size, dtype and device count, and the ratios to "

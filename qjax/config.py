@@ -318,6 +318,7 @@ class SimSpec(_Section):
     diverge_position: Positive = 100.0  # m
     controllers: tuple[ControllerName, ...] = ("adaptive", "non_adaptive")
     seed: Annotated[int, Field(strict=True, ge=0, lt=2**32)] = 0  # key of the rollout's noise (qjax run)
+    noise_sample: Annotated[int, Field(strict=True, ge=0, lt=2**32)] = 0  # its sample index (a sweep's draw, for replays)
     final_window: NonNegative = 0.0  # s, window of the final-window metrics (0: none)
 
     @model_validator(mode="after")
@@ -599,7 +600,7 @@ def to_params(spec: RunSpec, controller: str = "adaptive") -> Params:
             fault_time=a(spec.actuator.fault_time),
             delay_steps=a(spec.actuator.delay_steps),
         ),
-        noise=Noise(seed=jnp.asarray(spec.sim.seed, jnp.uint32), sample=jnp.asarray(0, jnp.uint32)),
+        noise=Noise(seed=jnp.asarray(spec.sim.seed, jnp.uint32), sample=jnp.asarray(spec.sim.noise_sample, jnp.uint32)),
     )
 
 

@@ -59,6 +59,7 @@ class SimConfig:
     rotor_fault: bool = False  # per-rotor effectiveness from fault_time
     max_delay: int = 0  # length of the command delay line (0: no latency)
     window_steps: int = 0  # final window of the window metrics (0: none)
+    soft_tilt: float = 0.0  # > 0: keep a log-sum-exp of beta (1 - cos tilt) with this beta (qjax worst)
 
     @property
     def horizon(self) -> float:
@@ -86,6 +87,8 @@ class Metrics:
     min_altitude: jnp.ndarray  # m, lowest z of O_b
     window_sq: jnp.ndarray  # m^2 s, integral of |e_p|^2 over the final window
     window_max: jnp.ndarray  # m, max |e_p| over the final window
+    tilt_lse_max: jnp.ndarray  # running max of beta (1 - cos tilt) (SimConfig.soft_tilt > 0)
+    tilt_lse_sum: jnp.ndarray  # sum of exp(beta (1 - cos tilt) - tilt_lse_max)
 
 
 class Model(NamedTuple):
@@ -196,7 +199,7 @@ def initial_carry(p: Params, cfg: SimConfig | None = None, md: Model | None = No
     ps = PlantState(V3.of(ini.position), q, quat_to_rot(q).tmul(V3.of(ini.velocity)), V3.of(ini.omega))
     z = jnp.zeros_like(ini.position[0])
     f = jnp.array(False)
-    metrics = Metrics(z, z, z, z, z, z, z, z, z, z + 1, z, z, f, f, z + jnp.inf, z, z)
+    metrics = Metrics(z, z, z, z, z, z, z, z, z, z + 1, z, z, f, f, z + jnp.inf, z, z, z, z)
     extra = Extra()
     hover = (p.controller.gamma_z0 / (4 * p.controller.thrust_coeff)).astype(z.dtype)  # w^2 of the initial estimate's hover
     if cfg.turbulence:
@@ -238,7 +241,7 @@ def step(cfg: SimConfig, p: Params, md: Model, carry: Carry):
     ref = reference.evaluate(cfg.reference, p.reference, t, cfg.yaw_mode)
     rot = quat_to_rot(ps.quat)
     att = attitude(rot)
-    e = (ref.position - ps.position).norm()
+    e = (ref.position - ps.position).error_norm()
     yaw_err = wrap_angle(ref.yaw - att.psi)
 
     ex = carry.extra
@@ -309,7 +312,16 @@ def step(cfg: SimConfig, p: Params, md: Model, carry: Carry):
         min_altitude=jnp.where(live, jnp.minimum(m.min_altitude, ps.position.z), m.min_altitude),
         window_sq=m.window_sq,
         window_max=m.window_max,
+        tilt_lse_max=m.tilt_lse_max,
+        tilt_lse_sum=m.tilt_lse_sum,
     )
+    if cfg.soft_tilt > 0:  # streaming log-sum-exp: a smooth maximum of the tilt for gradients
+        x = jnp.where(live, cfg.soft_tilt * (1.0 - rot.r2.z), -jnp.inf)
+        top = jnp.maximum(m.tilt_lse_max, x)
+        top_safe = jnp.where(jnp.isfinite(top), top, 0.0)
+        metrics = dataclasses.replace(
+            metrics, tilt_lse_max=top, tilt_lse_sum=m.tilt_lse_sum * jnp.exp(m.tilt_lse_max - top_safe) + jnp.exp(x - top_safe)
+        )
     if cfg.window_steps > 0:
         inside = live & (carry.k >= cfg.n_steps - cfg.window_steps)
         metrics = dataclasses.replace(
@@ -358,6 +370,8 @@ def rollout(p: Params, cfg: SimConfig) -> Result:
     carry0 = initial_carry(p, cfg, md)
     body = lambda c: step(cfg, p, md, c)[0]  # noqa: E731
     trace = None
+    if cfg.soft_tilt > 0:
+        carry0 = carry0._replace(metrics=dataclasses.replace(carry0.metrics, tilt_lse_max=carry0.metrics.tilt_lse_max - jnp.inf))
     if cfg.trace_every > 0:
         n_blocks, rem = divmod(cfg.n_steps, cfg.trace_every)
 
@@ -391,7 +405,7 @@ def rollout(p: Params, cfg: SimConfig) -> Result:
     cs = controllers.family(cfg.controller).estimates(carry.ctrl, md.law)
     t_end = (carry.k * cfg.dt).astype(p.vehicle.mass.dtype)
     ref = reference.evaluate(cfg.reference, p.reference, t_end, cfg.yaw_mode)
-    e = (ref.position - ps.position).norm()
+    e = (ref.position - ps.position).error_norm()
     yaw = wrap_angle(ref.yaw - attitude(quat_to_rot(ps.quat)).psi)
     status = jnp.where(
         m.non_finite,
@@ -506,6 +520,15 @@ def summarize(res: Result, cfg: SimConfig) -> dict:
         if res.window_p95 is not None:
             out["final_window_p95_m"] = res.window_p95
     return out
+
+
+def soft_peak_tilt_deg(m: Metrics, cfg: SimConfig):
+    """The smooth maximum of the tilt (``SimConfig.soft_tilt = beta``):
+    ``arccos(1 - (1/beta) log mean_t exp(beta (1 - cos tilt)))`` in degrees. It is below the
+    peak tilt and tends to it as beta grows (by at most ``log(n_steps) / beta`` in
+    ``1 - cos``)."""
+    lse = (m.tilt_lse_max + jnp.log(m.tilt_lse_sum / cfg.n_steps)) / cfg.soft_tilt
+    return jnp.degrees(jnp.arccos(jnp.clip(1.0 - lse, -1.0, 1.0)))
 
 
 def n_steps_for(horizon: float, dt: float) -> int:

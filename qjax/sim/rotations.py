@@ -99,6 +99,11 @@ class V3(NamedTuple):
     def norm(a):
         return jnp.sqrt(a.dot(a))
 
+    def error_norm(a):
+        """``norm()`` with a zero derivative at the origin (where ``sqrt``'s is infinite and
+        would turn an exactly converged error into a NaN gradient); the same value."""
+        return _safe_norm(a.x, a.y, a.z)
+
     @staticmethod
     def of(arr) -> V3:
         """From a (3,) array (or (..., 3): components along the last axis)."""
@@ -107,6 +112,20 @@ class V3(NamedTuple):
     def array(a):
         """As an array with the components along the last axis."""
         return jnp.stack([a.x, a.y, a.z], axis=-1)
+
+
+@jax.custom_jvp
+def _safe_norm(x, y, z):
+    return jnp.sqrt(x * x + y * y + z * z)
+
+
+@_safe_norm.defjvp
+def _safe_norm_jvp(primals, tangents):
+    x, y, z = primals
+    n = _safe_norm(x, y, z)
+    dx, dy, dz = tangents
+    inv = jnp.where(n > 0, 1.0 / jnp.where(n > 0, n, 1.0), 0.0)
+    return n, (x * dx + y * dy + z * dz) * inv
 
 
 class Quat(NamedTuple):

@@ -240,6 +240,48 @@ def versus_reference(table: pd.DataFrame, ctrls: list[str], ref: str, seed: int 
     return (pd.concat(frames, ignore_index=True) if frames else pd.DataFrame()), tests
 
 
+def sensitivity_tables(table: pd.DataFrame, manifest: dict, out: Path) -> dict:
+    """The sensitivity ranking of a sweep (see :mod:`qjax.study.sensitivity`): Spearman's rank
+    correlation always, between-level tests for discrete axes, Sobol' indices for a Saltelli
+    design, and the gradient sensitivity that ``qjax sweep`` wrote when asked."""
+    from qjax.study import sensitivity
+    from qjax.study.worst import METRICS
+
+    sw_spec = manifest.get("sweep", {})
+    metric = sw_spec.get("sensitivity_metric", "ise")
+    col = METRICS.get(metric, "ise_position")
+    if col not in table:
+        col = "ise_position"
+    axes = manifest.get("axes", {})
+    disc = manifest.get("discrete_axes", manifest.get("grid_axes", []))
+    cont_cols = [c for p, names in axes.items() if p not in disc for c in names if c in table and table[c].nunique() > 1]
+    disc_cols = []
+    for p in disc:
+        names = axes.get(p, [])
+        pick = f"{p}.norm" if f"{p}.norm" in table and table[f"{p}.norm"].nunique() > 1 else next((c for c in names if c in table and table[c].nunique() > 1), None)
+        if pick:
+            disc_cols.append(pick)
+    use = table[table.status.isin(METRIC_STATUSES)]
+    out_tables = {"metric": col, "spearman": sensitivity.spearman(use, cont_cols, col), "levels": sensitivity.between_levels(use, disc_cols, col)}
+    if sw_spec.get("sampling") == "saltelli":
+        from qjax.study import sweep as sweep_mod
+
+        sw, _ = sweep_mod.from_manifest(out)
+        frames = []
+        for ctrl, df in table.groupby("controller", sort=False):
+            y = df.sort_values("sample")[col].to_numpy(float)
+            finite = np.isfinite(y)
+            y = np.where(finite, y, np.nanmax(y[finite]) if finite.any() else 0.0)  # no metric (diverged): the worst seen
+            s = sensitivity.sobol_indices(sw.axes, y, seed=manifest.get("seed", 0))
+            s.insert(0, "controller", ctrl)
+            s["filled"] = int((~finite).sum())
+            frames.append(s)
+        out_tables["sobol"] = pd.concat(frames, ignore_index=True)
+    if (out / "sensitivity_gradient.csv").is_file():
+        out_tables["gradient"] = pd.read_csv(out / "sensitivity_gradient.csv")
+    return out_tables
+
+
 def worst(table: pd.DataFrame, manifest: dict, out_dir: Path, k: int = 10) -> pd.DataFrame:
     """The ``k`` worst rollouts of *each* controller, ranked within it (``rank`` 1 = worst):
     non-finite, then diverged, then unsettled, then settled; within a status by final error."""
@@ -437,6 +479,33 @@ def fig_estimates(table, path):
     return _save(fig, path)
 
 
+def fig_estimate_convergence(table, manifest, path):
+    """The running convergence rate against the number of draws, per controller, with its
+    time-uniform 95 % confidence sequence (valid at every n at once: the band a sequential
+    stop uses) and, dashed, the fixed-n Wilson interval (valid only at one n chosen in advance)."""
+    fig, ax = plt.subplots(figsize=(8, 4.5))
+    for i, (ctrl, df) in enumerate(table[table.status != "rejected"].groupby("controller", sort=False)):
+        conv = converged(df.sort_values("sample")).to_numpy(float)
+        n = np.arange(1, conv.size + 1)
+        k = np.cumsum(conv)
+        pick = np.unique(np.geomspace(1, conv.size, min(400, conv.size)).astype(int)) - 1
+        lo, hi = stats.confidence_sequence(k[pick], n[pick])
+        col, ls = _color(ctrl, i), _ls(ctrl, i)
+        ax.fill_between(n[pick], lo, hi, color=col, alpha=0.15)
+        ax.plot(n[pick], k[pick] / n[pick], color=col, ls=ls, lw=1.6, label=f"{ctrl}: running rate, 95 % confidence sequence")
+        w = np.array([stats.wilson(int(kk), int(nn)) for kk, nn in zip(k[pick], n[pick])])
+        ax.plot(n[pick], w[:, 0], color=col, lw=0.8, ls=(0, (2, 2)), alpha=0.8)
+        ax.plot(n[pick], w[:, 1], color=col, lw=0.8, ls=(0, (2, 2)), alpha=0.8, label=f"{ctrl}: fixed-n Wilson 95 % (not valid for peeking)")
+    seq = manifest.get("sequential")
+    if seq and seq.get("stopped"):
+        ax.axvline(seq["n_used"], color="gray", ls=":", label=f"stopped at n = {seq['n_used']} (half-width <= {seq['half_width']:g})")
+    ax.set_xscale("log")
+    ax.set(xlabel="draws n (log scale)", ylabel="convergence rate", ylim=(-0.02, 1.02), title="Convergence of the estimate")
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=7)
+    return _save(fig, path)
+
+
 def fig_grid(table, manifest, path):
     grid = manifest.get("grid_axes") or []
     if not grid:
@@ -496,9 +565,15 @@ def build(out_dir: str | Path, k_worst: int = 10, formats: tuple[str, ...] = ())
         figs["heatmap"] = fig_heatmap(table, out / "heatmap.png", axes)
     figs["estimates"] = fig_estimates(table, out / "estimates.png")
     figs["grid"] = fig_grid(table, manifest, out / "grid.png")
+    figs["estimate"] = fig_estimate_convergence(table, manifest, out / "estimate_convergence.png")
     figs = {k: v for k, v in figs.items() if v}
 
-    tables = {"convergence": conv, "quantiles": quant, "worst": worst_df}
+    sens = sensitivity_tables(table, manifest, out)
+    tables = {"convergence": conv, "quantiles": quant, "worst": worst_df, "sensitivity_spearman": sens["spearman"]}
+    for key in ("sobol", "levels"):
+        if key in sens and len(sens[key]):
+            tables[f"sensitivity_{key}"] = sens[key]
+    worst_case = storage.read_json(out / "worst.json") if (out / "worst.json").is_file() else None
     if pair_df is not None:
         tables.update(paired=pair_df, pairwise=pw, ranking=rank_df)
     for name, df in tables.items():
@@ -518,7 +593,8 @@ def build(out_dir: str | Path, k_worst: int = 10, formats: tuple[str, ...] = ())
         manifest=manifest, conv=conv.to_dict("records"), quant=quant.to_dict("records"),
         paired=None if pair_df is None else pair_df.to_dict("records"), tests=tests, reference=ref,
         pairwise=None if pw is None else pw.to_dict("records"), ranking=None if rank_df is None else rank_df.to_dict("records"),
-        alpha=ALPHA, laws=LAW_NOTES,
+        alpha=ALPHA, laws=LAW_NOTES, sens={k: (v.to_dict("records") if isinstance(v, pd.DataFrame) else v) for k, v in sens.items()},
+        sequential=manifest.get("sequential"), worst_case=worst_case, sens_draws=manifest.get("sweep", {}).get("sensitivity_draws", 0),
         worst=worst_df.to_dict("records"), worst_cols=list(worst_df.columns), figs=figs, tol=tol, plan=plan,
         n_rows=len(table), status_names=("ok", "not_settled", "diverged", "non_finite"), k_worst=k_worst,
         baseline_note=BASELINE_NOTE if "non_adaptive" in ctrls else None, n_rejected=int((table.status == "rejected").sum()),

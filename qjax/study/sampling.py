@@ -188,6 +188,9 @@ class SweepSpec(BaseModel):
     memory_budget_mb: Positive = 1024.0
     heatmap: tuple[str, str] | None = None  # report axes (sampled paths or columns); default: first two
     on_invalid: Literal["error", "resample", "reject"] = "error"  # drawn values that break a constraint
+    sampling: Literal["random", "saltelli"] = "random"  # saltelli: Sobol'-index design, n (axes + 2) draws
+    sensitivity_draws: Annotated[int, Field(strict=True, ge=0)] = 0  # > 0: gradient sensitivity on the first draws
+    sensitivity_metric: Literal["ise", "final_position_error", "final_window_rms", "peak_tilt"] = "ise"
     axes: dict[str, Dist] = {}
 
     @model_validator(mode="after")
@@ -269,6 +272,17 @@ class Sweep:
         self.grid_sizes = [len(self.axes[p][0].points()) for p in self.grid_axes]
         self.n_cells = math.prod(self.grid_sizes)
         self.n_samples = spec.n * self.n_cells
+        if spec.sampling == "saltelli":
+            from qjax.study import sensitivity
+
+            if self.grid_axes:
+                raise ConfigError(f'{source}: sampling: "saltelli" draws every axis from its distribution; grid axes ({", ".join(self.grid_axes)}) are not allowed')
+            if spec.on_invalid == "resample":
+                raise ConfigError(f'{source}: on_invalid: "resample" would break the Saltelli design; use "error" or "reject"')
+            sensitivity.problem(self.axes)  # every axis has a unit-cube form
+            if spec.n & (spec.n - 1):
+                raise ConfigError(f"{source}: n: sampling = \"saltelli\" needs a power of two, got {spec.n}")
+            self.n_samples = sensitivity.saltelli_rows(spec.n, len(self.axes))
         self.heatmap_columns = self._heatmap_columns()
         n_steps = run.sim_config().n_steps
         if spec.criterion == "bounded" and run.sim.final_window <= 0:
@@ -503,6 +517,10 @@ def draw(sweep: Sweep, idx: np.ndarray | None = None) -> tuple[dict[str, np.ndar
     start = int(idx[0]) if idx.size else 0
     cell = idx // sweep.spec.n
     values: dict[str, np.ndarray] = {}
+    if sweep.spec.sampling == "saltelli":
+        from qjax.study import sensitivity
+
+        return sensitivity.saltelli_values(sweep.axes, lambda p: get_path(sweep.base_params, p), sweep.spec.n, sweep.spec.seed, idx), np.zeros(idx.size, np.int64)
     for path, (dist, shape) in sweep.axes.items():
         if path in sweep.grid_axes:
             values[path] = grid_values(sweep, path, cell)

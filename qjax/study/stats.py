@@ -130,3 +130,39 @@ def holm_log10(log10_p) -> np.ndarray:
     out = np.empty(m)
     out[order] = adj
     return out
+
+
+def confidence_sequence(k, n, alpha: float = 0.05, a: float = 0.5, b: float = 0.5):
+    """A time-uniform 1 - alpha confidence sequence for a Bernoulli rate after ``k`` successes
+    in ``n`` draws (Robbins' beta-binomial mixture): ``{p : p^k (1-p)^(n-k) >= alpha B(k + a,
+    n - k + b) / B(a, b)}``, an interval around ``k / n``. For every p the mixture of likelihood
+    ratios ``B(k + a, n - k + b) / (B(a, b) p^k (1 - p)^(n - k))`` is a nonnegative martingale
+    with mean 1, so by Ville's inequality the true rate leaves the band at *some* n with
+    probability at most alpha: the band may be checked after every chunk and the sweep stopped
+    as soon as it is narrow enough. (Jeffreys' a = b = 1/2; adapts to p, unlike a
+    variance-free Hoeffding band.) Returns ``(low, high)`` (arrays for array input)."""
+    from scipy.special import betaln
+
+    k, n = np.broadcast_arrays(np.asarray(k, float), np.asarray(n, float))
+    thresh = math.log(alpha) + betaln(k + a, n - k + b) - betaln(a, b)
+    phat = np.where(n > 0, k / np.maximum(n, 1.0), 0.5)
+
+    def loglik(p):
+        p = np.clip(p, 1e-300, 1 - 1e-16)
+        return np.where(k > 0, k * np.log(p), 0.0) + np.where(n - k > 0, (n - k) * np.log1p(-p), 0.0)
+
+    def edge(lo, hi, inside_at_hi):
+        for _ in range(60):  # bisection: [lo, hi] brackets the crossing
+            mid = 0.5 * (lo + hi)
+            ok = loglik(mid) >= thresh
+            lo, hi = (np.where(ok, lo, mid), np.where(ok, mid, hi)) if inside_at_hi else (np.where(ok, mid, lo), np.where(ok, hi, mid))
+        return lo, hi
+
+    low = np.where(loglik(np.zeros_like(phat)) >= thresh, 0.0, edge(np.zeros_like(phat), phat.copy(), True)[1])
+    high = np.where(loglik(np.ones_like(phat)) >= thresh, 1.0, edge(phat.copy(), np.ones_like(phat), False)[0])
+    return low, high
+
+
+def cs_half_width(k, n, alpha: float = 0.05):
+    lo, hi = confidence_sequence(k, n, alpha)
+    return (hi - lo) / 2

@@ -141,23 +141,29 @@ def read_json(path: Path) -> dict:
 
 
 class FolderLock:
-    """Exclusive lock on an output folder for the life of a ``with`` block (or the process)."""
+    """A lock on an output folder for the life of a ``with`` block (or the process): exclusive
+    by default; ``shared=True`` for the shards of one sweep, which may run side by side but
+    never beside an unsharded run or a merge. ``name`` picks another lock file (one per shard,
+    so that a shard cannot run twice)."""
 
-    def __init__(self, folder: Path):
+    def __init__(self, folder: Path, name: str = ".lock", shared: bool = False, blocking: bool = False):
         self.folder = Path(folder)
-        self.path = self.folder / ".lock"
+        self.path = self.folder / name
+        self.shared, self.blocking = shared, blocking
         self.fd: int | None = None
 
     def __enter__(self) -> "FolderLock":
         fd = os.open(self.path, os.O_RDWR | os.O_CREAT, 0o644)
+        mode = (fcntl.LOCK_SH if self.shared else fcntl.LOCK_EX) | (0 if self.blocking else fcntl.LOCK_NB)
         try:
-            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+            fcntl.flock(fd, mode)
         except BlockingIOError:
             holder = os.pread(fd, 32, 0).decode(errors="replace").strip() or "unknown"
             os.close(fd)
             raise ConfigError(f"{self.folder}: in use by another qjax process (PID {holder}); wait for it to finish or choose another --out") from None
-        os.ftruncate(fd, 0)
-        os.pwrite(fd, f"{os.getpid()}\n".encode(), 0)
+        if not self.shared:
+            os.ftruncate(fd, 0)
+            os.pwrite(fd, f"{os.getpid()}\n".encode(), 0)
         self.fd = fd
         return self
 

@@ -26,7 +26,7 @@ import pandas as pd
 from pydantic import ValidationError
 
 from qjax import config
-from qjax.study import constraints, sampling, storage
+from qjax.study import constraints, sampling, stats, storage
 from qjax.config import ConfigError
 from qjax.sim.params import GRAVITY, Params
 from qjax.controllers import family_of
@@ -273,21 +273,75 @@ def run(
     n_devices: int | None = None,
     quiet: bool = False,
     max_chunks: int | None = None,
+    shard: tuple[int, int] | None = None,
+    until_half_width: float | None = None,
 ) -> SweepResult:
     """Run a sweep; with ``out_dir`` every chunk is written as it finishes.
 
     The folder is checked for writing and locked before anything is computed. ``resume``
     keeps every sound chunk of this sweep (and its timings) and computes the rest; a folder
     that is already complete is left alone. ``max_chunks`` stops after that many new chunks
-    (what an interrupt does, for tests)."""
+    (what an interrupt does, for tests).
+
+    ``shard = (I, K)``: a job-array task. It computes only the chunks ``i = I (mod K)`` into
+    the shared folder, beside the other shards (a shared folder lock, and an exclusive one per
+    shard); the first shard writes the manifest and fixes the chunking. The last shard to
+    finish merges (it alone gets the exclusive lock once the others have released theirs);
+    ``--resume`` or ``qjax report`` merge later, and name the chunks still missing.
+
+    ``until_half_width = H``: chunks run in order, and after each one the sweep stops once
+    every controller's time-uniform 95 % confidence sequence on its convergence rate
+    (:func:`qjax.study.stats.confidence_sequence`) is at most H wide on each side; the sweep's
+    ``n`` is then the most it may draw. Checking after every chunk is valid for this band (it
+    holds for all n at once), unlike a fixed-n interval."""
+    if until_half_width is not None and not 0 < until_half_width < 0.5:
+        raise ConfigError(f"--until-half-width: must be in (0, 0.5), got {until_half_width}")
+    if until_half_width is not None and sweep.grid_axes:
+        raise ConfigError(f"--until-half-width: {sweep.source} has grid axes ({', '.join(sweep.grid_axes)}); its draws are cell-major, "
+                          "so a prefix of them is not a sample of the sweep")  # fmt: skip
+    if until_half_width is not None and shard is not None:
+        raise ConfigError("--until-half-width: cannot be combined with --shard (the stopping rule needs the chunks in order)")
     if out_dir is None:
-        return _run(sweep, None, resume, n_devices, quiet, max_chunks)
+        return _run(sweep, None, resume, n_devices, quiet, max_chunks, until=until_half_width)
     out = storage.check_writable(out_dir)
+    if shard is not None:
+        i, k = shard
+        with storage.FolderLock(out, shared=True), storage.FolderLock(out, name=f".lock-shard-{i}-of-{k}"):
+            res = _run(sweep, out, True, n_devices, quiet, max_chunks, shard=shard)
+        try:
+            with storage.FolderLock(out):
+                return _run(sweep, out, True, n_devices, quiet, None, merge_only=True)
+        except ConfigError as e:
+            if "in use by another qjax process" not in str(e):
+                raise
+            _say(f"qjax: shard {i}/{k} done; the last shard to finish merges {out}", quiet)
+            return res
     with storage.FolderLock(out):
-        return _run(sweep, out, resume, n_devices, quiet, max_chunks)
+        return _run(sweep, out, resume, n_devices, quiet, max_chunks, until=until_half_width)
 
 
-def _run(sweep, out, resume, n_devices, quiet, max_chunks) -> SweepResult:
+def merge(out_dir: str | Path, quiet: bool = True) -> SweepResult:
+    """Merge a folder whose chunks were computed by shards (``qjax report`` calls this on a
+    folder without ``results.parquet``); one line naming the missing chunks otherwise."""
+    out = Path(out_dir)
+    sw, _ = from_manifest(out)
+    with storage.FolderLock(out):
+        return _run(sw, out, True, None, quiet, None, merge_only=True)
+
+
+def parse_shard(text: str) -> tuple[int, int]:
+    """``"I/K"`` with ``0 <= I < K``."""
+    i, sep, k = str(text).partition("/")
+    try:
+        i, k = int(i), int(k)
+    except ValueError:
+        i = k = -1
+    if not sep or k < 1 or not 0 <= i < k:
+        raise ConfigError(f"--shard: expected I/K with K >= 1 and 0 <= I < K (e.g. 0/3), got {text!r}")
+    return i, k
+
+
+def _run(sweep, out, resume, n_devices, quiet, max_chunks, shard=None, merge_only=False, until=None) -> SweepResult:
     t_start = time.perf_counter()
     n_devices = n_devices or len(jax.devices())
     controllers = list(sweep.spec.controllers)
@@ -315,6 +369,7 @@ def _run(sweep, out, resume, n_devices, quiet, max_chunks) -> SweepResult:
         "dtype": sweep.run.sim.dtype,
         "axes": {p: sampling.component_names(p, s) for p, s in shapes.items()},
         "grid_axes": sweep.grid_axes,
+        "discrete_axes": [p for p, (d, _) in sweep.axes.items() if isinstance(d, (sampling.Grid, sampling.Choice))],
         "heatmap_columns": sweep.heatmap_columns,
         "on_invalid": sweep.spec.on_invalid,
         "versions": versions(),
@@ -322,7 +377,22 @@ def _run(sweep, out, resume, n_devices, quiet, max_chunks) -> SweepResult:
         "platform": jax.devices()[0].platform,
         "complete": False,
     }
-    if folder is not None:
+    if folder is not None and shard is not None:
+        manifest["shards"] = shard[1]
+        with storage.FolderLock(out, name=".lock-manifest", blocking=True):  # the first shard fixes the chunking
+            prev = out / "manifest.json"
+            if prev.exists():
+                old = storage.read_json(prev)
+                if old.get("digest") != sweep.digest:
+                    raise ConfigError(f"{out}: --shard: the folder holds a different sweep (digest {old.get('digest')} != {sweep.digest})")
+                plan = _plan(sweep, old["chunk_draws"], n_devices)
+                manifest = old
+            else:
+                manifest["chunk_draws"], manifest["n_chunks"] = plan.draws, plan.n_chunks
+                storage.check_space(out, sweep.n_samples * c * _bytes_per_row(sweep) * 2, f"{sweep.n_samples} draws x {c} controllers")
+                folder.chunks.mkdir(parents=True, exist_ok=True)
+                storage.write_json(manifest, prev)
+    elif folder is not None:
         prev = out / "manifest.json"
         if prev.exists():
             old = storage.read_json(prev)
@@ -362,6 +432,15 @@ def _run(sweep, out, resume, n_devices, quiet, max_chunks) -> SweepResult:
             if meta is not None:
                 metas[i] = meta
     todo = [i for i in range(plan.n_chunks) if i not in metas]
+    if shard is not None:
+        todo = [i for i in todo if i % shard[1] == shard[0]]
+    seq = {ctrl: [0, 0] for ctrl in controllers} if until is not None else None  # converged, ran
+    stop_at = None
+    if seq is not None:
+        todo = list(range(plan.n_chunks))  # in order: the rule looks at a prefix of the draws
+    if merge_only and todo:
+        shown = ", ".join(str(i) for i in todo[:20]) + (" ..." if len(todo) > 20 else "")
+        raise ConfigError(f"{out}: {len(todo)} of {plan.n_chunks} chunks are missing ({shown}); run the shards that compute them, or --resume to compute them here")
     sharding = _sharding(n_devices)
     compiled: dict = {}  # family -> AOT-compiled rollout (static dispatch: one compile each)
     compile_s = 0.0
@@ -373,6 +452,11 @@ def _run(sweep, out, resume, n_devices, quiet, max_chunks) -> SweepResult:
         for count, i in enumerate(todo):
             if max_chunks is not None and count >= max_chunks:
                 break
+            if seq is not None and i in metas:  # resumed: count the chunk, do not recompute it
+                if _sequential_update(seq, folder.read_chunk(i, plan), until):
+                    stop_at = i
+                    break
+                continue
             start, stop = plan.rng(i, sweep.n_samples)
             idx = np.arange(start, stop)
             values, cell = sampling.draw(sweep, idx)
@@ -410,15 +494,30 @@ def _run(sweep, out, resume, n_devices, quiet, max_chunks) -> SweepResult:
                     storage.write_parquet(frame, folder.path(i), meta)
                 metas[i] = meta
             progress.update(n_real, i, plan.n_chunks)
+            if seq is not None and _sequential_update(seq, frame, until):
+                stop_at = i
+                break
     finally:
         progress.close()
+    n_used = plan.n_chunks if stop_at is None else stop_at + 1
+    if seq is not None:
+        manifest["sequential"] = {
+            "rule": "stop after the first chunk at which every controller's 95 % confidence sequence (beta-binomial mixture, "
+                    "Jeffreys prior; time-uniform, so valid under checking after every chunk) has half-width <= H",
+            "half_width": until, "max_n": sweep.n_samples, "stopped": stop_at is not None,
+            "n_used": plan.rng(n_used - 1, sweep.n_samples)[1] if n_used else 0,
+            "controllers": {ctrl: {"converged": k, "n": m, "interval": [float(x) for x in stats.confidence_sequence(k, m)]} for ctrl, (k, m) in seq.items()},
+        }  # fmt: skip
+        if stop_at is not None:
+            metas = {i: mt for i, mt in metas.items() if i < n_used}
+            frames = {i: f for i, f in frames.items() if i < n_used}
 
     if folder is None:
-        complete = len(frames) == plan.n_chunks
+        complete = len(frames) == n_used
         table = pd.concat([frames[i] for i in sorted(frames)], ignore_index=True) if frames else pd.DataFrame()
         counts, total_run = _counts_of(table), run_s
     else:
-        complete = len(metas) == plan.n_chunks
+        complete = len(metas) == n_used
         table, counts = None, {}
         total_run = sum(float(m.get("run_s") or 0.0) for m in metas.values())
     done_rows = sum(int(m["stop"]) - int(m["start"]) for m in metas.values()) * c if folder is not None else sum(len(f) for f in frames.values())
@@ -432,13 +531,27 @@ def _run(sweep, out, resume, n_devices, quiet, max_chunks) -> SweepResult:
         rollouts_per_s=done_rows / total_run if total_run > 0 else None,
         env_steps_per_s=done_rows * cfg.n_steps / total_run if total_run > 0 else None,
     )
-    if folder is not None and jax.process_index() == 0:
+    if shard is not None:  # a shard never merges inside its shared lock (see run)
+        complete = False
+    if folder is not None and jax.process_index() == 0 and (shard is None or not (out / "manifest.json").exists()):
         if complete:
-            counts = _merge(folder, plan, out / "results.parquet")
+            counts = _merge(folder, plan, out / "results.parquet", n_used)
             if sweep.spec.keep_traces > 0:
                 storage.write_parquet(kept_traces(sweep, controllers), out / "traces.parquet")
+            if sweep.spec.sensitivity_draws > 0:
+                write_sensitivity(sweep, out)
         storage.write_json(manifest, out / "manifest.json")
     return SweepResult(table, manifest, out, counts)
+
+
+def write_sensitivity(sweep: sampling.Sweep, out: Path) -> None:
+    """Gradient sensitivity of every controller (``sensitivity_draws`` first draws) into
+    ``DIR/sensitivity_gradient.csv``, for the report."""
+    from qjax.study import sensitivity
+
+    frames = [sensitivity.gradient(sweep, c, sweep.spec.sensitivity_draws, sweep.spec.sensitivity_metric) for c in sweep.spec.controllers]
+    df = pd.concat(frames, ignore_index=True)
+    storage.write_atomic(out / "sensitivity_gradient.csv", lambda tmp: df.to_csv(tmp, index=False))
 
 
 def _draws_from_chunks(folder: _Folder) -> int | None:
@@ -457,19 +570,30 @@ def _counts_of(table: pd.DataFrame) -> dict:
     return table.groupby(["controller", "status"]).size().to_dict() if len(table) else {}
 
 
-def _merge(folder: _Folder, plan: _Plan, path: Path) -> dict:
+def _sequential_update(seq: dict, frame: pd.DataFrame, until: float) -> bool:
+    """Add a chunk's outcomes to the running counts; True once every controller's confidence
+    sequence is narrow enough."""
+    ran = frame[frame.status != "rejected"]
+    for ctrl, df in ran.groupby("controller", sort=False):
+        seq[ctrl][0] += int(df["converged"].astype(bool).sum())
+        seq[ctrl][1] += len(df)
+    return all(m > 0 and float(stats.cs_half_width(k, m)) <= until for k, m in seq.values())
+
+
+def _merge(folder: _Folder, plan: _Plan, path: Path, n_chunks: int | None = None) -> dict:
     """Stream the chunks, in order and checked, into ``results.parquet`` (memory: one chunk)."""
     import pyarrow as pa
     import pyarrow.parquet as pq
 
     counts: dict = {}
-    rows = folder.sweep.n_samples * len(folder.controllers)
+    n_chunks = plan.n_chunks if n_chunks is None else n_chunks
+    rows = (plan.rng(n_chunks - 1, folder.sweep.n_samples)[1] if n_chunks else 0) * len(folder.controllers)
     meta = {b"qjax": json.dumps({"digest": folder.sweep.digest, "rows": rows}).encode()}
 
     def write(tmp: Path) -> None:
         writer = None
         try:
-            for i in range(plan.n_chunks):
+            for i in range(n_chunks):
                 df = folder.read_chunk(i, plan)
                 for k, v in _counts_of(df).items():
                     counts[k] = counts.get(k, 0) + v

@@ -1,0 +1,232 @@
+"""Which swept parameters drive a metric: gradients, variance (Sobol'), rank correlation,
+and between-level comparisons for discrete axes.
+
+* **Gradient sensitivity** (``sensitivity_draws > 0`` in the sweep file): for each controller
+  and each component ``j`` of a continuous axis, ``mean_i |d metric_i / d x_ij| * sd_j`` over
+  the sweep's first draws, by ``jax.grad`` through the whole rollout (scan checkpointed, the
+  keys of stochastic scenarios held fixed); ``sd_j`` is the spread (standard deviation) of the
+  component's draws. It is a local measure averaged over the draws, in the metric's units.
+* **Sobol' indices** (``sampling = "saltelli"``): the sweep's draws are then Saltelli's design
+  (SALib's Sobol'-sequence sampler over the unit cube, one group of dimensions per axis, mapped
+  through each axis's distribution), ``n (G + 2)`` draws for ``G`` axes; the report computes
+  first-order and total indices per axis with SALib, with bootstrap 95 % CIs. Variance-based,
+  global, model-free.
+* **Spearman's rank correlation** of every swept column with the metric, from the Monte-Carlo
+  table itself (every sweep, no extra rollouts).
+* **Discrete axes** (grid, list, choice) are ranked by the spread of the per-level medians and
+  a Kruskal-Wallis test between the levels.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+
+import numpy as np
+import pandas as pd
+from scipy.special import ndtr, ndtri
+
+from qjax.config import ConfigError
+
+# ----------------------------------------------------------------------------- Saltelli design
+
+TWO_PI = 2 * math.pi
+
+
+def _dims(dist, shape) -> int:
+    from qjax.study import sampling as s
+
+    size = int(np.prod(shape)) if shape else 1
+    if isinstance(dist, s.Fixed):
+        return 0
+    if isinstance(dist, (s.Uniform, s.Normal, s.Relative)):
+        return size
+    if isinstance(dist, s.Horizontal):
+        return 1 + (0 if isinstance(dist.magnitude, s.Fixed) else 1)
+    if isinstance(dist, s.Disk):
+        return 2 if dist.dist == "disk" else 3
+    if isinstance(dist, s.Choice):
+        return 1
+    raise ConfigError(f'sampling = "saltelli": a {dist.dist} axis has no continuous distribution; use uniform, normal, relative, horizontal, disk, ball or choice')
+
+
+def _scalar_ppf(dist, u, size_shape):
+    """Inverse CDF of a scalar-or-componentwise distribution at ``u`` (same shape)."""
+    from qjax.study import sampling as s
+
+    if isinstance(dist, s.Uniform):
+        lo, hi = (np.broadcast_to(np.asarray(v, float), size_shape) for v in (dist.low, dist.high))
+        return lo + u * (hi - lo)
+    mean, std = (np.broadcast_to(np.asarray(v, float), size_shape) for v in (dist.mean, dist.std))
+    a = ndtr((np.broadcast_to(np.asarray(dist.low, float), size_shape) - mean) / np.where(std > 0, std, 1)) if dist.low is not None else 0.0
+    b = ndtr((np.broadcast_to(np.asarray(dist.high, float), size_shape) - mean) / np.where(std > 0, std, 1)) if dist.high is not None else 1.0
+    return mean + std * ndtri(np.clip(a + u * (b - a), 1e-16, 1 - 1e-16))
+
+
+def axis_from_unit(dist, shape, base, u: np.ndarray) -> np.ndarray:
+    """Values of one axis from its columns ``u`` (``(rows, dims)``) of the unit cube."""
+    from qjax.study import sampling as s
+
+    rows = u.shape[0]
+    base = np.asarray(base, float)
+    if isinstance(dist, s.Fixed):
+        return np.broadcast_to(np.asarray(dist.value, float), (rows,) + shape).copy()
+    if isinstance(dist, (s.Uniform, s.Normal)):
+        return _scalar_ppf(dist, u.reshape((rows,) + shape), (rows,) + shape)
+    if isinstance(dist, s.Relative):
+        x = u.reshape((rows,) + shape)
+        noise = dist.spread * (2 * x - 1) if dist.spread is not None else dist.std * ndtri(np.clip(x, 1e-16, 1 - 1e-16))
+        return base * (1.0 + noise)
+    if isinstance(dist, s.Horizontal):
+        mag = np.full(rows, float(np.asarray(dist.magnitude.value, float))) if isinstance(dist.magnitude, s.Fixed) else _scalar_ppf(dist.magnitude, u[:, 1], (rows,))
+        out = np.broadcast_to(base, (rows,) + shape).copy()
+        out[:, 0], out[:, 1] = mag * np.cos(TWO_PI * u[:, 0]), mag * np.sin(TWO_PI * u[:, 0])
+        return out
+    if isinstance(dist, s.Disk):
+        out = np.broadcast_to(base, (rows,) + shape).copy()
+        if dist.dist == "disk":
+            r = dist.radius * np.sqrt(u[:, 0])
+            out[:, 0], out[:, 1] = r * np.cos(TWO_PI * u[:, 1]), r * np.sin(TWO_PI * u[:, 1])
+        else:
+            r, z, phi = dist.radius * np.cbrt(u[:, 0]), 1 - 2 * u[:, 1], TWO_PI * u[:, 2]
+            rho = np.sqrt(np.clip(1 - z * z, 0, None))
+            out[:, 0], out[:, 1], out[:, 2] = r * rho * np.cos(phi), r * rho * np.sin(phi), r * z
+        return out
+    vals = np.stack([np.broadcast_to(np.asarray(v, float), shape) for v in dist.values])
+    k = np.minimum((u[:, 0] * len(vals)).astype(int), len(vals) - 1)
+    return vals[k]
+
+
+def problem(axes: dict) -> dict:
+    """SALib's problem for a sweep's axes: one group of unit-cube dimensions per axis."""
+    names, groups = [], []
+    for path, (dist, shape) in axes.items():
+        for j in range(_dims(dist, shape)):
+            names.append(f"{path}[{j}]")
+            groups.append(path)
+    if not names:
+        raise ConfigError('sampling = "saltelli": the sweep has no random axis')
+    return {"num_vars": len(names), "names": names, "bounds": [[0.0, 1.0]] * len(names), "groups": groups}
+
+
+def saltelli_rows(n: int, n_groups: int) -> int:
+    return n * (n_groups + 2)
+
+
+def saltelli_unit(axes: dict, n: int, seed: int) -> np.ndarray:
+    """The whole Saltelli design on the unit cube (first-order and total indices only)."""
+    from SALib.sample import sobol
+
+    if n & (n - 1):
+        raise ConfigError(f'n: sampling = "saltelli" needs a power of two (Sobol\' sequence balance), got {n}')
+    return sobol.sample(problem(axes), n, calc_second_order=False, seed=seed)
+
+
+def saltelli_values(axes: dict, base_of, n: int, seed: int, idx: np.ndarray) -> dict:
+    """Draws ``idx`` of the Saltelli design, mapped through each axis's distribution."""
+    u = saltelli_unit(axes, n, seed)[idx]
+    out, col = {}, 0
+    for path, (dist, shape) in axes.items():
+        d = _dims(dist, shape)
+        out[path] = axis_from_unit(dist, shape, base_of(path), u[:, col : col + d])
+        col += d
+    return out
+
+
+def sobol_indices(axes: dict, y: np.ndarray, seed: int = 0, resamples: int = 500) -> pd.DataFrame:
+    """First-order and total Sobol' indices per axis (with bootstrap 95 % CIs) of outputs ``y``
+    in the order of the Saltelli design."""
+    from SALib.analyze import sobol
+
+    prob = problem(axes)
+    y = np.asarray(y, float)
+    si = sobol.analyze(prob, y, calc_second_order=False, num_resamples=resamples, conf_level=0.95, seed=seed)
+    names = list(dict.fromkeys(prob["groups"]))
+    return pd.DataFrame({"parameter": names, "S1": si["S1"], "S1_ci": si["S1_conf"], "ST": si["ST"], "ST_ci": si["ST_conf"]})
+
+
+# ----------------------------------------------------------------------------- from the table
+
+
+def spearman(table: pd.DataFrame, columns: list[str], metric: str) -> pd.DataFrame:
+    from scipy.stats import spearmanr
+
+    rows = []
+    for ctrl, df in table.groupby("controller", sort=False):
+        y = df[metric].to_numpy(float)
+        for c in columns:
+            x = df[c].to_numpy(float)
+            ok = np.isfinite(x) & np.isfinite(y)
+            if ok.sum() < 3 or np.ptp(x[ok]) == 0 or np.ptp(y[ok]) == 0:
+                continue
+            rho, p = spearmanr(x[ok], y[ok])
+            rows.append({"controller": ctrl, "parameter": c, "spearman": float(rho), "abs_spearman": abs(float(rho)), "p_value": float(p), "n": int(ok.sum())})
+    df = pd.DataFrame(rows, columns=["controller", "parameter", "spearman", "abs_spearman", "p_value", "n"])
+    return df.sort_values(["controller", "abs_spearman"], ascending=[True, False], kind="stable").reset_index(drop=True)
+
+
+def between_levels(table: pd.DataFrame, columns: list[str], metric: str) -> pd.DataFrame:
+    from scipy.stats import kruskal
+
+    rows = []
+    for ctrl, df in table.groupby("controller", sort=False):
+        for c in columns:
+            groups = [g[metric].dropna().to_numpy(float) for _, g in df.groupby(c)]
+            groups = [g for g in groups if g.size]
+            if len(groups) < 2:
+                continue
+            meds = [float(np.median(g)) for g in groups]
+            try:
+                p = float(kruskal(*groups).pvalue)
+            except ValueError:  # all values equal
+                p = 1.0
+            rows.append({"controller": ctrl, "parameter": c, "levels": len(groups), "median_spread": max(meds) - min(meds), "kruskal_p": p})
+    return pd.DataFrame(rows, columns=["controller", "parameter", "levels", "median_spread", "kruskal_p"])
+
+
+# ----------------------------------------------------------------------------- gradients
+
+
+def gradient(sw, controller: str, n: int, metric: str = "ise", checkpoint_every: int = 25) -> pd.DataFrame:
+    """Gradient sensitivity of ``metric`` (a :mod:`qjax.study.worst` surrogate) to every
+    component of every continuous axis, over the sweep's first ``n`` draws (see the module doc)."""
+    import jax
+    import jax.numpy as jnp
+
+    from qjax.controllers import family_of
+    from qjax.sim.rollout import rollout
+    from qjax.study import constraints, sampling, worst
+    from qjax.study import sweep as sweep_mod
+
+    one, _ = worst._one_controller(sw, controller)
+    cont = [p for p, (d, _) in sw.axes.items() if p not in sw.grid_axes and not isinstance(d, (sampling.Fixed, sampling.Choice))]
+    if not cont or n <= 0:
+        return pd.DataFrame(columns=["controller", "parameter", "mean_abs_gradient", "spread", "sensitivity"])
+    cfg = dataclasses.replace(one.sim_config(), controller=family_of(controller), checkpoint_every=checkpoint_every,
+                              soft_tilt=worst.SOFT_TILT_BETA if metric == "peak_tilt" else 0.0)  # fmt: skip
+    idx = np.arange(min(n, sw.n_samples))
+    values, _ = sampling.draw(one, idx)
+    bad = constraints.invalid(one, values, idx.size)[0]
+    host = sweep_mod.params_for(one, values, idx, rejected=bad)
+    batch = jax.tree.map(jnp.asarray, host)
+    xs = {p: jnp.asarray(np.asarray(values[p], float)) for p in cont}
+
+    def total(xs):
+        res = jax.vmap(rollout, in_axes=(0, None))(worst._insert(batch, xs), cfg)
+        v = worst.surrogate(res, cfg, metric)
+        return jnp.sum(jnp.where(jnp.asarray(~bad), v, 0.0))
+
+    g = jax.device_get(jax.jit(jax.grad(total))(xs))
+    rows = []
+    for p in cont:
+        gp = np.asarray(g[p], float)[~bad].reshape(int((~bad).sum()), -1)
+        allv = sampling.draw(sw, np.arange(min(sw.n_samples, 4096)))[0][p]
+        spread = np.asarray(allv, float).reshape(allv.shape[0], -1).std(axis=0)
+        names = sampling.component_names(p, sw.axes[p][1])
+        for j, name in enumerate(names):
+            if spread[j] == 0:
+                continue
+            mag = float(np.mean(np.abs(gp[:, j])))
+            rows.append({"controller": controller, "parameter": name, "mean_abs_gradient": mag, "spread": float(spread[j]), "sensitivity": mag * float(spread[j])})
+    df = pd.DataFrame(rows, columns=["controller", "parameter", "mean_abs_gradient", "spread", "sensitivity"])
+    return df.sort_values("sensitivity", ascending=False, kind="stable").reset_index(drop=True)

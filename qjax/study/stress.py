@@ -1,0 +1,246 @@
+"""``qjax stress``: each controller's failure boundary along one stress axis, with a CI.
+
+Along one axis of a sweep (wind magnitude, CoM radius, turbulence intensity, latency, rotor
+effectiveness ...) the convergence rate is a function of the level; the *boundary* at a
+threshold q (default 50 % and 95 %) is the level where it crosses q. At each level the other
+axes are drawn as the sweep draws them (fresh draws for every level), so the rate is averaged
+over them.
+
+* **Level.** A scalar axis is set to the level. A vector axis keeps its drawn direction and
+  gets the level as its norm (in the x-y plane for ``horizontal`` and ``disk`` axes).
+* **Design.** A first round at ``levels`` evenly spaced levels over ``--range``; then each of
+  ``rounds`` rounds spends its draws at the current estimate of every controller's boundaries
+  (where the rate is most uncertain), so the draws go where the boundary is.
+* **Model.** A probit regression per controller, ``P(converged | level) = Phi(a + b level)``,
+  fitted by maximum likelihood (Newton, scipy for Phi); the boundary is
+  ``(Phi^-1(q) - a) / b``, its 95 % CI the delta method on the inverse Fisher information. A
+  controller that converges at every level (or at none) has its boundary outside the range,
+  said as such. The figure shows the rate at every level with its Wilson band, the fitted
+  curve and the boundaries.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from pathlib import Path
+
+import numpy as np
+from scipy.special import ndtr, ndtri
+
+from qjax.config import ConfigError
+from qjax.controllers import family_of
+from qjax.sim.rollout import OK, NOT_SETTLED, rollout_mixed, summarize
+from qjax.study import constraints, sampling, stats, sweep as sweep_mod
+
+
+def level_values(sw: sampling.Sweep, path: str, values: np.ndarray, level: float) -> np.ndarray:
+    """Draws of ``path`` moved to ``level`` (see the module doc)."""
+    dist, shape = sw.axes[path]
+    v = np.array(values, float)
+    if not shape:
+        return np.full_like(v, level)
+    dims = [0, 1] if isinstance(dist, (sampling.Horizontal,)) or (isinstance(dist, sampling.Disk) and dist.dist == "disk") else list(range(v.shape[1]))
+    part = v[:, dims]
+    n = np.linalg.norm(part, axis=1, keepdims=True)
+    unit = np.where(n > 0, part / np.where(n > 0, n, 1.0), np.eye(len(dims))[0])
+    v[:, dims] = unit * level
+    return v
+
+
+def default_range(sw: sampling.Sweep, path: str) -> tuple[float, float]:
+    from qjax.study.worst import supports
+
+    dist, shape = sw.axes[path]
+    sup = supports(sw).get(path)
+    if sup is not None and sup.kind == "radial":
+        return 0.0, 2.0 * sup.r_hi
+    if sup is not None and not shape:
+        return float(sup.lo), float(sup.hi)
+    if hasattr(dist, "points"):
+        pts = np.asarray([np.linalg.norm(np.asarray(p, float)) for p in dist.points()])
+        return float(pts.min()), float(pts.max())
+    raise ConfigError(f"--range: give the levels to search for {path} (LOW HIGH)")
+
+
+def probit_fit(x: np.ndarray, k: np.ndarray, n: np.ndarray, iters: int = 50):
+    """MLE of ``P = Phi(a + b x)`` from ``k`` of ``n`` at levels ``x``; ``(a, b, cov)`` or None
+    when the data do not pin a crossing down (every rollout converged, or none did)."""
+    if k.sum() == 0 or k.sum() == n.sum():
+        return None
+    theta = np.array([0.0, 0.0])
+    xs = (x - x.mean()) / (x.std() or 1.0)  # fit on a standardised level, map back at the end
+    X = np.stack([np.ones_like(xs), xs], 1)
+    for _ in range(iters):
+        eta = X @ theta
+        p = np.clip(ndtr(eta), 1e-12, 1 - 1e-12)
+        phi = np.exp(-0.5 * eta**2) / math.sqrt(2 * math.pi)
+        w = phi**2 / (p * (1 - p)) * n
+        z = eta + (k - n * p) / (n * np.maximum(phi, 1e-300)) * 1.0
+        try:
+            new = np.linalg.solve(X.T @ (w[:, None] * X), X.T @ (w * z))
+        except np.linalg.LinAlgError:
+            return None
+        if not np.all(np.isfinite(new)) or np.abs(new).max() > 1e6:
+            return None
+        done = np.abs(new - theta).max() < 1e-10
+        theta = new
+        if done:
+            break
+    eta = X @ theta
+    p = np.clip(ndtr(eta), 1e-12, 1 - 1e-12)
+    phi = np.exp(-0.5 * eta**2) / math.sqrt(2 * math.pi)
+    info = X.T @ ((phi**2 / (p * (1 - p)) * n)[:, None] * X)
+    cov_s = np.linalg.inv(info)
+    s, m = (x.std() or 1.0), x.mean()
+    a, b = theta[0] - theta[1] * m / s, theta[1] / s  # back to the level's units
+    jac = np.array([[1.0, -m / s], [0.0, 1.0 / s]])
+    return a, b, jac @ cov_s @ jac.T
+
+
+def boundary(fit, q: float, z: float = stats.Z95) -> dict:
+    a, b, cov = fit
+    if b == 0:
+        return {"level": math.nan, "ci_low": math.nan, "ci_high": math.nan}
+    c = float(ndtri(q))
+    lev = (c - a) / b
+    g = np.array([-1.0 / b, -(c - a) / b**2])
+    se = float(math.sqrt(max(g @ cov @ g, 0.0)))
+    return {"level": lev, "se": se, "ci_low": lev - z * se, "ci_high": lev + z * se}
+
+
+def _converged(sw, res, cfg) -> np.ndarray:
+    s = summarize(res, cfg)
+    status = np.asarray(s["status"])
+    if sw.spec.criterion == "bounded":
+        return np.isin(status, [OK, NOT_SETTLED]) & (np.asarray(s["final_window_max_m"]) <= cfg.settle_tol)
+    return status == OK
+
+
+def stress(sw: sampling.Sweep, axis: str, low: float | None = None, high: float | None = None, levels: int = 8, n: int = 32,
+           rounds: int = 2, thresholds=(0.5, 0.95), log=print) -> dict:  # fmt: skip
+    path = sampling.canonical(axis)
+    if path not in sw.axes:
+        raise ConfigError(f"--axis: {axis!r} is not an axis of this sweep; allowed: {', '.join(sw.axes)}")
+    if levels < 2 or n < 1 or rounds < 0:
+        raise ConfigError(f"--levels must be >= 2, --n >= 1 and --rounds >= 0 (got {levels}, {n}, {rounds})")
+    for q in thresholds:
+        if not 0 < q < 1:
+            raise ConfigError(f"--threshold: must be in (0, 1), got {q}")
+    lo, hi = default_range(sw, path) if low is None or high is None else (low, high)
+    if not (math.isfinite(lo) and math.isfinite(hi) and lo < hi):
+        raise ConfigError(f"--range: needs LOW < HIGH, both finite, got {lo}, {hi}")
+    controllers = list(sw.spec.controllers)
+    cfg = sw.sim_config()
+    rows: dict[str, list] = {c: [] for c in controllers}  # (level, converged) per rollout
+    counter = [0]
+
+    def run_level(level: float):
+        idx = np.arange(counter[0], counter[0] + n)
+        counter[0] += n
+        values, _ = sampling.draw(sw, idx)
+        values[path] = level_values(sw, path, values[path], level)
+        bad = constraints.invalid(sw, values, n)[0]
+        host = sweep_mod.params_for(sw, values, idx, rejected=bad)
+        res = rollout_mixed(host, cfg, sweep_mod.row_families(controllers, n))
+        conv = _converged(sw, res, cfg).reshape(n, len(controllers))
+        for j, c in enumerate(controllers):
+            rows[c].extend((level, bool(v)) for v in conv[~bad, j])
+
+    def fits():
+        out = {}
+        for c in controllers:
+            lv = np.array([r[0] for r in rows[c]])
+            cv = np.array([r[1] for r in rows[c]])
+            u = np.unique(lv)
+            k = np.array([cv[lv == x].sum() for x in u])
+            m = np.array([(lv == x).sum() for x in u])
+            out[c] = (u, k, m, probit_fit(u, k, m))
+        return out
+
+    for level in np.linspace(lo, hi, levels):
+        run_level(float(level))
+    for r in range(rounds):
+        f = fits()
+        targets = set()
+        for c, (_, _, _, fit) in f.items():
+            if fit is None:
+                continue
+            for q in thresholds:
+                b = boundary(fit, q)["level"]
+                if math.isfinite(b):
+                    targets.add(float(np.clip(b, lo, hi)))
+        for level in sorted(targets):
+            run_level(level)
+        log(f"stress: round {r + 1}: {len(targets)} levels at the boundaries, {counter[0]} draws so far")
+    f = fits()
+    result = {"axis": path, "range": [lo, hi], "thresholds": list(thresholds), "draws": counter[0], "controllers": {}}
+    for c, (u, k, m, fit) in f.items():
+        entry = {"levels": [{"level": float(x), "n": int(mm), "converged": int(kk), "rate": kk / mm,
+                             "wilson": list(stats.wilson(int(kk), int(mm)))} for x, kk, mm in zip(u, k, m)]}  # fmt: skip
+        if fit is None:
+            allk = sum(int(kk) for kk in k) == sum(int(mm) for mm in m)
+            entry["boundaries"] = {str(q): {"level": None, "note": f"converged at every level up to {hi:g}" if allk else f"converged at no level from {lo:g}"}
+                                   for q in thresholds}  # fmt: skip
+        else:
+            entry["probit"] = {"a": fit[0], "b": fit[1]}
+            entry["boundaries"] = {}
+            for q in thresholds:
+                bd = boundary(fit, q)
+                bd["inside_range"] = bool(lo <= bd["level"] <= hi)
+                if not bd["inside_range"]:
+                    bd["note"] = f"outside the searched range [{lo:g}, {hi:g}]: the fit extrapolates to {bd['level']:.4g}"
+                entry["boundaries"][str(q)] = bd
+        result["controllers"][c] = entry
+    return result
+
+
+def figure(result: dict, path: Path) -> str:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from qjax.study.figures import color_of, linestyle_of, save
+    from qjax.study.report import axis_label
+
+    fig, ax = plt.subplots(figsize=(8, 4.5))
+    lo, hi = result["range"]
+    grid = np.linspace(lo, hi, 200)
+    for i, (c, e) in enumerate(result["controllers"].items()):
+        col, ls = color_of(c, i), linestyle_of(c, i)
+        x = np.array([v["level"] for v in e["levels"]])
+        rate = np.array([v["rate"] for v in e["levels"]])
+        w = np.array([v["wilson"] for v in e["levels"]])
+        ax.errorbar(x, rate, yerr=np.clip([rate - w[:, 0], w[:, 1] - rate], 0, None), fmt="o", ms=4, capsize=2, color=col,
+                    label=f"{c}: rate per level (95 % Wilson)")  # fmt: skip
+        if "probit" in e:
+            ax.plot(grid, ndtr(e["probit"]["a"] + e["probit"]["b"] * grid), color=col, ls=ls, label=f"{c}: probit fit")
+            for q, bd in e["boundaries"].items():
+                if bd.get("level") is not None and math.isfinite(bd["level"]) and bd.get("inside_range", True):
+                    ax.errorbar([bd["level"]], [float(q)], xerr=[[bd["level"] - bd["ci_low"]], [bd["ci_high"] - bd["level"]]],
+                                fmt="D", ms=6, capsize=4, color=col, mfc="white")  # fmt: skip
+    for q in result["thresholds"]:
+        ax.axhline(q, color="gray", lw=0.8, ls=":")
+    ax.set(xlabel=f"stress level: {axis_label(result['axis'])}", ylabel="convergence rate", ylim=(-0.03, 1.03),
+           title="Failure boundary (diamonds: boundary level at each threshold, 95 % CI)")  # fmt: skip
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=7)
+    return save(fig, path).name
+
+
+def run(sweep_path: str, axis: str, out_dir: str, low=None, high=None, levels: int = 8, n: int = 32, rounds: int = 2,
+        thresholds=(0.5, 0.95), log=print) -> dict:  # fmt: skip
+    import pandas as pd
+
+    from qjax.study import storage
+
+    out = storage.check_writable(out_dir)
+    sw = sampling.load(sweep_path)
+    result = stress(sw, axis, low, high, levels, n, rounds, thresholds, log=log)
+    result["figure"] = figure(result, out / "stress.png")
+    storage.write_json(result, out / "stress.json")
+    flat = [{"controller": c, **{k: v for k, v in lv.items() if k != "wilson"}, "wilson_low": lv["wilson"][0], "wilson_high": lv["wilson"][1]}
+            for c, e in result["controllers"].items() for lv in e["levels"]]  # fmt: skip
+    storage.write_atomic(out / "stress.csv", lambda tmp: pd.DataFrame(flat).to_csv(tmp, index=False))
+    return result

@@ -1,0 +1,369 @@
+"""``qjax worst``: the worst case inside a sweep's supports, by projected gradient ascent.
+
+Monte-Carlo finds typical behaviour; the worst case inside a bound is a maximisation. The
+search:
+
+1. **Supports.** Every random axis of the sweep becomes a set the search stays in, by
+   projection: ``uniform`` a box, ``normal`` the box ``mean +- k sigma`` (cut by its truncation),
+   ``relative`` the box ``base (1 +- spread)`` (or ``+- k std``), ``horizontal`` the annulus of
+   its magnitude in the x-y plane, ``disk`` / ``ball`` the disk / ball of its radius. Grid, list,
+   choice and fixed axes are *held* at each start's values (the Monte-Carlo phase visits their
+   values); so are the keys of stochastic scenarios (turbulence, sensor noise): each start keeps
+   its draw's key, and the Monte-Carlo phase is the search over keys.
+2. **Starts.** A Monte-Carlo phase (a quarter of the budget) ranks the sweep's own draws by the
+   metric; the worst ``starts`` of them start the ascent.
+3. **Ascent.** Adam (optax) on the coordinates scaled by each support's half-width, ascending a
+   smooth surrogate of the metric through ``jax.value_and_grad`` of the whole rollout (scan
+   checkpointed), projected back onto the supports after every step.
+4. **Budget**, counted in rollouts: a forward rollout is 1, a gradient costs its *measured*
+   time relative to a forward pass of the same batch (both compiled, timed on the same batch).
+   The same budget spent on plain Monte-Carlo (the sweep's first ``budget`` draws) is reported
+   beside it.
+
+Surrogates: ``final_position_error`` and ``ise`` are smooth already; ``final_window_rms`` is
+``sqrt(window ISE / window)``; ``peak_tilt`` is a streaming log-sum-exp of ``beta (1 - cos tilt)``
+(``SimConfig.soft_tilt``). The result always carries the *true* metric of the point found.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+import time
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from qjax.config import ConfigError
+from qjax.controllers import family_of
+from qjax.sim.rollout import rollout, soft_peak_tilt_deg, summarize
+from qjax.study import constraints, sampling, sweep as sweep_mod
+
+# metric -> (column of the results table, what it needs)
+METRICS = {
+    "final_position_error": "final_position_error_m",
+    "ise": "ise_position",
+    "final_window_rms": "final_window_rms_m",
+    "peak_tilt": "peak_tilt_deg",
+}
+NOT_DIFFERENTIABLE = {
+    "settling_time": "a last-exit time (piecewise constant in the parameters)",
+    "converged": "a pass/fail outcome", "status": "a pass/fail outcome",
+    "recovery_time": "a last-exit time", "final_window_max": "a maximum (use final_window_rms)",
+    "final_window_p95": "a sampled quantile (use final_window_rms)", "clipped_fraction": "a count of steps",
+}  # fmt: skip
+SOFT_TILT_BETA = 200.0
+
+
+def check_metric(metric: str) -> str:
+    if metric in METRICS:
+        return metric
+    why = NOT_DIFFERENTIABLE.get(metric.removesuffix("_s").removesuffix("_m"))
+    head = f"--metric: {metric!r} is not differentiable ({why})" if why else f"--metric: unknown {metric!r}"
+    raise ConfigError(f"{head}; allowed: {', '.join(METRICS)}")
+
+
+def surrogate(res, cfg, metric: str):
+    m = res.metrics
+    if metric == "final_position_error":
+        return res.final_position_error
+    if metric == "ise":
+        return m.ise_position
+    if metric == "final_window_rms":
+        return jnp.sqrt(m.window_sq / (cfg.window_steps * cfg.dt))
+    return soft_peak_tilt_deg(m, cfg)
+
+
+# ----------------------------------------------------------------------------- supports
+
+
+@dataclasses.dataclass
+class Support:
+    """Where one axis may go: ``kind`` box (``lo``..``hi`` per component), ``radial`` (the
+    norm of components ``dims`` within ``r_lo``..``r_hi``, the rest at ``base``)."""
+
+    path: str
+    kind: str
+    scale: np.ndarray
+    lo: np.ndarray | None = None
+    hi: np.ndarray | None = None
+    dims: tuple = ()
+    r_lo: float = 0.0
+    r_hi: float = 0.0
+    base: np.ndarray | None = None
+
+    def project(self, x: np.ndarray) -> np.ndarray:
+        x = np.array(x, float)
+        if self.kind == "box":
+            return np.clip(x, self.lo, self.hi)
+        d = list(self.dims)
+        v = x[..., d]
+        n = np.linalg.norm(v, axis=-1, keepdims=True)
+        target = np.clip(n, self.r_lo, self.r_hi)
+        safe = np.where(n > 0, n, 1.0)
+        v = np.where(n > 0, v * target / safe, np.eye(len(d))[0] * target)
+        out = np.broadcast_to(self.base, x.shape).copy()
+        out[..., d] = v
+        return out
+
+
+def _interval(dist, sigmas: float):
+    if isinstance(dist, sampling.Fixed):
+        v = float(np.asarray(dist.value, float))
+        return v, v
+    if isinstance(dist, sampling.Uniform):
+        return float(np.asarray(dist.low, float)), float(np.asarray(dist.high, float))
+    lo, hi = float(dist.mean) - sigmas * float(dist.std), float(dist.mean) + sigmas * float(dist.std)
+    return max(lo, dist.low if dist.low is not None else -math.inf), min(hi, dist.high if dist.high is not None else math.inf)
+
+
+def supports(sw: sampling.Sweep, sigmas: float = 3.0) -> dict[str, Support]:
+    """The search set of every continuous random axis of a sweep (held axes are left out)."""
+    out = {}
+    for path, (dist, shape) in sw.axes.items():
+        base = np.asarray(sampling.get_path(sw.base_params, path), float)
+        if path in sw.grid_axes or isinstance(dist, (sampling.Fixed, sampling.Choice)):
+            continue
+        if isinstance(dist, sampling.Uniform):
+            lo, hi = (np.broadcast_to(np.asarray(v, float), shape).astype(float) for v in (dist.low, dist.high))
+        elif isinstance(dist, sampling.Normal):
+            mean, std = (np.broadcast_to(np.asarray(v, float), shape) for v in (dist.mean, dist.std))
+            lo, hi = mean - sigmas * std, mean + sigmas * std
+            if dist.low is not None:
+                lo = np.maximum(lo, np.broadcast_to(np.asarray(dist.low, float), shape))
+            if dist.high is not None:
+                hi = np.minimum(hi, np.broadcast_to(np.asarray(dist.high, float), shape))
+        elif isinstance(dist, sampling.Relative):
+            k = dist.spread if dist.spread is not None else sigmas * dist.std
+            a, b = base * (1 - k), base * (1 + k)
+            lo, hi = np.minimum(a, b), np.maximum(a, b)
+        elif isinstance(dist, sampling.Horizontal):
+            r_lo, r_hi = _interval(dist.magnitude, sigmas)
+            r_lo = max(r_lo, 0.0)
+            out[path] = Support(path, "radial", np.full(shape, max(r_hi, 1e-12)), dims=(0, 1), r_lo=r_lo, r_hi=r_hi, base=base)
+            continue
+        elif isinstance(dist, sampling.Disk):
+            dims = (0, 1) if dist.dist == "disk" else (0, 1, 2)
+            out[path] = Support(path, "radial", np.full(shape, dist.radius), dims=dims, r_lo=0.0, r_hi=dist.radius,
+                                base=np.where(np.isin(np.arange(base.size), dims).reshape(base.shape), 0.0, base))  # fmt: skip
+            continue
+        else:
+            continue
+        scale = np.maximum((hi - lo) / 2, 1e-12)
+        if np.all(hi - lo <= 0):
+            continue
+        out[path] = Support(path, "box", scale, lo=lo, hi=hi)
+    return out
+
+
+# ----------------------------------------------------------------------------- search
+
+
+def _insert(batch, xs: dict):
+    def leaf(keypath, x):
+        name = ".".join(k.name for k in keypath)
+        return xs[name].astype(x.dtype) if name in xs else x
+
+    return jax.tree_util.tree_map_with_path(leaf, batch)
+
+
+def _one_controller(sw: sampling.Sweep, controller: str | None) -> tuple[sampling.Sweep, str]:
+    names = list(sw.spec.controllers)
+    c = controller or names[0]
+    if c not in names:
+        raise ConfigError(f"--controller: {c!r} is not in this sweep; allowed: {', '.join(names)}")
+    return sampling.Sweep(sw.spec.model_copy(update={"controllers": (c,)}), sw.run, sw.source, sw.text), c
+
+
+def _batch(sw, idx):
+    values, _ = sampling.draw(sw, idx)
+    bad = constraints.invalid(sw, values, idx.size)[0]
+    return values, sweep_mod.params_for(sw, values, idx, rejected=bad), bad
+
+
+def search(sw: sampling.Sweep, metric: str = "final_position_error", budget: int = 1024, controller: str | None = None,
+           starts: int = 4, sigmas: float = 3.0, learning_rate: float = 0.25, checkpoint_every: int = 25, log=print) -> dict:  # fmt: skip
+    """Projected gradient ascent of ``metric`` over the supports of ``sw`` (see the module doc)."""
+    metric = check_metric(metric)
+    if not isinstance(budget, int) or budget <= 0:
+        raise ConfigError(f"--budget: must be a positive number of rollouts, got {budget}")
+    sw, controller = _one_controller(sw, controller)
+    cfg = dataclasses.replace(sw.sim_config(), controller=family_of(controller), checkpoint_every=checkpoint_every,
+                              soft_tilt=SOFT_TILT_BETA if metric == "peak_tilt" else 0.0)  # fmt: skip
+    if metric == "final_window_rms" and cfg.window_steps <= 0:
+        raise ConfigError("--metric final_window_rms: the sweep has no final window; set final_window in the sweep file")
+    sup = supports(sw, sigmas)
+    if not sup:
+        raise ConfigError(f"{sw.source}: no continuous axis to search (grid, choice and fixed axes are held)")
+    column = METRICS[metric]
+    import optax
+
+    def forward(batch):
+        res = jax.vmap(rollout, in_axes=(0, None))(batch, cfg)
+        return surrogate(res, cfg, metric), summarize(res, cfg)[column]
+
+    fwd = jax.jit(forward)
+
+    # 1. Monte-Carlo phase: the sweep's first draws, the worst become the starts
+    starts = max(1, min(starts, budget))
+    n_mc = max(starts, budget // 4)
+    idx = np.arange(n_mc)
+    values, host, bad = _batch(sw, idx)
+    sur_mc, true_mc = (np.asarray(v, float) for v in fwd(jax.tree.map(jnp.asarray, host)))
+    sur_mc[bad] = -np.inf
+    order = np.argsort(-np.nan_to_num(sur_mc, nan=-np.inf), kind="stable")[:starts]
+    sel = idx[order]
+    x0 = {p: np.asarray(values[p], float)[order] for p in sup}
+    start_batch = jax.tree.map(lambda a: jnp.asarray(np.asarray(a)[order]), host)
+
+    # 2. the gradient's cost relative to a forward pass, measured on the starts' batch
+    scales = {p: jnp.asarray(s.scale) for p, s in sup.items()}
+
+    def objective(u, batch):
+        vals, true = forward(_insert(batch, {p: u[p] * scales[p] for p in u}))
+        return jnp.sum(vals), (vals, true)
+
+    vg = jax.jit(jax.value_and_grad(objective, has_aux=True))
+    u = {p: jnp.asarray(x0[p] / sup[p].scale) for p in sup}
+    fwd_s = jax.jit(lambda b: forward(b))
+    jax.block_until_ready(fwd_s(start_batch))
+    jax.block_until_ready(vg(u, start_batch))
+    t0 = time.perf_counter()
+    jax.block_until_ready(fwd_s(start_batch))
+    t_fwd = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    jax.block_until_ready(vg(u, start_batch))
+    t_grad = time.perf_counter() - t0
+    ratio = max(1.0, t_grad / max(t_fwd, 1e-9))
+    step_cost = starts * ratio
+    iterations = int((budget - n_mc - starts) // step_cost)  # the last `starts`: evaluating the end points
+    if iterations < 1:
+        raise ConfigError(f"--budget: {budget} rollouts leave no gradient step ({n_mc} Monte-Carlo, {step_cost:.1f} per step of "
+                          f"{starts} starts); use at least {int(math.ceil(n_mc + starts + step_cost))}")  # fmt: skip
+    log(f"worst: {metric} of {controller}, budget {budget} rollouts: {n_mc} Monte-Carlo, then {iterations} steps of {starts} starts "
+        f"(a gradient costs {ratio:.1f} rollouts, measured)")  # fmt: skip
+
+    # 3. ascent
+    opt = optax.adam(learning_rate)
+    state = opt.init(u)
+    history = [{"used": n_mc, "best": float(np.nanmax(true_mc[~bad])) if (~bad).any() else math.nan}]
+    best_true, best_x = -math.inf, None
+    for it in range(iterations):
+        (_, (vals, true)), g = vg(u, start_batch)
+        true = np.asarray(true, float)
+        if np.isfinite(true).any() and np.nanmax(true) > best_true:
+            j = int(np.nanargmax(true))
+            best_true, best_x = float(true[j]), ({p: np.asarray(u[p][j] * scales[p]) for p in u}, j)
+        g = jax.tree.map(lambda a: -jnp.nan_to_num(a), g)  # ascent
+        upd, state = opt.update(g, state, u)
+        u = optax.apply_updates(u, upd)
+        u = {p: jnp.asarray(sup[p].project(np.asarray(u[p]) * sup[p].scale) / sup[p].scale) for p in u}
+        history.append({"used": n_mc + (it + 1) * step_cost, "best": max(best_true, history[0]["best"])})
+    _, (vals, true) = objective(u, start_batch)  # the end points
+    true = np.asarray(true, float)
+    if np.isfinite(true).any() and np.nanmax(true) > best_true:
+        j = int(np.nanargmax(true))
+        best_true, best_x = float(true[j]), ({p: np.asarray(u[p][j] * scales[p]) for p in u}, j)
+    used = n_mc + iterations * step_cost + starts
+
+    # the same budget on plain Monte-Carlo
+    mc = monte_carlo(sw, cfg, column, budget)
+    mc_best = int(np.nanargmax(true_mc)) if np.isfinite(true_mc).any() else 0
+    if best_x is None or (np.isfinite(true_mc).any() and true_mc[mc_best] > best_true):
+        point = {p: np.asarray(values[p][mc_best], float) for p in sup}
+        sample, best_true, source = int(idx[mc_best]), float(true_mc[mc_best]), "monte-carlo phase"
+    else:
+        point, j = best_x
+        sample, source = int(sel[j]), "gradient ascent"
+    held = {p: np.asarray(values[p][list(idx).index(sample)], float).tolist() for p in sw.axes if p not in sup}
+    return {
+        "metric": metric, "column": column, "controller": controller, "value": best_true, "found_by": source,
+        "params": {p: np.asarray(v, float).tolist() for p, v in point.items()}, "held": held, "start_sample": sample,
+        "budget": budget, "used": used, "monte_carlo_phase": n_mc, "starts": starts, "iterations": iterations,
+        "gradient_cost_rollouts": ratio, "sigmas": sigmas, "history": history, "monte_carlo_same_budget": mc,
+        "replay": replay_command(sw, controller, {**held, **{p: np.asarray(v).tolist() for p, v in point.items()}}, sample),
+    }  # fmt: skip
+
+
+def monte_carlo(sw: sampling.Sweep, cfg, column: str, n: int, chunk: int = 4096) -> dict:
+    """The largest true ``column`` over the sweep's first ``n`` draws, and the running maximum."""
+    run = jax.jit(lambda b: summarize(jax.vmap(rollout, in_axes=(0, None))(b, cfg), cfg)[column])
+    vals = []
+    for s in range(0, n, chunk):
+        idx = np.arange(s, min(n, s + chunk))
+        _, host, bad = _batch(sw, idx)
+        v = np.asarray(run(jax.tree.map(jnp.asarray, host)), float)
+        v[bad] = np.nan
+        vals.append(v)
+    v = np.concatenate(vals)
+    running = np.fmax.accumulate(np.nan_to_num(v, nan=-np.inf))
+    j = int(np.nanargmax(v)) if np.isfinite(v).any() else 0
+    return {"n": n, "max": float(v[j]), "sample": j, "running_max": running.tolist()}
+
+
+def _toml(v) -> str:
+    if isinstance(v, list):
+        return "[" + ",".join(_toml(x) for x in v) + "]"
+    if isinstance(v, str):
+        return json.dumps(v)
+    if isinstance(v, bool):
+        return "true" if v else "false"
+    return repr(float(v)) if math.isfinite(float(v)) else ("inf" if v > 0 else "-inf")
+
+
+def replay_command(sw: sampling.Sweep, controller: str, point: dict, sample: int) -> str:
+    """``qjax run`` of the point found: the sweep's base config, its ``set`` and sim overrides,
+    the point's values, and the noise key of its start (seed, sample)."""
+    import shlex
+
+    base = sampling.resolve(sw.spec.base, sw.source)
+    sets = [f"{k}={_toml(v)}" for k, v in sw.spec.set.items()]
+    sets += [f"sim.horizon={sw.run.sim.horizon!r}", f"sim.settle_tol={sw.run.sim.settle_tol!r}", f"sim.final_window={sw.run.sim.final_window!r}",
+             f"sim.controllers={_toml([controller])}", f"sim.seed={sw.spec.seed}", f"sim.noise_sample={sample}"]  # fmt: skip
+    for p, v in point.items():
+        key = p.replace("controller.gains.", "gains.", 1)
+        sets.append(f"{key}={_toml(np.asarray(v, float).tolist())}")
+    return "qjax run " + shlex.quote(str(base)) + "".join(f" --set {shlex.quote(s)}" for s in sets)
+
+
+def figure(result: dict, path: Path) -> str:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from qjax.study.figures import save
+
+    fig, ax = plt.subplots(figsize=(7, 4))
+    mc = np.asarray(result["monte_carlo_same_budget"]["running_max"])
+    ax.plot(np.arange(1, mc.size + 1), mc, color="#D55E00", ls="--", label="plain Monte-Carlo: running maximum")
+    h = result["history"]
+    ax.plot([e["used"] for e in h], [e["best"] for e in h], color="#0072B2", marker="o", ms=3,
+            label=f"Monte-Carlo phase, then projected gradient ascent ({result['starts']} starts)")  # fmt: skip
+    ax.axhline(result["value"], color="gray", lw=1, ls=":", label=f"found: {result['value']:.4g}")
+    ax.set(xlabel="budget used [rollouts; a gradient counted at its measured cost]", ylabel=f"worst {result['column']}",
+           title=f"Worst case of {result['controller']}: gradient search vs Monte-Carlo")  # fmt: skip
+    ax.set_xscale("log")
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=8)
+    return save(fig, path).name
+
+
+def run(sweep_path: str, out_dir: str, metric: str = "final_position_error", budget: int = 1024, controller: str | None = None,
+        starts: int = 4, log=print) -> dict:  # fmt: skip
+    from qjax.study import report, storage
+
+    check_metric(metric)
+    if budget <= 0:
+        raise ConfigError(f"--budget: must be a positive number of rollouts, got {budget}")
+    out = storage.check_writable(out_dir)
+    sw = sampling.load(sweep_path)
+    result = search(sw, metric, budget, controller, starts=starts, log=log)
+    result["figure"] = figure(result, out / "worst.png")
+    storage.write_json(result, out / "worst.json")
+    if (out / "results.parquet").is_file() and (out / "manifest.json").is_file():
+        report.build(out)
+    return result
