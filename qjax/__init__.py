@@ -103,3 +103,34 @@ def use_cpu_devices(n: int | None = None) -> None:
         jax.config.update("jax_num_cpu_devices", n)
     except RuntimeError:
         pass
+
+
+def use_distributed(coordinator: str | None = None, num_processes: int | None = None, process_id: int | None = None,
+                    heartbeat_timeout_s: int = 10) -> bool:  # fmt: skip
+    """Join a multi-process JAX run (``jax.distributed``) before anything touches a device.
+
+    With flags: ``coordinator = "HOST:PORT"``, ``num_processes``, ``process_id``. Without them,
+    under SLURM with more than one task (``SLURM_NTASKS > 1``), ``jax.distributed.initialize()``
+    reads them from the environment. CPU processes use gloo collectives. A process that dies is
+    noticed by the others within ``heartbeat_timeout_s`` (they then stop with an error, and the
+    chunks already written stay: ``--resume`` finishes the folder). Returns whether it joined."""
+    import os
+
+    import jax
+
+    from qjax.config import ConfigError
+
+    flags = (coordinator, num_processes, process_id)
+    if all(f is None for f in flags):
+        if int(os.environ.get("SLURM_NTASKS", "1")) <= 1:
+            return False
+        kwargs = {}
+    elif any(f is None for f in flags):
+        raise ConfigError("--coordinator, --num-processes and --process-id go together")
+    else:
+        if num_processes < 1 or not 0 <= process_id < num_processes:
+            raise ConfigError(f"--process-id: must be in [0, {num_processes - 1}], got {process_id}")
+        kwargs = {"coordinator_address": coordinator, "num_processes": num_processes, "process_id": process_id}
+    jax.config.update("jax_cpu_collectives_implementation", "gloo")
+    jax.distributed.initialize(**kwargs, heartbeat_timeout_seconds=heartbeat_timeout_s, shutdown_timeout_seconds=heartbeat_timeout_s)
+    return True

@@ -94,6 +94,38 @@ def controllers(names=tuple(CONTROLLERS), n: int = 4096, horizon: float = 2.0, r
     return out
 
 
+def segment_overhead(n: int = 4096, horizon: float = 10.0, rounds: int = 5, log=print) -> dict:
+    """The cost of the progress segments: the same N-rollout batch as one compiled call and as
+    the host loop over scan segments of ``qjax sweep`` (both AOT-compiled first), timed in
+    ``rounds`` interleaved rounds; medians and their ratio, measured in one run."""
+    from qjax.sim.rollout import rollout_segmented, segments
+
+    config.set_precision("float32")
+    nd = len(jax.devices())
+    sw = _sweep("float32", horizon)
+    prep = prepare(sw, min(n, sweep.MAX_ROWS_PER_DEVICE * nd), nd)
+    batch, cfg = prep["batches"][0], prep["cfg"]
+    cache: dict = {}
+    sharding = sweep._sharding(nd)
+    jax.block_until_ready(rollout_segmented(batch, cfg, compiled=cache, sharding=sharding).status)  # compile + warm
+    whole, seg = [], []
+    for r in range(rounds):
+        for which in (("whole", "segmented") if r % 2 == 0 else ("segmented", "whole")):
+            t0 = time.perf_counter()
+            if which == "whole":
+                jax.block_until_ready(prep["compiled"](batch))
+                whole.append(time.perf_counter() - t0)
+            else:
+                jax.block_until_ready(rollout_segmented(batch, cfg, on_segment=lambda *_: None, compiled=cache, sharding=sharding).status)
+                seg.append(time.perf_counter() - t0)
+    w, s_ = float(np.median(whole)), float(np.median(seg))
+    out = {"n": prep["per_call"], "horizon_s": horizon, "segments": len(segments(cfg)), "whole_s": w, "segmented_s": s_, "overhead": s_ / w - 1,
+           "whole_all": whole, "segmented_all": seg}  # fmt: skip
+    log(f"segments: N={out['n']} float32, {horizon:g} s in {out['segments']} segments: one call {w:.3f} s, segmented {s_:.3f} s "
+        f"(median of {rounds}): overhead {100 * out['overhead']:+.1f} %")  # fmt: skip
+    return out
+
+
 def _sweep(dtype: str, horizon: float, controller: str = "adaptive") -> sampling.Sweep:
     """The main job's distributions (sweeps/wind_com.toml), one controller, fixed seed."""
     path = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), "sweeps", "wind_com.toml")

@@ -46,8 +46,34 @@ def _print_run(run) -> None:
         )
 
 
+def _supervise(argv: list[str], out: str, sweep_file: str) -> int:
+    """Run a multi-process sweep process as a child and translate its death by a lost peer
+    (JAX aborts the survivors once a peer misses its heartbeats) into one clear line."""
+    import os
+    import subprocess
+
+    proc = subprocess.Popen([sys.executable, "-m", "qjax", *argv], env={**os.environ, "QJAX_SUPERVISED": "1"}, stderr=subprocess.PIPE, text=True)
+    _, err = proc.communicate()
+    if proc.returncode == 0:
+        sys.stderr.write("".join(line for line in err.splitlines(True) if not line.startswith("[Gloo]")))
+        return 0
+    lost = "heartbeat timeout" in err or "Barrier failed" in err or "Shutdown barrier" in err
+    kept = len(list((Path(out) / "chunks").glob("chunk-*.parquet"))) if (Path(out) / "chunks").is_dir() else 0
+    if lost:
+        print(f"qjax: error: another process of this multi-process run stopped (it missed its heartbeats); {kept} finished chunks "
+              f"are kept in {out}; finish with one process: qjax sweep {sweep_file} --out {out} --resume", file=sys.stderr)  # fmt: skip
+        return 1
+    sys.stderr.write(err)
+    return proc.returncode if proc.returncode > 0 else 1
+
+
 def _sweep(args) -> int:
-    if args.devices != 1:
+    import os
+
+    if args.coordinator is not None and os.environ.get("QJAX_SUPERVISED") != "1":
+        return _supervise(sys.argv[1:] if args.argv is None else args.argv, args.out, args.sweep)
+    distributed = qjax.use_distributed(args.coordinator, args.num_processes, args.process_id)
+    if args.devices != 1 and not distributed:
         qjax.use_cpu_devices(args.devices or None)
     from qjax.study import sampling, sweep
 
@@ -59,15 +85,23 @@ def _sweep(args) -> int:
     if args.max_n is not None and args.max_n < 1:
         raise qjax.ConfigError(f"--max-n: must be >= 1, got {args.max_n}")
     n = args.max_n if args.max_n is not None else args.n
-    sw = sampling.load(args.sweep, {"n": n, "seed": args.seed, "horizon": args.horizon}, args.override or [])
+    over = {"n": n, "seed": args.seed, "horizon": args.horizon}
+    if args.chunk_size is not None:
+        over["chunk_size"] = args.chunk_size
+    sw = sampling.load(args.sweep, over, args.override or [])
     out = Path(args.out)
-    res = sweep.run(sw, out, resume=args.resume, quiet=args.quiet, shard=shard, until_half_width=args.until_half_width)
+    if args.metric is not None and args.until_half_width is None:
+        raise qjax.ConfigError("--metric: only with --until-half-width (the rule then follows that metric's median)")
+    res = sweep.run(sw, out, resume=args.resume, quiet=args.quiet, shard=shard, until_half_width=args.until_half_width, until_metric=args.metric)
     m = res.manifest
     if m.get("sequential"):
         q = m["sequential"]
         state = f"stopped at n = {q['n_used']}" if q["stopped"] else f"reached --max-n = {q['max_n']} before the half-width"
-        print(f"--until-half-width {q['half_width']}: {state}; " + ", ".join(
-            f"{c} {v['converged']}/{v['n']} in [{v['interval'][0]:.4f}, {v['interval'][1]:.4f}]" for c, v in q["controllers"].items()))
+        if q.get("metric"):
+            parts = [f"{c} median {q['metric']} {v['median']:.4g} in [{v['median_interval'][0]:.4g}, {v['median_interval'][1]:.4g}]" for c, v in q["controllers"].items()]
+        else:
+            parts = [f"{c} {v['converged']}/{v['n']} in [{v['interval'][0]:.4f}, {v['interval'][1]:.4f}]" for c, v in q["controllers"].items()]
+        print(f"--until-half-width {q['half_width']}: {state}; " + ", ".join(parts))
     if shard is not None and not m.get("complete"):
         print(f"shard {shard[0]}/{shard[1]}: its chunks are in {out / 'chunks'}; the last shard to finish merges (or: qjax report {out})")
         return 0
@@ -167,6 +201,10 @@ def _plan(args) -> int:
             print(f"{row.controller}: rate {row.rate:.4g} ({crit}, n = {row.n}) -> {needed(row.rate)} draws for a 95 % half-width of {args.half_width:g}")
         return 0
     print(f"{needed(args.p)} draws per controller for a 95 % interval of half-width {args.half_width:g} around p = {args.p:g}")
+    if args.sequential:
+        n = stats.sequential_stop_n(args.half_width, args.p)
+        print(f"--until-half-width {args.half_width:g}: stops at a median of {n:.0f} draws at p = {args.p:g} "
+              "(2000 simulated runs, checked every 64 draws; the time-uniform band costs draws, and is valid under peeking)")  # fmt: skip
     return 0
 
 
@@ -187,8 +225,10 @@ def _bench(args) -> int:
         from qjax.study import storage
 
         storage.check_writable(Path(args.json).parent or Path("."), "--json")
-    if args.scenario or args.controllers:
-        if args.scenario:
+    if args.scenario or args.controllers or args.segments:
+        if args.segments:
+            report = {"segments": bench.segment_overhead(horizon=args.horizon or 10.0)}
+        elif args.scenario:
             report = {"scenarios": bench.scenarios(args.scenario, horizon=args.horizon or 2.0)}
         else:
             report = {"controllers": bench.controllers(args.controllers, horizon=args.horizon or 2.0)}
@@ -276,6 +316,11 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--until-half-width", type=float, metavar="H",
                    help="add chunks until every controller's 95 %% confidence sequence on its rate is within +-H (0 < H < 0.5)")
     s.add_argument("--max-n", type=int, metavar="N", help="with --until-half-width: the most draws (default: the sweep's n)")
+    s.add_argument("--metric", help="with --until-half-width: follow this metric's median instead (H relative to the median), e.g. ise_position")
+    s.add_argument("--chunk-size", type=int, help="override the sweep's draws per chunk (the sequential rule looks after each chunk)")
+    s.add_argument("--coordinator", metavar="HOST:PORT", help="multi-process run (jax.distributed): the coordinator (process 0's address)")
+    s.add_argument("--num-processes", type=int, help="multi-process run: how many processes")
+    s.add_argument("--process-id", type=int, help="multi-process run: this process's index (0 writes the files)")
     s.add_argument("--shard", metavar="I/K", help="a job-array task: compute only the chunks i = I (mod K) into the shared --out; the last shard merges")
     s.add_argument("--no-report", action="store_true", help="skip the HTML report")
     s.add_argument("--quiet", action="store_true", help="no progress output")
@@ -307,6 +352,7 @@ def build_parser() -> argparse.ArgumentParser:
                   "How many draws per controller give a 95 %% interval of a given half-width on a convergence rate.", _plan)  # fmt: skip
     pl.add_argument("--half-width", type=float, required=True, help="95 %% half-width, in [1e-6, 0.5], e.g. 0.01 for +-1 point")
     pl.add_argument("--p", type=float, default=0.5, help="expected rate in [0, 1] (default 0.5, the worst case)")
+    pl.add_argument("--sequential", action="store_true", help="also: the median draws at which --until-half-width stops (simulated, checks every 64 draws)")
     pl.add_argument("--from", dest="from_dir", metavar="DIR", help="instead of --p: each controller's rate in a sweep folder, by the sweep's criterion")
 
     w = _command(sub, "worst", "the worst case inside a sweep's supports, by projected gradient ascent",
@@ -343,6 +389,7 @@ def build_parser() -> argparse.ArgumentParser:
     b.add_argument("--grad", action="store_true", help="also time value_and_grad vs forward (N = 256, 20 s)")
     b.add_argument("--controllers", nargs="+", choices=tuple(qjax.controllers.CONTROLLERS),
                    help="instead: throughput of these controllers at N = 4096 float32, each against adaptive, in one run")
+    b.add_argument("--segments", action="store_true", help="instead: the cost of qjax sweep's progress segments vs one call (N = 4096, 10 s)")
     b.add_argument("--scenario", nargs="+", choices=("all-off", "turbulence", "all-on"),
                    help="instead: throughput of these scenarios at N = 4096 float32, each against all-off, in one run")  # fmt: skip
     return ap
@@ -350,6 +397,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
+    args.argv = argv
     try:
         return args.func(args)
     except qjax.ConfigError as e:

@@ -364,31 +364,28 @@ def _scan_steps(body, carry, n: int, chunk: int):
     return jax.lax.scan(one, carry, length=rem)[0] if rem else carry
 
 
-def rollout(p: Params, cfg: SimConfig) -> Result:
-    """Simulate one vehicle over ``cfg.n_steps`` control periods."""
-    md = model(p, cfg)
-    carry0 = initial_carry(p, cfg, md)
-    body = lambda c: step(cfg, p, md, c)[0]  # noqa: E731
-    trace = None
+def start(p: Params, cfg: SimConfig) -> Carry:
+    """The carry at t = 0 (one vehicle)."""
+    carry0 = initial_carry(p, cfg, model(p, cfg))
     if cfg.soft_tilt > 0:
         carry0 = carry0._replace(metrics=dataclasses.replace(carry0.metrics, tilt_lse_max=carry0.metrics.tilt_lse_max - jnp.inf))
-    if cfg.trace_every > 0:
-        n_blocks, rem = divmod(cfg.n_steps, cfg.trace_every)
+    return carry0
 
-        def block(c, _):
-            c, sample = step(cfg, p, md, c)
-            return _scan_steps(body, c, cfg.trace_every - 1, 0), sample
 
-        carry, trace = jax.lax.scan(block, carry0, length=n_blocks)
-        carry = _scan_steps(body, carry, rem, 0)
-        window_e = None
-        if cfg.window_steps > 0:  # the trace samples inside the window
-            k = jnp.arange(n_blocks) * cfg.trace_every
-            window_e = jnp.where(k >= cfg.n_steps - cfg.window_steps, trace.position_error, jnp.nan)
-    elif cfg.window_steps > 0:
-        # up to the window as usual; in it, |e_p| sampled every `every` steps for the p95
+def advance(p: Params, cfg: SimConfig, carry: Carry, n: int) -> Carry:
+    """``n`` control steps from ``carry`` (a segment of the horizon before the final window)."""
+    md = model(p, cfg)
+    return _scan_steps(lambda c: step(cfg, p, md, c)[0], carry, n, cfg.checkpoint_every)
+
+
+def finish(p: Params, cfg: SimConfig, carry: Carry) -> Result:
+    """The final window (if any, with its sampled p95) and the :class:`Result` of a carry that
+    has run ``n_steps - window_steps`` steps."""
+    md = model(p, cfg)
+    body = lambda c: step(cfg, p, md, c)[0]  # noqa: E731
+    window_e = None
+    if cfg.window_steps > 0:  # in the window, |e_p| sampled every `every` steps for the p95
         w = cfg.window_steps
-        carry = _scan_steps(body, carry0, cfg.n_steps - w, cfg.checkpoint_every)
         every = max(1, w // WINDOW_SAMPLES)
         n_blocks, rem = divmod(w, every)
 
@@ -398,9 +395,32 @@ def rollout(p: Params, cfg: SimConfig) -> Result:
 
         carry, window_e = jax.lax.scan(sample_block, carry, length=n_blocks)
         carry = _scan_steps(body, carry, rem, 0)
-    else:
-        carry = _scan_steps(body, carry0, cfg.n_steps, cfg.checkpoint_every)
-        window_e = None
+    return _result(p, cfg, md, carry, None, window_e)
+
+
+def rollout(p: Params, cfg: SimConfig) -> Result:
+    """Simulate one vehicle over ``cfg.n_steps`` control periods."""
+    if cfg.trace_every <= 0:
+        return finish(p, cfg, advance(p, cfg, start(p, cfg), cfg.n_steps - cfg.window_steps))
+    md = model(p, cfg)
+    carry0 = start(p, cfg)
+    body = lambda c: step(cfg, p, md, c)[0]  # noqa: E731
+    n_blocks, rem = divmod(cfg.n_steps, cfg.trace_every)
+
+    def block(c, _):
+        c, sample = step(cfg, p, md, c)
+        return _scan_steps(body, c, cfg.trace_every - 1, 0), sample
+
+    carry, trace = jax.lax.scan(block, carry0, length=n_blocks)
+    carry = _scan_steps(body, carry, rem, 0)
+    window_e = None
+    if cfg.window_steps > 0:  # the trace samples inside the window
+        k = jnp.arange(n_blocks) * cfg.trace_every
+        window_e = jnp.where(k >= cfg.n_steps - cfg.window_steps, trace.position_error, jnp.nan)
+    return _result(p, cfg, md, carry, trace, window_e)
+
+
+def _result(p: Params, cfg: SimConfig, md: Model, carry: Carry, trace, window_e) -> Result:
     ps, m = carry.plant, carry.metrics
     cs = controllers.family(cfg.controller).estimates(carry.ctrl, md.law)
     t_end = (carry.k * cfg.dt).astype(p.vehicle.mass.dtype)
@@ -454,6 +474,66 @@ def rollout_batch(params: Params, cfg: SimConfig) -> Result:
 
 
 rollout_jit = jax.jit(rollout, static_argnames="cfg")
+
+
+def _start_v(params, cfg):
+    return jax.vmap(start, in_axes=(0, None))(params, cfg)
+
+
+def _advance_v(params, carry, cfg, n):
+    return jax.vmap(advance, in_axes=(0, None, 0, None))(params, cfg, carry, n)
+
+
+def _finish_v(params, carry, cfg):
+    return jax.vmap(finish, in_axes=(0, None, 0))(params, cfg, carry)
+
+
+@functools.lru_cache(maxsize=None)
+def _segment_program(kind: str, cfg: SimConfig, n: int = 0, sharding=None):
+    """The jitted start / advance / finish program of a config (and segment length); with a
+    sharding, every argument and output (all batch-leading) is placed by it, so the carry stays
+    sharded between segments."""
+    kw = {} if sharding is None else {"in_shardings": sharding, "out_shardings": sharding}
+    if kind == "start":
+        return jax.jit(lambda params: _start_v(params, cfg), **kw)
+    if kind == "advance":
+        return jax.jit(lambda params, carry: _advance_v(params, carry, cfg, n), **kw)
+    return jax.jit(lambda params, carry: _finish_v(params, carry, cfg), **kw)
+
+
+def segments(cfg: SimConfig, max_segments: int = 16, min_steps: int = 1000) -> list[int]:
+    """Lengths of the host-loop segments of the horizon before the final window: at most
+    ``max_segments`` of at least ``min_steps`` steps (the last takes the remainder)."""
+    n = cfg.n_steps - cfg.window_steps
+    k = max(1, min(max_segments, n // max(min_steps, 1)))
+    size = -(-n // k)
+    out = [size] * (n // size)
+    return out + ([n - sum(out)] if n - sum(out) else [])
+
+
+def rollout_segmented(params: Params, cfg: SimConfig, on_segment=None, max_segments: int = 16, compiled: dict | None = None,
+                      sharding=None) -> Result:  # fmt: skip
+    """``rollout_batch`` as a host loop over ``lax.scan`` segments carrying the state, so that
+    ``on_segment(steps_done, n_steps)`` can report progress within one long batch; the same
+    results (the same step function in the same order). ``compiled`` caches AOT executables
+    by (what, n) for repeated batches of one shape."""
+    assert cfg.trace_every <= 0, "segmented rollouts carry no traces"
+    cache = compiled if compiled is not None else {}
+
+    def call(key, *args):
+        if key not in cache:
+            cache[key] = _segment_program(*key, sharding=sharding).lower(*args).compile()
+        return cache[key](*args)
+
+    carry = call(("start", cfg), params)
+    done = 0
+    for n in segments(cfg, max_segments):
+        carry = call(("advance", cfg, n), params, carry)
+        done += n
+        if on_segment is not None:
+            jax.block_until_ready(carry.k)
+            on_segment(done, cfg.n_steps)
+    return call(("finish", cfg), params, carry)
 
 
 def family_rows(families) -> dict[str, "np.ndarray"]:

@@ -166,3 +166,35 @@ def confidence_sequence(k, n, alpha: float = 0.05, a: float = 0.5, b: float = 0.
 def cs_half_width(k, n, alpha: float = 0.05):
     lo, hi = confidence_sequence(k, n, alpha)
     return (hi - lo) / 2
+
+
+def sequential_stop_n(half_width: float, p: float, batch: int = 64, runs: int = 2000, max_n: int = 1_000_000, seed: int = 0) -> float:
+    """Median number of draws at which the confidence-sequence rule (checked every ``batch``
+    draws) stops for a true rate ``p``, over ``runs`` simulated sequential runs."""
+    rng = np.random.default_rng(seed)
+    k, n = np.zeros(runs), np.zeros(runs)
+    active = np.ones(runs, bool)
+    while active.any():
+        k[active] += rng.binomial(batch, p, active.sum())
+        n[active] += batch
+        active &= ~((cs_half_width(k, n) <= half_width) | (n >= max_n))
+    return float(np.median(n))
+
+
+def median_confidence_sequence(x, alpha: float = 0.05):
+    """A time-uniform 1 - alpha confidence sequence for the median of a continuous metric from
+    its ``n`` values so far: the values ``m`` for which 1/2 lies in the rate's confidence
+    sequence of ``#{x_i <= m}`` (at the true median that count is Binomial(n, 1/2), so the band
+    covers it at every n at once). Returns ``(low, high)`` order statistics (inf when the band
+    is not yet bounded)."""
+    x = np.sort(np.asarray(x, float))
+    n = x.size
+    if n == 0:
+        return -math.inf, math.inf
+    k = np.arange(n + 1)
+    lo, hi = confidence_sequence(k, np.full(n + 1, n), alpha)
+    ok = np.flatnonzero((lo <= 0.5) & (0.5 <= hi))  # counts k with 1/2 inside the band
+    # m is in the set iff #{x <= m} is an accepted count: between the order statistics
+    low = x[ok[0] - 1] if ok[0] > 0 else -math.inf
+    high = x[ok[-1]] if ok[-1] < n else math.inf
+    return float(low), float(high)

@@ -30,7 +30,7 @@ from qjax.study import constraints, sampling, stats, storage
 from qjax.config import ConfigError
 from qjax.sim.params import GRAVITY, Params
 from qjax.controllers import family_of
-from qjax.sim.rollout import STATUS_NAMES, rollout_batch, rollout_mixed, summarize
+from qjax.sim.rollout import STATUS_NAMES, rollout_batch, rollout_mixed, rollout_segmented, summarize
 
 # device memory per rollout row of a chunk: XLA's memory_analysis() of the compiled rollout
 # gives 0.80 KB (float32) and 1.61 KB (float64) of arguments, temporaries and outputs per row,
@@ -64,8 +64,23 @@ def chunk_rows(sweep: sampling.Sweep, n_devices: int) -> int:
     else:
         budget_rows = int(sweep.spec.memory_budget_mb * 2**20 / BYTES_PER_ROW[sweep.run.sim.dtype])
         draws = max(1, budget_rows // c)
-    cap = MAX_ROWS_PER_DEVICE * n_devices if jax.devices()[0].platform == "cpu" else 16384
-    return max(1, min(draws, cap // c, sweep.n_samples))
+    return max(1, min(draws, device_row_cap(sweep.run.sim.dtype, n_devices) // c, sweep.n_samples))
+
+
+def device_row_cap(dtype: str, n_devices: int) -> int:
+    """The most rows one compiled call may hold. CPU: ``MAX_ROWS_PER_DEVICE`` per device (the
+    runtime's limit, see above). An accelerator: half of its memory (``memory_stats()``'s
+    ``bytes_limit``; 16 GiB assumed where it is not reported) over ``BYTES_PER_ROW`` (5x the
+    compiled rollout's 0.8 KB per float32 row), i.e. about 2 million float32 rows on 16 GiB:
+    not measured here (no GPU was available), the rule the code applies."""
+    dev = jax.devices()[0]
+    if dev.platform == "cpu":
+        return MAX_ROWS_PER_DEVICE * n_devices
+    try:
+        limit = int((dev.memory_stats() or {}).get("bytes_limit", 16 * 2**30))
+    except Exception:  # noqa: BLE001  (a backend without memory stats)
+        limit = 16 * 2**30
+    return max(1, limit // 2 // BYTES_PER_ROW[dtype]) * n_devices
 
 
 def row_families(controllers, k: int) -> list[str]:
@@ -147,26 +162,75 @@ def metrics_frame(res, cfg, batch: Params) -> pd.DataFrame:
     return pd.DataFrame({"status": status, **out})
 
 
-class _Progress:
-    """tqdm on a terminal, one log line per chunk otherwise."""
+class _Timed(dict):
+    """A compile cache for :func:`rollout_segmented` that times each compile (and keeps it
+    out of the progress rate)."""
 
-    def __init__(self, total: int, done: int, quiet: bool):
+    def __init__(self, cache: dict, times: dict, family: str, progress):
+        super().__init__(cache)
+        self.cache, self.times, self.family, self.progress = cache, times, family, progress
+        self._t = None
+
+    def __contains__(self, key):
+        hit = key in self.cache
+        if not hit:
+            self._t = time.perf_counter()
+        return hit
+
+    def __setitem__(self, key, value):
+        dt = time.perf_counter() - (self._t or time.perf_counter())
+        self.times[(self.family, key)] = dt
+        self.progress.exclude(dt)
+        self.cache[key] = value
+
+    def __getitem__(self, key):
+        return self.cache[key]
+
+
+class _Progress:
+    """tqdm on a terminal, log lines otherwise (one per chunk, and one at least every
+    ``every`` seconds within a chunk). The rate and the ETA leave compile time out."""
+
+    def __init__(self, total: int, done: int, quiet: bool, every: float = 3.0):
         self.total, self.done, self.start, self.quiet, self.t0 = total, done, done, quiet, time.perf_counter()
+        self.excluded, self.every, self.last, self.partial = 0.0, every, time.perf_counter(), 0.0
         self.bar = None
         if not quiet and sys.stderr.isatty():
             from tqdm import tqdm
 
             self.bar = tqdm(total=total, initial=done, unit="rollout", unit_scale=True, desc="sweep")
 
+    def exclude(self, seconds: float) -> None:
+        """Time that is not rollouts (compiling) and must not count in the rate."""
+        self.excluded += seconds
+
+    def _rate(self) -> tuple[float, float]:
+        dt = time.perf_counter() - self.t0 - self.excluded
+        rate = (self.done + self.partial - self.start) / max(dt, 1e-9)
+        return rate, ((self.total - self.done - self.partial) / rate if rate > 0 else math.inf)
+
+    def within(self, rows: float, chunk: int, n_chunks: int) -> None:
+        """Progress inside a chunk: ``rows`` rollout-equivalents of it done so far."""
+        self.partial = rows
+        if self.bar is not None:
+            self.bar.n = int(self.done + rows)
+            self.bar.refresh()
+        elif not self.quiet and time.perf_counter() - self.last >= self.every:
+            rate, eta = self._rate()
+            print(f"chunk {chunk + 1}/{n_chunks}: {self.done + rows:,.0f}/{self.total} rollouts, {rate:,.0f} rollouts/s, ETA {eta:.0f} s",
+                  file=sys.stderr, flush=True)  # fmt: skip
+            self.last = time.perf_counter()
+
     def update(self, n: int, chunk: int, n_chunks: int) -> None:
         self.done += n
+        self.partial = 0.0
         if self.bar is not None:
-            self.bar.update(n)
+            self.bar.n = self.done
+            self.bar.refresh()
         elif not self.quiet:
-            dt = time.perf_counter() - self.t0
-            rate = (self.done - self.start) / max(dt, 1e-9)
-            eta = (self.total - self.done) / rate if rate > 0 else math.inf
+            rate, eta = self._rate()
             print(f"chunk {chunk + 1}/{n_chunks}: {self.done}/{self.total} rollouts, {rate:,.0f} rollouts/s, ETA {eta:.0f} s", file=sys.stderr, flush=True)
+            self.last = time.perf_counter()
 
     def close(self):
         if self.bar is not None:
@@ -275,6 +339,7 @@ def run(
     max_chunks: int | None = None,
     shard: tuple[int, int] | None = None,
     until_half_width: float | None = None,
+    until_metric: str | None = None,
 ) -> SweepResult:
     """Run a sweep; with ``out_dir`` every chunk is written as it finishes.
 
@@ -293,7 +358,11 @@ def run(
     every controller's time-uniform 95 % confidence sequence on its convergence rate
     (:func:`qjax.study.stats.confidence_sequence`) is at most H wide on each side; the sweep's
     ``n`` is then the most it may draw. Checking after every chunk is valid for this band (it
-    holds for all n at once), unlike a fixed-n interval."""
+    holds for all n at once), unlike a fixed-n interval. With ``until_metric`` (a column of the
+    table) the rule is on that metric's median instead: its confidence sequence
+    (:func:`qjax.study.stats.median_confidence_sequence`) within +-H of the median, relative."""
+    if until_metric is not None and until_metric not in SEQUENTIAL_METRICS:
+        raise ConfigError(f"--metric: {until_metric!r} is not a metric the rule can follow; allowed: {', '.join(SEQUENTIAL_METRICS)}")
     if until_half_width is not None and not 0 < until_half_width < 0.5:
         raise ConfigError(f"--until-half-width: must be in (0, 0.5), got {until_half_width}")
     if until_half_width is not None and sweep.grid_axes:
@@ -302,8 +371,13 @@ def run(
     if until_half_width is not None and shard is not None:
         raise ConfigError("--until-half-width: cannot be combined with --shard (the stopping rule needs the chunks in order)")
     if out_dir is None:
-        return _run(sweep, None, resume, n_devices, quiet, max_chunks, until=until_half_width)
+        return _run(sweep, None, resume, n_devices, quiet, max_chunks, until=until_half_width, until_metric=until_metric)
     out = storage.check_writable(out_dir)
+    if jax.process_count() > 1:
+        if resume or shard is not None:
+            raise ConfigError("--resume and --shard run in one process; a multi-process run starts a fresh folder (resume it with one process)")
+        if jax.process_index() > 0:  # process 0 owns the folder; the others compute the same chunks in step and keep nothing
+            return _run(sweep, None, False, n_devices, True, max_chunks, until=until_half_width, until_metric=until_metric)
     if shard is not None:
         i, k = shard
         with storage.FolderLock(out, shared=True), storage.FolderLock(out, name=f".lock-shard-{i}-of-{k}"):
@@ -312,12 +386,15 @@ def run(
             with storage.FolderLock(out):
                 return _run(sweep, out, True, n_devices, quiet, None, merge_only=True)
         except ConfigError as e:
-            if "in use by another qjax process" not in str(e):
+            if "in use by another qjax process" in str(e):
+                _say(f"qjax: shard {i}/{k} done; the last shard to finish merges {out}", quiet)
+            elif "chunks are missing" in str(e):
+                _say(f"qjax: shard {i}/{k} done; {e}", quiet)
+            else:
                 raise
-            _say(f"qjax: shard {i}/{k} done; the last shard to finish merges {out}", quiet)
             return res
     with storage.FolderLock(out):
-        return _run(sweep, out, resume, n_devices, quiet, max_chunks, until=until_half_width)
+        return _run(sweep, out, resume, n_devices, quiet, max_chunks, until=until_half_width, until_metric=until_metric)
 
 
 def merge(out_dir: str | Path, quiet: bool = True) -> SweepResult:
@@ -341,7 +418,11 @@ def parse_shard(text: str) -> tuple[int, int]:
     return i, k
 
 
-def _run(sweep, out, resume, n_devices, quiet, max_chunks, shard=None, merge_only=False, until=None) -> SweepResult:
+SEQUENTIAL_METRICS = ("final_position_error_m", "rms_position_error_m", "ise_position", "iae_position", "peak_tilt_deg",
+                      "max_position_error_m", "final_window_rms_m", "effort")  # fmt: skip
+
+
+def _run(sweep, out, resume, n_devices, quiet, max_chunks, shard=None, merge_only=False, until=None, until_metric=None) -> SweepResult:
     t_start = time.perf_counter()
     n_devices = n_devices or len(jax.devices())
     controllers = list(sweep.spec.controllers)
@@ -434,7 +515,9 @@ def _run(sweep, out, resume, n_devices, quiet, max_chunks, shard=None, merge_onl
     todo = [i for i in range(plan.n_chunks) if i not in metas]
     if shard is not None:
         todo = [i for i in todo if i % shard[1] == shard[0]]
-    seq = {ctrl: [0, 0] for ctrl in controllers} if until is not None else None  # converged, ran
+    seq = {ctrl: [0, 0, []] for ctrl in controllers} if until is not None else None  # converged, ran, metric values
+    if seq is not None and until_metric == "final_window_rms_m" and cfg.window_steps <= 0:
+        raise ConfigError("--metric final_window_rms_m: the sweep has no final window (final_window)")
     stop_at = None
     if seq is not None:
         todo = list(range(plan.n_chunks))  # in order: the rule looks at a prefix of the draws
@@ -442,7 +525,8 @@ def _run(sweep, out, resume, n_devices, quiet, max_chunks, shard=None, merge_onl
         shown = ", ".join(str(i) for i in todo[:20]) + (" ..." if len(todo) > 20 else "")
         raise ConfigError(f"{out}: {len(todo)} of {plan.n_chunks} chunks are missing ({shown}); run the shards that compute them, or --resume to compute them here")
     sharding = _sharding(n_devices)
-    compiled: dict = {}  # family -> AOT-compiled rollout (static dispatch: one compile each)
+    compiled: dict = {}  # family -> its AOT-compiled segment programs (static dispatch: one set each)
+    compile_times: dict = {}
     compile_s = 0.0
     frames: dict[int, pd.DataFrame] = {}
     done_before = sum(int(m["stop"]) - int(m["start"]) for m in metas.values()) * c
@@ -453,7 +537,7 @@ def _run(sweep, out, resume, n_devices, quiet, max_chunks, shard=None, merge_onl
             if max_chunks is not None and count >= max_chunks:
                 break
             if seq is not None and i in metas:  # resumed: count the chunk, do not recompute it
-                if _sequential_update(seq, folder.read_chunk(i, plan), until):
+                if _sequential_update(seq, folder.read_chunk(i, plan), until, until_metric):
                     stop_at = i
                     break
                 continue
@@ -464,17 +548,26 @@ def _run(sweep, out, resume, n_devices, quiet, max_chunks, shard=None, merge_onl
             host = params_for(sweep, values, idx, pad_to=plan.pad_draws, rejected=rejected)
             chunk_compile, chunk_run = 0.0, 0.0
 
+            rows_before = 0.0
+
             def run(sub, fcfg):
-                nonlocal chunk_compile, chunk_run
+                nonlocal chunk_compile, chunk_run, rows_before
                 batch = jax.device_put(sub, sharding)
-                if fcfg.controller not in compiled:
-                    t0 = time.perf_counter()
-                    compiled[fcfg.controller] = rollout_batch.lower(batch, fcfg).compile()
-                    chunk_compile += time.perf_counter() - t0
+                cache = compiled.setdefault(fcfg.controller, {})
+                compiled_before = sum(compile_times.values())
                 t0 = time.perf_counter()
-                out = jax.block_until_ready(compiled[fcfg.controller](batch))
-                chunk_run += time.perf_counter() - t0
-                return _to_host(out._replace(trace=None))
+                rows = jax.tree.leaves(sub)[0].shape[0]
+
+                def seg(done, total):  # progress within the chunk, in rollout-equivalents
+                    progress.within((rows_before + rows * done / total) * len(idx) / plan.pad_draws, i, plan.n_chunks)
+
+                out = rollout_segmented(batch, fcfg, on_segment=seg, compiled=_Timed(cache, compile_times, fcfg.controller, progress), sharding=sharding)
+                jax.block_until_ready(out.status)
+                new_compile = sum(compile_times.values()) - compiled_before
+                chunk_compile += new_compile
+                chunk_run += time.perf_counter() - t0 - new_compile
+                rows_before += rows
+                return _to_host(out)
 
             res = rollout_mixed(host, cfg, row_families(controllers, plan.pad_draws), run)
             compile_s += chunk_compile
@@ -494,19 +587,21 @@ def _run(sweep, out, resume, n_devices, quiet, max_chunks, shard=None, merge_onl
                     storage.write_parquet(frame, folder.path(i), meta)
                 metas[i] = meta
             progress.update(n_real, i, plan.n_chunks)
-            if seq is not None and _sequential_update(seq, frame, until):
+            if seq is not None and _sequential_update(seq, frame, until, until_metric):
                 stop_at = i
                 break
     finally:
         progress.close()
     n_used = plan.n_chunks if stop_at is None else stop_at + 1
     if seq is not None:
+        what = (f"the 95 % confidence sequence of its median {until_metric} (the values m for which 1/2 lies in the "
+                "beta-binomial confidence sequence of the rate #{x <= m}) has half-width <= H times the median") if until_metric else (
+                "the 95 % confidence sequence on its convergence rate (beta-binomial mixture, Jeffreys prior) has half-width <= H")
         manifest["sequential"] = {
-            "rule": "stop after the first chunk at which every controller's 95 % confidence sequence (beta-binomial mixture, "
-                    "Jeffreys prior; time-uniform, so valid under checking after every chunk) has half-width <= H",
-            "half_width": until, "max_n": sweep.n_samples, "stopped": stop_at is not None,
+            "rule": f"stop after the first chunk at which, for every controller, {what}; time-uniform, so valid under checking after every chunk",
+            "half_width": until, "metric": until_metric, "max_n": sweep.n_samples, "stopped": stop_at is not None,
             "n_used": plan.rng(n_used - 1, sweep.n_samples)[1] if n_used else 0,
-            "controllers": {ctrl: {"converged": k, "n": m, "interval": [float(x) for x in stats.confidence_sequence(k, m)]} for ctrl, (k, m) in seq.items()},
+            "controllers": {ctrl: _sequential_state(k, m, vals, until_metric) for ctrl, (k, m, vals) in seq.items()},
         }  # fmt: skip
         if stop_at is not None:
             metas = {i: mt for i, mt in metas.items() if i < n_used}
@@ -570,14 +665,33 @@ def _counts_of(table: pd.DataFrame) -> dict:
     return table.groupby(["controller", "status"]).size().to_dict() if len(table) else {}
 
 
-def _sequential_update(seq: dict, frame: pd.DataFrame, until: float) -> bool:
+def _sequential_update(seq: dict, frame: pd.DataFrame, until: float, metric: str | None = None) -> bool:
     """Add a chunk's outcomes to the running counts; True once every controller's confidence
-    sequence is narrow enough."""
+    sequence (of its rate, or of its metric's median) is narrow enough."""
     ran = frame[frame.status != "rejected"]
     for ctrl, df in ran.groupby("controller", sort=False):
         seq[ctrl][0] += int(df["converged"].astype(bool).sum())
         seq[ctrl][1] += len(df)
-    return all(m > 0 and float(stats.cs_half_width(k, m)) <= until for k, m in seq.values())
+        if metric is not None:
+            v = df[metric].to_numpy(float)
+            seq[ctrl][2].append(v[np.isfinite(v)])
+    if metric is None:
+        return all(m > 0 and float(stats.cs_half_width(k, m)) <= until for k, m, _ in seq.values())
+    for _, _, vals in seq.values():
+        x = np.concatenate(vals) if vals else np.zeros(0)
+        lo, hi = stats.median_confidence_sequence(x)
+        med = float(np.median(x)) if x.size else math.nan
+        if not (x.size and math.isfinite(lo) and math.isfinite(hi) and (hi - lo) / 2 <= until * abs(med)):
+            return False
+    return True
+
+
+def _sequential_state(k: int, m: int, vals: list, metric: str | None) -> dict:
+    out = {"converged": k, "n": m, "interval": [float(v) for v in stats.confidence_sequence(k, m)]}
+    if metric is not None:
+        x = np.concatenate(vals) if vals else np.zeros(0)
+        out.update(median=float(np.median(x)) if x.size else None, median_interval=list(stats.median_confidence_sequence(x)))
+    return out
 
 
 def _merge(folder: _Folder, plan: _Plan, path: Path, n_chunks: int | None = None) -> dict:
