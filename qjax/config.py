@@ -47,8 +47,7 @@ StrictInt = Annotated[int, Field(strict=True)]
 # CoM). The baseline `non_adaptive` still adapts gamma_z (the thrust's mass-times-g estimate,
 # eq. 12): it switches off only the horizontal wind estimate (14) and the CoM estimate (15).
 CONTROLLERS = {name: flags for name, (_, flags) in controllers.CONTROLLERS.items()}
-ControllerName = Literal["adaptive", "non_adaptive", "adaptive_full", "pid", "geometric", "geometric_integral"]
-assert set(ControllerName.__args__) == set(CONTROLLERS)
+ControllerName = Literal[tuple(CONTROLLERS)]  # derived: a new law is named in one place only
 
 # the longest rollout: t = k dt is formed in the state's dtype, and in float32 its resolution
 # at 1e4 s (2^-10 s ~ 1 ms) reaches a 1 ms control period

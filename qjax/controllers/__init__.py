@@ -36,10 +36,6 @@ CONTROLLERS: dict[str, tuple[str, tuple[float, float, float]]] = {
     "geometric_integral": ("geometric", (1.0, 1.0, 0.0)),
 }
 
-# the gains section of the run config each family reads (besides [controller])
-SECTIONS = {"adaptive": ("gains",), "adaptive_full": ("gains", "adaptive_full"), "pid": ("gains", "pid"), "geometric": ("geometric",)}
-
-
 def family(name: str) -> ModuleType:
     try:
         return FAMILIES[name]

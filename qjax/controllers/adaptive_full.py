@@ -33,7 +33,8 @@ from typing import Any, NamedTuple
 import jax
 import jax.numpy as jnp
 
-from qjax.controllers.common import (Command, Estimates, Measured, attitude_pd, flat_rates, force_command, integrate,
+from qjax.controllers import adaptive
+from qjax.controllers.common import (Command, Estimates, Measured, attitude_pd, force_command, integrate,
                                      reference_force, rigid_moment, time_derivatives, yaw_frame)  # fmt: skip
 from qjax.sim.params import GRAVITY, Controller
 from qjax.sim.reference import RefPoint
@@ -41,26 +42,18 @@ from qjax.sim.rotations import V3, attitude, attitude_of
 
 
 class Law(NamedTuple):
-    lambda_z: Any
-    k_pz: Any
-    inv_k_gamma_z: Any
-    lambda_xy: Any
-    k_pxy: Any
-    inv_k_gamma_xy: Any
-    k_p: V3
-    k_v: V3
-    k_rc: Any
+    """The reduced law's constants (Table II, switches, tilt clip, allocation) and the mass
+    adaptation and inertia the full law adds."""
+
+    base: adaptive.Law
     inv_k_mass_z: Any
     inv_k_mass_xy: Any
     inertia: V3
-    adapt_z: Any
-    adapt_xy: Any
-    adapt_com: Any
-    sin_max_tilt: Any
-    cos_max_tilt: Any
-    b: Any
-    d: Any
-    l: Any  # noqa: E741
+
+    # what the rollout's allocation reads from every law
+    b = property(lambda self: self.base.b)
+    d = property(lambda self: self.base.d)
+    l = property(lambda self: self.base.l)  # noqa: E741
 
 
 class State(NamedTuple):
@@ -75,12 +68,8 @@ class State(NamedTuple):
 
 
 def law(c: Controller) -> Law:
-    g, f = c.gains, c.adaptive_full
-    return Law(
-        g.lambda_z, g.k_pz, 1.0 / g.k_gamma_z, g.lambda_xy, g.k_pxy, 1.0 / g.k_gamma_xy, V3.of(g.k_p_att), V3.of(g.k_v_att), g.k_rc,
-        1.0 / f.k_mass_z, 1.0 / f.k_mass_xy, V3.of(c.inertia), c.adapt_z, c.adapt_xy, c.adapt_com,
-        jnp.sin(c.max_tilt), jnp.cos(c.max_tilt), c.thrust_coeff, c.drag_coeff, c.arm_length,
-    )  # fmt: skip
+    f = c.adaptive_full
+    return Law(adaptive.law(c), 1.0 / f.k_mass_z, 1.0 / f.k_mass_xy, V3.of(c.inertia))
 
 
 def initial_state(c: Controller) -> State:
@@ -100,7 +89,8 @@ def flat_euler(f: V3, psi) -> V3:
     return V3(att.phi, att.theta, att.psi)
 
 
-def control(st: State, lw: Law, ref: RefPoint, meas: Measured, dt, ref_at, t):
+def control(st: State, full: Law, ref: RefPoint, meas: Measured, dt, ref_at, t):
+    lw = full.base
     att = meas.att
     e = ref.position - meas.position
     de = ref.velocity - meas.velocity
@@ -122,7 +112,7 @@ def control(st: State, lw: Law, ref: RefPoint, meas: Measured, dt, ref_at, t):
     body = lambda ang, rate: euler_body_rates(attitude_of(*ang), rate)  # noqa: E731
     w_d, dj = jax.jvp(lambda ang: body(ang, d_eta), (eta,), (d_eta,))  # W_d and J(eta)' eta'
     dw_d = dj + body(eta, dd_eta)
-    moment_ff = rigid_moment(lw.inertia, w_d, dw_d)
+    moment_ff = rigid_moment(full.inertia, w_d, dw_d)
     err, (k_c, m_c, n_c) = attitude_pd(lw.k_p, lw.k_v, phi_d, theta_d, ref.yaw, att, meas.omega, (d_eta, moment_ff))
 
     increments = (
@@ -131,8 +121,8 @@ def control(st: State, lw: Law, ref: RefPoint, meas: Measured, dt, ref_at, t):
         dt * lw.adapt_xy * lw.inv_k_gamma_xy * s.y,
         -dt * lw.adapt_com * lw.k_rc * err.y,  # (15)
         dt * lw.adapt_com * lw.k_rc * err.x,
-        dt * lw.adapt_z * lw.inv_k_mass_z * a_r.z * s.z,
-        dt * lw.adapt_xy * lw.inv_k_mass_xy * (a_r.x * s.x + a_r.y * s.y),
+        dt * lw.adapt_z * full.inv_k_mass_z * a_r.z * s.z,
+        dt * lw.adapt_xy * full.inv_k_mass_xy * (a_r.x * s.x + a_r.y * s.y),
     )
     values, comps = integrate(st[:7], st.comp, increments)
     return Command(z_c, k_c, m_c, n_c, phi_d, theta_d, ref.yaw), State(*values, comps)

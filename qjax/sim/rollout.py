@@ -15,6 +15,7 @@ from typing import Any, NamedTuple
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from qjax.sim import allocation, plant, reference, scenarios
 from qjax.sim._pytree import pytree
@@ -517,7 +518,8 @@ def rollout_segmented(params: Params, cfg: SimConfig, on_segment=None, max_segme
     ``on_segment(steps_done, n_steps)`` can report progress within one long batch; the same
     results (the same step function in the same order). ``compiled`` caches AOT executables
     by (what, n) for repeated batches of one shape."""
-    assert cfg.trace_every <= 0, "segmented rollouts carry no traces"
+    if cfg.trace_every > 0:
+        raise ValueError("sim.trace_every: segmented rollouts carry no traces; use rollout_batch for traced runs")
     cache = compiled if compiled is not None else {}
 
     def call(key, *args):
@@ -536,10 +538,8 @@ def rollout_segmented(params: Params, cfg: SimConfig, on_segment=None, max_segme
     return call(("finish", cfg), params, carry)
 
 
-def family_rows(families) -> dict[str, "np.ndarray"]:
+def family_rows(families) -> dict[str, np.ndarray]:
     """Row indices of each controller family, in order of first appearance."""
-    import numpy as np
-
     families = np.asarray(families, dtype=object)
     return {f: np.flatnonzero(families == f) for f in dict.fromkeys(families.tolist())}
 
@@ -548,8 +548,6 @@ def rollout_mixed(params: Params, cfg: SimConfig, families, run=None) -> Result:
     """A batch whose rows use different control laws (``families[i]`` for row i): each family
     runs as its own compiled ``rollout_batch`` (static dispatch) and the results come back on
     the host in row order. ``run(batch, cfg)`` replaces ``rollout_batch`` (e.g. AOT-compiled)."""
-    import numpy as np
-
     run = run or (lambda b, c: jax.device_get(rollout_batch(b, c)))
     groups = family_rows(families)
     if len(groups) == 1:

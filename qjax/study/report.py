@@ -9,7 +9,6 @@ median, paired comparisons on the same draws with McNemar's exact test.
 
 from __future__ import annotations
 
-import json
 import math
 import shlex
 from pathlib import Path
@@ -144,6 +143,13 @@ def quantiles(table: pd.DataFrame, seed: int = 0) -> pd.DataFrame:
     return pd.DataFrame(rows)
 
 
+def _paired_outcomes(da: pd.DataFrame, db: pd.DataFrame) -> tuple[np.ndarray, np.ndarray]:
+    """Convergence of ``a`` and ``b`` on the draws where both ran (rejected draws never did),
+    aligned by sample: the input of McNemar's test."""
+    ran = ((da.status != "rejected") & (db.status != "rejected")).to_numpy()
+    return converged(da).to_numpy()[ran], converged(db).to_numpy()[ran]
+
+
 def paired(table: pd.DataFrame, a: str, b: str, seed: int = 0) -> tuple[pd.DataFrame, dict]:
     """Paired differences ``a - b`` on the same draws and McNemar's test on convergence.
 
@@ -167,10 +173,9 @@ def paired(table: pd.DataFrame, a: str, b: str, seed: int = 0) -> tuple[pd.DataF
         rows.append({"metric": col, "population": name, "pairs": int(use.sum()), "dropped": int(len(xa) - use.sum()),
                      "median_difference": float(np.median(d)) if d.size else math.nan, "ci_low": lo, "ci_high": hi,
                      f"fraction_{a}_lower": float(np.mean(xa[use] < xb[use])) if d.size else math.nan})  # fmt: skip
-    ran = ((da.status != "rejected") & (db.status != "rejected")).to_numpy()
-    ca, cb = converged(da).to_numpy()[ran], converged(db).to_numpy()[ran]
+    ca, cb = _paired_outcomes(da, db)
     b_only_a, c_only_b = int((ca & ~cb).sum()), int((~ca & cb).sum())
-    test = {"a": a, "b": b, "pairs": int(ran.sum()), "both": int((ca & cb).sum()), "neither": int((~ca & ~cb).sum()), "only_a": b_only_a,
+    test = {"a": a, "b": b, "pairs": int(ca.size), "both": int((ca & cb).sum()), "neither": int((~ca & ~cb).sum()), "only_a": b_only_a,
             "only_b": c_only_b, "p_value": stats.mcnemar_exact(b_only_a, c_only_b),
             "p_text": stats.format_p(stats.mcnemar_log10(b_only_a, c_only_b))}  # fmt: skip
     return pd.DataFrame(rows), test
@@ -183,12 +188,10 @@ def pairwise(table: pd.DataFrame, ctrls: list[str]) -> pd.DataFrame:
     for i, a in enumerate(ctrls):
         for b in ctrls[i + 1 :]:
             da = table[table.controller == a].set_index("sample")
-            db = table[table.controller == b].set_index("sample").loc[da.index]
-            ran = ((da.status != "rejected") & (db.status != "rejected")).to_numpy()
-            ca, cb = converged(da).to_numpy()[ran], converged(db).to_numpy()[ran]
+            ca, cb = _paired_outcomes(da, table[table.controller == b].set_index("sample").loc[da.index])
             only_a, only_b = int((ca & ~cb).sum()), int((~ca & cb).sum())
-            rows.append({"a": a, "b": b, "pairs": int(ran.sum()), "rate_a": float(ca.mean()) if ran.any() else math.nan,
-                         "rate_b": float(cb.mean()) if ran.any() else math.nan, "only_a": only_a, "only_b": only_b,
+            rows.append({"a": a, "b": b, "pairs": int(ca.size), "rate_a": float(ca.mean()) if ca.size else math.nan,
+                         "rate_b": float(cb.mean()) if cb.size else math.nan, "only_a": only_a, "only_b": only_b,
                          "log10_p": stats.mcnemar_log10(only_a, only_b)})  # fmt: skip
     df = pd.DataFrame(rows, columns=["a", "b", "pairs", "rate_a", "rate_b", "only_a", "only_b", "log10_p"])
     if len(df):

@@ -21,7 +21,6 @@ over them.
 
 from __future__ import annotations
 
-import dataclasses
 import math
 from pathlib import Path
 
@@ -29,8 +28,7 @@ import numpy as np
 from scipy.special import ndtr, ndtri
 
 from qjax.config import ConfigError
-from qjax.controllers import family_of
-from qjax.sim.rollout import OK, NOT_SETTLED, rollout_mixed, summarize
+from qjax.sim.rollout import STATUS_NAMES, rollout_mixed, summarize
 from qjax.study import constraints, sampling, stats, sweep as sweep_mod
 
 
@@ -111,10 +109,8 @@ def boundary(fit, q: float, z: float = stats.Z95) -> dict:
 
 def _converged(sw, res, cfg) -> np.ndarray:
     s = summarize(res, cfg)
-    status = np.asarray(s["status"])
-    if sw.spec.criterion == "bounded":
-        return np.isin(status, [OK, NOT_SETTLED]) & (np.asarray(s["final_window_max_m"]) <= cfg.settle_tol)
-    return status == OK
+    names = np.asarray(STATUS_NAMES, dtype=object)[np.asarray(s["status"])]
+    return sweep_mod.converged_mask(sw.spec.criterion, names, s.get("final_window_max_m"), cfg.settle_tol)
 
 
 def stress(sw: sampling.Sweep, axis: str, low: float | None = None, high: float | None = None, levels: int = 8, n: int = 32,

@@ -30,7 +30,7 @@ from qjax.study import constraints, sampling, stats, storage
 from qjax.config import ConfigError
 from qjax.sim.params import GRAVITY, Params
 from qjax.controllers import family_of
-from qjax.sim.rollout import STATUS_NAMES, rollout_batch, rollout_mixed, rollout_segmented, summarize
+from qjax.sim.rollout import STATUS_NAMES, rollout_mixed, rollout_segmented, summarize
 
 # device memory per rollout row of a chunk: XLA's memory_analysis() of the compiled rollout
 # gives 0.80 KB (float32) and 1.61 KB (float64) of arguments, temporaries and outputs per row,
@@ -760,12 +760,17 @@ def _frame(sweep, res, cfg, host, idx, values, cell, shapes, controllers, reject
     }
     for name, col in sampling.sample_columns(values, shapes).items():
         cols[name] = np.repeat(col, c)
-    if sweep.spec.criterion == "bounded":
-        conv = df.status.isin(["ok", "not_settled"]).to_numpy() & (df["final_window_max_m"].to_numpy() <= cfg.settle_tol)
-    else:
-        conv = (df.status == "ok").to_numpy()
-    df.insert(1, "converged", conv)
+    df.insert(1, "converged", converged_mask(sweep.spec.criterion, df.status.to_numpy(), df.get("final_window_max_m"), cfg.settle_tol))
     return pd.concat([pd.DataFrame(cols), df], axis=1)
+
+
+def converged_mask(criterion: str, status, window_max, tol: float) -> np.ndarray:
+    """The sweep's convergence criterion on status names: ``settled`` = ok at the end;
+    ``bounded`` = ran to the end (ok or not_settled) with the final-window max |e| <= tol."""
+    status = np.asarray(status, dtype=object)
+    if criterion == "bounded":
+        return np.isin(status, ["ok", "not_settled"]) & (np.asarray(window_max, float) <= tol)
+    return status == "ok"
 
 
 def kept_traces(sweep: sampling.Sweep, controllers: list[str]) -> pd.DataFrame:
