@@ -126,6 +126,7 @@ def _sweep(args) -> int:
 
 
 def _replay(args) -> int:
+    from qjax.sim.rollout import STATUS_NAMES
     from qjax.study import simulate, storage, sweep
 
     sw, man = sweep.from_manifest(args.dir)
@@ -146,6 +147,12 @@ def _replay(args) -> int:
     run = simulate.simulate_params(host, controllers, cfg, dump)
     paths = simulate.write(run, out, formats=_formats(args))
     _print_run(run)
+    # the traced run is another XLA program (its last bits may round differently); the table
+    # row itself is recomputed exactly by the sweep's own programs
+    rows = sweep.replay_row(sw, args.sample)
+    for name in controllers:
+        row = rows[name]
+        print(f"{name:>13}: sweep row, bit for bit: status={STATUS_NAMES[int(row['status'])]}, final |e_p| = {float(row['final_position_error_m']):.9g} m")
     print(f"wrote {len(paths)} files to {out}")
     return 0
 

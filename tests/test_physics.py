@@ -7,6 +7,7 @@ import pytest
 from scipy.integrate import solve_ivp
 
 from qjax import allocation, config, plant, rotations
+from qjax.sim import exact
 from qjax.params import GRAVITY
 from qjax.plant import PlantState
 from qjax.rotations import V3
@@ -170,3 +171,25 @@ def test_float32_atan2_is_accurate():
     assert (np.abs(got - ref) / np.spacing(np.abs(ref).astype(np.float32))).max() <= 3.5
     s = rng.uniform(-0.99, 0.99, 10_000).astype(np.float32)
     np.testing.assert_allclose(rotations.asin(jnp.asarray(s)), np.arcsin(s.astype(np.float64)), atol=3e-7)
+
+
+@pytest.mark.parametrize("dtype, tol", [(np.float32, 1.5 * 2.0**-24), (np.float64, 3 * 2.0**-53)])
+def test_sincos_of_exact_operations_is_accurate(dtype, tol):
+    """sincos (Cody-Waite reduction and Taylor kernels) and sincos_turns (an exact reduction)
+    against long-double references, within a few units of 2^-p absolute."""
+    rng = np.random.default_rng(4)
+    x = np.concatenate([rng.uniform(-100, 100, 100_000), np.pi / 4 * np.arange(-8, 9)]).astype(dtype)
+    s, c = (np.asarray(v) for v in exact.sincos(jnp.asarray(x)))
+    assert s.dtype == dtype
+    xl = x.astype(np.longdouble)
+    assert np.abs(s - np.sin(xl)).max() <= tol and np.abs(c - np.cos(xl)).max() <= tol
+    u = np.concatenate([rng.uniform(-3, 3, 100_000), np.arange(-8, 9) / 8]).astype(dtype)
+    s, c = (np.asarray(v) for v in exact.sincos_turns(jnp.asarray(u)))
+    pi = np.longdouble("3.14159265358979323846264338327950288")  # np.pi would be off by 1e-16
+    ul = 2 * pi * u.astype(np.longdouble) if np.finfo(np.longdouble).eps < 1e-17 else None
+    if ul is not None:
+        # one more rounding: the reduced argument (4u - n) pi/2 is a rounded product
+        assert np.abs(s - np.sin(ul)).max() <= 2 * tol and np.abs(c - np.cos(ul)).max() <= 2 * tol
+    # quarter turns are exact: the "1 - cos" gust peaks at exactly its peak
+    q = np.asarray(exact.sincos_turns(jnp.asarray(np.array([0, 0.25, 0.5, 0.75, 1.0], dtype))))
+    np.testing.assert_array_equal(q, [[0, 1, 0, -1, 0], [1, 0, -1, 0, 1]])

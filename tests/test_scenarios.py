@@ -12,7 +12,7 @@ import pytest
 
 from qjax import config
 from qjax.config import ConfigError
-from qjax.sim import plant, scenarios
+from qjax.sim import exact, plant, scenarios
 from qjax.sim.rollout import rollout_batch, rollout_jit
 from qjax.sim.rotations import V3
 from qjax.study import sampling, sweep
@@ -64,13 +64,42 @@ def psd_dryden(f_hz, sigma, length, speed, component):
     return 2 * np.pi * phi
 
 
+def _van_loan(a, b, h):
+    """``(Ad, Qd)`` of ``dx = A x dt + B dW`` over ``h`` by Van Loan's matrix exponential of
+    ``[[-A, B B^T], [0, A^T]] h`` (the general method; the library uses a closed form)."""
+    from scipy.linalg import expm
+
+    n = a.shape[-1]
+    e = expm(np.block([[-a, np.outer(b, b)], [np.zeros_like(a), a.T]]) * h)
+    ad = e[n:, n:].T
+    qd = ad @ e[:n, n:]
+    return ad, 0.5 * (qd + qd.T)
+
+
+def _lyapunov(a, b):
+    """``P`` with ``A P + P A^T + B B^T = 0``, by vectorisation."""
+    n = a.shape[-1]
+    eye = np.eye(n)
+    return np.linalg.solve(np.kron(eye, a) + np.kron(a, eye), -np.outer(b, b).reshape(-1)).reshape(n, n)
+
+
+@pytest.mark.parametrize("t", [20.0, 2.0, 0.01, 1e-3, 4e-4])
+def test_closed_form_dryden_discretisation_equals_van_loan(t):
+    h = 1e-3
+    a, b, _ = (np.asarray(x, float) for x in scenarios.dryden_filters(jnp.ones(3), jnp.full(3, t), 1.0))
+    for k, (ad, qd) in enumerate(scenarios.dryden_discrete(jnp.asarray(t), jnp.asarray(h))):
+        ad_ref, qd_ref = _van_loan(a[k], b[k], h)
+        np.testing.assert_allclose(np.array(ad, float), ad_ref, rtol=1e-12, atol=1e-15 * np.abs(ad_ref).max())
+        np.testing.assert_allclose(np.array(qd, float), qd_ref, rtol=1e-8, atol=1e-14 * np.abs(qd_ref).max())
+
+
 def test_discrete_dryden_has_the_continuous_stationary_covariance():
     sigma, length = np.array([1.5, 1.2, 0.8]), np.array([40.0, 12.0, 6.0])
     p = _dryden_params(sigma, length, 3.0)
     dr = scenarios.dryden(p, 1e-3)
     a, b, c = scenarios.dryden_filters(jnp.asarray(sigma), jnp.asarray(length), 3.0)
     for k in range(3):
-        p_cont = np.asarray(scenarios.stationary_covariance(a[k], b[k]))
+        p_cont = _lyapunov(np.asarray(a[k], float), np.asarray(b[k], float))
         ad = np.asarray(dr.ad[k], float).reshape(2, 2)
         l11, l21, l22 = (float(x) for x in dr.chol[k])
         chol = np.array([[l11, 0.0], [l21, l22]])
@@ -122,12 +151,16 @@ def test_the_noise_hash_is_jax_threefry_and_its_normals_are_standard():
         mine = scenarios.threefry2x32(k1[i], k2[i], x1, x2)
         assert bool(jnp.all(ref[:1000] == mine[0])) and bool(jnp.all(ref[1000:] == mine[1]))
     assert ours[0].dtype == jnp.uint32
-    # the log of exact operations: within an ulp of the correctly rounded one over (0, 1]
+    # the log of exact operations: within 2 ulp of the correctly rounded one over (0, 1]
     for dt, ulp in ((np.float32, 2.0**-23), (np.float64, 2.0**-52)):
         x = np.concatenate([np.geomspace(2.0**-33, 1.0, 20_001), np.linspace(0.5, 1.0, 20_001)]).astype(dt)
-        got = np.asarray(scenarios.exact_log(jnp.asarray(x)), float)
+        got = np.asarray(exact.log(jnp.asarray(x)), float)
         want = np.log(x.astype(np.float64))
         assert np.max(np.abs(got - want) / np.maximum(np.abs(want), 2.0**-10)) < 2 * ulp
+        # and its exp (Dryden and motor constants): within 2 ulp over the normal range
+        y = np.linspace(-80.0, 80.0, 40_001).astype(dt)
+        got = np.asarray(exact.exp(jnp.asarray(y)), float)
+        assert np.max(np.abs(got / np.exp(y.astype(np.float64)) - 1)) < 2 * ulp
     # the normals of many steps of one key: standard (Kolmogorov-Smirnov), pairs uncorrelated
     from scipy import stats
 
@@ -297,13 +330,20 @@ def test_stochastic_sweeps_do_not_depend_on_chunks_and_replay_exactly(tmp_path):
     b = sweep.run(sampling.load(b_file), quiet=True).table
     import pandas as pd
 
-    pd.testing.assert_frame_equal(a, b)
+    pd.testing.assert_frame_equal(a, b, check_exact=True)  # bit for bit, not to a tolerance
     assert a.final_position_error_m.nunique() == len(a)  # every rollout saw its own noise
     sw, _ = sweep.from_manifest(tmp_path / "a")
+    for s in range(4):  # every draw: a row computed alone once differed by an ulp
+        rows = sweep.replay_row(sw, s)
+        table = a[a["sample"] == s].set_index("controller")
+        for c, row in rows.items():
+            assert row["final_position_error_m"] == table.loc[c, "final_position_error_m"], (s, c)
+            assert row["ise_position"] == table.loc[c, "ise_position"], (s, c)
+    # a plain rollout_batch of the replayed params (another program) agrees to rounding
     host = sweep.replay_params(sw, 2)
     res = jax.device_get(rollout_batch(jax.tree.map(jnp.asarray, host), sw.sim_config()))
     row = a[a["sample"] == 2]
-    np.testing.assert_array_equal(np.asarray(res.final_position_error, float), row.final_position_error_m.to_numpy())
+    np.testing.assert_allclose(np.asarray(res.final_position_error, float), row.final_position_error_m.to_numpy(), rtol=1e-5)
 
 
 def test_gradients_flow_through_a_stochastic_rollout_with_the_key_fixed():

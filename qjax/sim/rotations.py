@@ -24,6 +24,8 @@ from typing import Any, NamedTuple
 import jax
 import jax.numpy as jnp
 
+from qjax.sim.exact import sincos
+
 
 @jax.custom_jvp
 def clip_st(x, lo, hi):
@@ -244,8 +246,10 @@ def attitude(rot: M3) -> Attitude:
 
 
 def attitude_of(phi, theta, psi) -> Attitude:
-    """:class:`Attitude` of given ZYX angles (e.g. a noisy measurement)."""
-    return Attitude(phi, theta, psi, jnp.sin(phi), jnp.cos(phi), jnp.sin(theta), jnp.cos(theta), jnp.sin(psi), jnp.cos(psi))
+    """:class:`Attitude` of given ZYX angles (e.g. a noisy measurement), the sines and cosines
+    by :func:`qjax.sim.exact.sincos`."""
+    (sf, cf), (st, ct), (sp, cp) = sincos(phi), sincos(theta), sincos(psi)
+    return Attitude(phi, theta, psi, sf, cf, st, ct, sp, cp)
 
 
 def rot_of(att: Attitude) -> M3:

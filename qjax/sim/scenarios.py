@@ -20,7 +20,7 @@ and ``Phi_w`` like ``Phi_v`` with ``L_w, sigma_w``. They are the outputs of the 
 two-sided intensity ``pi`` (so ``Phi = |H|^2``, one-sided). Each filter is written in state
 space ``dx = A x dt + B dW``, ``y = C x``, and discretised *exactly* at the control period:
 ``x_{k+1} = e^{A T} x_k + w_k``, ``w_k ~ N(0, Q_d)``, ``Q_d = int_0^T e^{A s} B B^T e^{A^T s} ds``
-(Van Loan's matrix exponential). The discrete stationary covariance therefore equals the
+(in closed form, :func:`dryden_discrete`). The discrete stationary covariance therefore equals the
 continuous one, and ``Var y = sigma^2``. The filter starts in its stationary distribution.
 Components: u along the mean wind's horizontal direction (x when there is none), v
 horizontal and lateral to it, w vertical. ``V = max(|mean wind|, speed_floor)`` sets the
@@ -58,10 +58,10 @@ command arrives the motors hold the hover command of the controller's initial es
 sample)`` (leaves of the params): ``fold_in(fold_in(key(seed), sample), stream)``, once,
 before the scan. Normal ``j`` of step ``k`` is then a pure function of (key, k, j): word
 ``j mod 2`` of the Box-Muller pair of the Threefry-2x32 hash of the counter ``(k, j // 2)``
-under that key (:func:`normals`), computed without XLA's ``log`` (:func:`exact_log`), so a
-row's noise does not depend on the shape of the batch it ran in. Chunks, devices and replay
-cannot change a rollout, and gradients flow with the key held fixed (the noise is an integer
-function of the key, so it carries no gradient).
+under that key (:func:`normals`), computed without XLA's ``log``, ``sin`` and ``cos``
+(:mod:`qjax.sim.exact`). With the sweep's floor of rows per device, chunks, devices and replay
+cannot change a rollout's bits, and gradients flow with the key held fixed (the noise is an
+integer function of the key, so it carries no gradient).
 """
 
 from __future__ import annotations
@@ -73,6 +73,7 @@ import jax
 import jax.numpy as jnp
 
 from qjax.sim.params import Params
+from qjax.sim import exact
 from qjax.sim.rotations import V3
 
 KNOT = 0.514444  # m/s
@@ -120,28 +121,6 @@ def dryden_filters(sigma, length, speed):
     return jnp.stack([a_u, a_v, a_w]), jnp.stack([b_u, b_v, b_w]), jnp.stack([c_u, c_v, c_w])
 
 
-def discretise(a, b, h):
-    """Exact discretisation of ``dx = A x dt + B dW`` over ``h``: ``(Ad, Qd)`` by Van Loan's
-    matrix exponential of ``[[-A, B B^T], [0, A^T]] h``."""
-    n = a.shape[-1]
-    bb = jnp.outer(b, b)
-    m = jnp.block([[-a, bb], [jnp.zeros_like(a), a.T]]) * h
-    e = jax.scipy.linalg.expm(m)
-    ad = e[n:, n:].T
-    qd = ad @ e[:n, n:]
-    return ad, 0.5 * (qd + qd.T)
-
-
-def stationary_covariance(a, b):
-    """Continuous stationary covariance ``P`` with ``A P + P A^T + B B^T = 0`` (2x2, closed form
-    by vectorisation)."""
-    n = a.shape[-1]
-    eye = jnp.eye(n, dtype=a.dtype)
-    lhs = jnp.kron(eye, a) + jnp.kron(a, eye)
-    p = jnp.linalg.solve(lhs, -jnp.outer(b, b).reshape(-1))
-    return p.reshape(n, n)
-
-
 class Dryden(NamedTuple):
     """The three discretised filters in scalar form (every entry a per-rollout scalar, so a
     vmapped step stays elementwise): per component ``(a11, a12, a21, a22)`` of ``e^{A T}``,
@@ -157,11 +136,54 @@ class Dryden(NamedTuple):
 
 
 def _chol2(q):
-    """Cholesky factor ``(l11, l21, l22)`` of a (possibly singular) PSD 2x2 matrix, NaN-free."""
-    l11 = jnp.sqrt(jnp.maximum(q[0, 0], 0.0))
-    l21 = jnp.where(l11 > 0, q[1, 0] / jnp.where(l11 > 0, l11, 1.0), 0.0)
-    l22 = jnp.sqrt(jnp.maximum(q[1, 1] - l21 * l21, 0.0))
+    """Cholesky factor ``(l11, l21, l22)`` of a (possibly singular) PSD 2x2 matrix (nested
+    tuples or an array), NaN-free."""
+    l11 = jnp.sqrt(jnp.maximum(q[0][0], 0.0))
+    l21 = jnp.where(l11 > 0, q[1][0] / jnp.where(l11 > 0, l11, 1.0), 0.0)
+    l22 = jnp.sqrt(jnp.maximum(q[1][1] - l21 * l21, 0.0))
     return l11, l21, l22
+
+
+def _gamma_p(k: int, a):
+    """The regularised lower incomplete gamma ``P(k + 1, a) = 1 - e^{-a} sum_{j <= k} a^j / j!``
+    for ``a >= 0``, without cancellation: for ``a < 1`` as the tail ``e^{-a} sum_{j > k} a^j / j!``
+    (float32: 12 terms, float64: 20; the first omitted one is below the rounding)."""
+    terms = 20 if jnp.dtype(a.dtype).itemsize == 8 else 12
+    tail, term = jnp.zeros_like(a), jnp.ones_like(a)
+    head = jnp.zeros_like(a)
+    for j in range(k + 1 + terms):
+        if j <= k:
+            head = head + term
+        else:
+            tail = tail + term
+        term = term * a / (j + 1)
+    decay = exact.exp(-a)
+    return jnp.where(a < 1, decay * tail, 1 - decay * head)
+
+
+def dryden_discrete(t, h):
+    """Exact discretisation over ``h`` of the shaping filters of :func:`dryden_filters` with time
+    constant ``t``, in closed form: ``(Ad, Qd)`` of the first-order u filter and of the
+    second-order (v, w) one, as 2x2 nested tuples.
+
+    u: ``e^{A h} = e^{-h/T} I``, ``Qd_11 = P(1, 2h/T) / (2T)``. v, w: ``A`` has the double
+    eigenvalue ``-1/T`` and ``(A + I/T)^2 = 0``, so ``e^{A s} = e^{-s/T} (I + s (A + I/T))`` and
+    ``e^{A s} B = e^{-s/T} (s, 1 - s/T)``; then ``Qd = int_0^h e^{A s} B B^T e^{A^T s} ds`` is made of
+    ``J_k = int_0^h s^k e^{-2s/T} ds = k! (T/2)^{k+1} P(k + 1, 2h/T)``: ``Qd_11 = J_2``, ``Qd_12 =
+    J_1 - J_2 / T``, ``Qd_22 = J_0 - 2 J_1 / T + J_2 / T^2``. Tested equal to Van Loan's matrix
+    exponential, which it replaces: a batched 4x4 ``expm`` per rollout measured about a tenth
+    of a 2 s all-on rollout, and it overflows once ``h / T`` is large."""
+    a = 2 * h / t
+    e = exact.exp(-h / t)
+    zero = jnp.zeros_like(e)
+    first = ((e, zero), (zero, e)), ((_gamma_p(0, a) / (2 * t), zero), (zero, zero))
+    j0, j1, j2 = (math.factorial(k) * (t / 2) ** (k + 1) * _gamma_p(k, a) for k in range(3))
+    q12 = j1 - j2 / t
+    second = (
+        ((e * (1 + h / t), e * h), (-e * h / t**2, e * (1 - h / t))),
+        ((j2, q12), (q12, j0 - 2 * j1 / t + j2 / t**2)),
+    )
+    return first, second
 
 
 def dryden(p: Params, dt: float) -> Dryden:
@@ -169,14 +191,17 @@ def dryden(p: Params, dt: float) -> Dryden:
     mean = p.wind.air_velocity
     speed = jnp.maximum(jnp.linalg.norm(mean), tu.speed_floor)
     sigma = tu.sigma * tu.intensity
-    a, b, c = dryden_filters(sigma, tu.length, speed)
+    _, _, c = dryden_filters(sigma, tu.length, speed)
     ad, chol, cc, p0 = [], [], [], []
     for k in range(3):
-        adk, qdk = discretise(a[k], b[k], dt)
-        ad.append((adk[0, 0], adk[0, 1], adk[1, 0], adk[1, 1]))
+        t = tu.length[k] / speed
+        (adk, qdk) = dryden_discrete(t, jnp.asarray(dt, t.dtype))[0 if k == 0 else 1]
+        ad.append((adk[0][0], adk[0][1], adk[1][0], adk[1][1]))
         chol.append(_chol2(qdk))
         cc.append((c[k, 0], c[k, 1]))
-        p0.append(_chol2(stationary_covariance(a[k], b[k])))
+        # the stationary covariance (h -> infinity above): u diag(1 / (2T), 0), v and w diag(T^3 / 4, T / 4)
+        zero = jnp.zeros_like(t)
+        p0.append((jnp.sqrt(1 / (2 * t)), zero, zero) if k == 0 else (jnp.sqrt(t**3 / 4), zero, jnp.sqrt(t / 4)))
     horiz = jnp.hypot(mean[0], mean[1])
     safe = jnp.where(horiz > 0, horiz, 1.0)
     return Dryden(tuple(ad), tuple(chol), tuple(cc), tuple(p0), jnp.where(horiz > 0, mean[0] / safe, 1.0), jnp.where(horiz > 0, mean[1] / safe, 0.0))
@@ -240,7 +265,7 @@ def air_model(p: Params) -> AirModel:
 def gust_of(am: AirModel, t) -> V3:
     tau = (t - am.gust_onset) / am.gust_length
     inside = (tau >= 0) & (tau <= 1)
-    mag = jnp.where(inside, 0.5 * am.gust_peak * (1 - jnp.cos(2 * math.pi * jnp.clip(tau, 0.0, 1.0))), 0.0)
+    mag = jnp.where(inside, 0.5 * am.gust_peak * (1 - exact.sincos_turns(jnp.clip(tau, 0.0, 1.0))[1]), 0.0)
     return am.gust_dir * mag
 
 
@@ -295,7 +320,7 @@ def motor_step(u, u_cmd, decay, mean_gain):
 
 
 def motor_constants(tau, dt):
-    decay = jnp.exp(-dt / tau)
+    decay = exact.exp(-dt / tau)
     return decay, tau / dt * (1 - decay)
 
 
@@ -343,26 +368,6 @@ def rollout_key(p: Params, stream: int) -> tuple:
     return words[0], words[1]
 
 
-def exact_log(x):
-    """``log x`` for positive finite ``x`` from IEEE-exact operations only: the exponent by
-    ``frexp`` (bit manipulation), the mantissa ``m`` in [sqrt(1/2), sqrt(2)) by the series
-    ``log m = 2 atanh(s)``, ``s = (m - 1) / (m + 1)``, ``|s| < 0.172`` (within 2 ulp, tested).
-
-    XLA's own ``log`` on CPU takes one code path in vectorised loops and another in scalar
-    ones, so its result depended on how many rows a device held: a sweep's row and its replay
-    differed by an ulp. Multiplies, adds, a divide and bit operations do not."""
-    m, e = jnp.frexp(x)
-    low = m < math.sqrt(0.5)
-    m, e = jnp.where(low, 2 * m, m), jnp.where(low, e - 1, e)
-    t = (m - 1) / (m + 1)
-    t2 = t * t
-    terms = 5 if jnp.dtype(x.dtype).itemsize == 4 else 11  # odd powers up to t^9 / t^21
-    series = jnp.zeros_like(t)
-    for k in range(terms - 1, -1, -1):
-        series = series * t2 + 1.0 / (2 * k + 1)
-    return e.astype(x.dtype) * math.log(2.0) + 2 * t * series
-
-
 def box_muller(a, b, dtype):
     """Two independent standard normals of two uint32 words: ``r (cos, sin)(2 pi u2)``,
     ``r = sqrt(-2 log u1)``, with ``u1`` on the grid ``(0, 1]`` and ``u2`` on ``[0, 1)`` of
@@ -372,9 +377,9 @@ def box_muller(a, b, dtype):
     scale = 2.0**-bits
     u1 = ((a >> jnp.uint32(32 - bits)).astype(dtype) + 1) * scale
     u2 = (b >> jnp.uint32(32 - bits)).astype(dtype) * scale
-    r = jnp.sqrt(-2 * exact_log(u1))
-    theta = (2 * math.pi) * u2
-    return r * jnp.cos(theta), r * jnp.sin(theta)
+    r = jnp.sqrt(-2 * exact.log(u1))
+    s, c = exact.sincos_turns(u2)
+    return r * c, r * s
 
 
 def normals(key: tuple, counter, n: int, dtype) -> tuple:

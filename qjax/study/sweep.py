@@ -263,10 +263,20 @@ class _Plan:
         return i * self.draws, min((i + 1) * self.draws, n_samples)
 
 
+# Every compiled call gives each device at least this many rows. XLA's CPU code for a batch of
+# one row per device is scalar, and it rounds some multiply-adds differently from the vector
+# code of two or more (it fuses them into FMAs in one and not the other): a row computed alone
+# differed from the same row in a larger batch by an ulp. From two rows up the bits were the same
+# for every size measured (2 to 256 per device), so with this floor a row's result does not
+# depend on the chunk size, and a replay (replay_row) repeats it exactly.
+MIN_ROWS_PER_DEVICE = 8
+
+
 def _plan(sweep, draws: int, n_devices: int) -> _Plan:
     c = len(sweep.spec.controllers)
     pad_rows = -(-(draws * c) // n_devices) * n_devices  # rows padded to a multiple of the devices
-    return _Plan(draws, -(-sweep.n_samples // draws), -(-pad_rows // c))
+    pad_draws = max(-(-pad_rows // c), MIN_ROWS_PER_DEVICE * n_devices)
+    return _Plan(draws, -(-sweep.n_samples // draws), -(-pad_draws // n_devices) * n_devices)
 
 
 def _bytes_per_row(sweep) -> int:
@@ -814,6 +824,27 @@ def from_manifest(out_dir: str | Path) -> tuple[sampling.Sweep, dict]:
         raise ConfigError(f"{path}: corrupt (no {e.args[0]!r})") from None
     except ValidationError as e:
         raise ConfigError(config.format_validation_error(e, f"{path} (corrupt)")) from None
+
+
+def replay_row(sweep: sampling.Sweep, sample: int) -> dict[str, dict]:
+    """The table row of draw ``sample`` for each controller, recomputed bit for bit: the same
+    segmented programs, sharding and row padding as :func:`run` (see MIN_ROWS_PER_DEVICE).
+    ``{controller: {summary column: value}}``."""
+    replay_params(sweep, sample)  # validates the sample
+    controllers = list(sweep.spec.controllers)
+    nd = len(jax.devices())
+    pad = _plan(sweep, 1, nd).pad_draws
+    idx = np.array([sample])
+    values, _ = sampling.draw(sweep, idx)
+    host = params_for(sweep, values, idx, pad_to=pad)
+    sharding, cfg = _sharding(nd), sweep.sim_config()
+
+    def run(sub, fcfg):
+        return _to_host(rollout_segmented(jax.device_put(sub, sharding), fcfg, sharding=sharding))
+
+    res = rollout_mixed(host, cfg, row_families(controllers, pad), run)
+    summary = summarize(jax.tree.map(lambda x: np.asarray(x)[: len(controllers)], res), cfg)
+    return {c: {k: np.asarray(v)[i] for k, v in summary.items()} for i, c in enumerate(controllers)}
 
 
 def replay_params(sweep: sampling.Sweep, sample: int) -> Params:

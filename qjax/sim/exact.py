@@ -1,0 +1,117 @@
+"""Elementary functions from multiplies, adds, divides, roundings and exponent manipulation
+(``frexp``, ``ldexp``) only.
+
+Two reasons. Speed: XLA's CPU fusion counts ``sin`` and ``cos`` as cheap and copies each, with
+its own full range reduction, into every consumer's loop; :func:`sincos` gives the pair from
+one reduction, and :func:`sincos_turns` needs no rounding at all for Box-Muller's angle (with
+them in Box-Muller, all-on ran 1.5x faster, interleaved in one process). Reproducibility: XLA's ``log`` took different code paths in
+different loops, so a noise draw depended on the program around it; these functions leave
+only XLA's choice of where to fuse a multiply and an add into an FMA, which differs between
+its scalar code (a batch of one row per device) and its vector code, and which the sweep
+removes by giving every device at least two rows (``qjax.study.sweep.MIN_ROWS_PER_DEVICE``).
+Each function is tested against a long-double reference.
+
+Constants such as ``pi / 2`` and ``log 2`` are split Cody-Waite style (:func:`split`) so that
+the argument reduction ``x - n c`` is exact for moderate ``n``.
+"""
+
+from __future__ import annotations
+
+import math
+from fractions import Fraction
+
+import jax.numpy as jnp
+
+PI = Fraction("3.14159265358979323846264338327950288419716939937510582097494459")
+LN2 = Fraction("0.693147180559945309417232121458176568075500134360255254120680009")
+
+
+def split(c: Fraction, bits: int) -> tuple[float, float, float]:
+    """``c`` as three floats of at most ``bits`` significant bits each (so ``n * part`` is exact
+    for integers ``n`` of up to ``p - bits`` bits in a ``p``-bit format)."""
+    parts = []
+    for _ in range(3):
+        e = math.frexp(float(c))[1]
+        part = Fraction(math.floor(c * Fraction(2) ** (bits - e))) / Fraction(2) ** (bits - e)
+        parts.append(float(part))
+        c -= part
+    return tuple(parts)
+
+
+def _double(x) -> bool:
+    return jnp.dtype(x.dtype).itemsize == 8
+
+
+_HALF_PI = {False: split(PI / 2, 12), True: split(PI / 2, 26)}
+_LN2 = {False: split(LN2, 12), True: split(LN2, 26)}
+
+
+def log(x):
+    """``log x`` for positive finite ``x``: the exponent by ``frexp``, the mantissa ``m`` in
+    [sqrt(1/2), sqrt(2)) by the series ``log m = 2 atanh(s)``, ``s = (m - 1) / (m + 1)``,
+    ``|s| < 0.172`` (within 2 ulp, tested)."""
+    m, e = jnp.frexp(x)
+    low = m < math.sqrt(0.5)
+    m, e = jnp.where(low, 2 * m, m), jnp.where(low, e - 1, e)
+    t = (m - 1) / (m + 1)
+    t2 = t * t
+    series = jnp.zeros_like(t)
+    for k in range(10 if _double(x) else 4, -1, -1):  # odd powers up to t^21 / t^9
+        series = series * t2 + 1.0 / (2 * k + 1)
+    return e.astype(x.dtype) * math.log(2.0) + 2 * t * series
+
+
+def exp(x):
+    """``e^x``: ``x = n log 2 + r`` (``log 2`` in three parts), ``|r| <= log(2) / 2``, the Taylor
+    polynomial of ``e^r`` (float32: to ``r^8``, float64: to ``r^15``; the first omitted terms
+    are below 1e-10 and 1e-20), scaled by ``2^n`` (``ldexp``). ``x`` below the smallest normal's
+    log gives 0 (no subnormals); above the largest float's, inf."""
+    p1, p2, p3 = _LN2[_double(x)]
+    lo, hi = (-708.0, 709.0) if _double(x) else (-87.0, 88.0)
+    xc = jnp.clip(x, lo, hi)
+    n = jnp.round(xc * (1 / math.log(2.0)))
+    r = ((xc - n * p1) - n * p2) - n * p3
+    poly = jnp.zeros_like(r)
+    for k in range(15 if _double(x) else 8, -1, -1):
+        poly = poly * r + 1.0 / math.factorial(k)
+    y = jnp.ldexp(poly, n.astype(jnp.int32))
+    return jnp.where(x < lo, 0.0, jnp.where(x > hi, jnp.inf, y))
+
+
+def _sincos_quadrant(n, r):
+    """``(sin, cos)`` of ``n pi/2 + r`` for integer-valued ``n`` and ``|r| <= pi/4``: the Taylor
+    polynomials at 0 (float32: to ``r^9`` and ``r^10``, whose first omitted terms are below
+    2e-9 at ``pi/4``; float64: to ``r^17`` and ``r^18``, below 1e-19), then the quadrant
+    ``n mod 4`` by swaps and signs."""
+    r2 = r * r
+    s, c = jnp.zeros_like(r), jnp.zeros_like(r)
+    for k in range(8 if _double(r) else 4, -1, -1):
+        s = s * r2 + (-1) ** k / math.factorial(2 * k + 1)
+    for k in range(9 if _double(r) else 5, -1, -1):
+        c = c * r2 + (-1) ** k / math.factorial(2 * k)
+    s = s * r
+    q = n.astype(jnp.int32) & 3  # n mod 4 (two's complement), cheaper than a float remainder
+    odd = (q & 1) == 1
+    s, c = jnp.where(odd, c, s), jnp.where(odd, s, c)
+    return jnp.where(q >= 2, -s, s), jnp.where((q == 1) | (q == 2), -c, c)
+
+
+def sincos(x):
+    """``(sin x, cos x)`` from one reduction ``x = n pi/2 + r`` (``pi/2`` in three parts; exact
+    for ``|x|`` below about 6000 rad in float32), then :func:`_sincos_quadrant`.
+
+    Besides the reproducible bits: XLA's CPU fusion counts ``sin`` and ``cos`` as cheap and
+    copies each, with its own full range reduction, into every consumer's loop; the pair from
+    one reduction measured several times cheaper per noisy attitude or Box-Muller pair."""
+    p1, p2, p3 = _HALF_PI[_double(x)]
+    n = jnp.round(x * (2 / math.pi))
+    return _sincos_quadrant(n, ((x - n * p1) - n * p2) - n * p3)
+
+
+def sincos_turns(u):
+    """``(sin, cos)`` of ``2 pi u`` (``u`` in turns). The reduction is exact: ``4u`` and
+    ``4u - round(4u)`` are exact in floating point (so quarter turns give exactly 0 and +-1,
+    and a "1 - cos" gust peaks at exactly its peak)."""
+    t = 4 * u
+    n = jnp.round(t)
+    return _sincos_quadrant(n, (t - n) * (math.pi / 2))
