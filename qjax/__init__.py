@@ -17,9 +17,20 @@ number of CPU devices before JAX starts its backend. The flat module names of qj
 import importlib
 import importlib.abc
 import importlib.util
+import os
 import sys
 
 __version__ = "0.1.0"
+
+# XLA's CPU copy insertion, by default, copies every loop-carried buffer it cannot prove is
+# read before it is overwritten; its region analysis proves more of them. On the all-on
+# scenario's loop it halved the copies (462 -> 247) and ran 1.19x faster (interleaved in one
+# process); it only moves data, so results are bit for bit the same (the paper-case golden
+# test holds). XLA reads XLA_FLAGS when its backend starts, so this must come first; a flag
+# already in XLA_FLAGS is left as it is.
+_XLA_FLAG = "--xla_cpu_copy_insertion_use_region_analysis=true"
+if _XLA_FLAG.split("=")[0] not in os.environ.get("XLA_FLAGS", ""):
+    os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") + " " + _XLA_FLAG).strip()
 
 _EXPORTS = {
     "steady_state": "qjax.sim.analysis",
