@@ -196,6 +196,12 @@ class SensorSpec(_Section):
     def on(self) -> bool:
         return self.period > 1 or any(np.any(a != 0) for a in self.arrays())
 
+    @property
+    def draws(self) -> tuple[bool, ...]:
+        """Which groups (noise std per group, then bias walk per group) are not all zero."""
+        noise, _, walk = self.arrays()
+        return tuple(bool(np.any(g != 0)) for g in (*noise, *walk))
+
 
 class ActuatorSpec(_Section):
     tau_m: Positive | None = None  # s, motor time constant (none: instantaneous motors)
@@ -372,11 +378,13 @@ class RunSpec(_Section):
         """The static switches of the scenarios this config uses (off: not compiled in)."""
         return {
             "air": self.wind.air,
+            "quadratic_drag": self.wind.air and any(self.wind.drag_quadratic),
             "turbulence": self.wind.turbulence.on,
             "gust": self.wind.gust.peak != 0,
             "payload": self.payload.mode if self.payload.mass > 0 else "none",
             "sensors": self.sensors.on,
             "sensor_period": self.sensors.period,
+            "sensor_draws": self.sensors.draws,
             "motor_lag": self.actuator.tau_m is not None,
             "rotor_fault": self.actuator.fault,
             "max_delay": self.actuator.delay_steps,

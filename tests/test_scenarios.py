@@ -31,7 +31,9 @@ def test_paper_case_is_bit_identical_with_every_scenario_off(dtype):
     """Golden values recorded before the scenarios existed (configs/paper.toml, 3 s)."""
     gold = json.load(open(os.path.join(HERE, "data", "paper_golden.json")))[dtype]
     spec = config.load(PAPER, ["sim.horizon=3.0", f"sim.dtype='{dtype}'", "sim.trace_every=0"])
-    assert not any(v for k, v in spec.features().items() if k not in ("sensor_period", "payload")) and spec.features()["payload"] == "none"
+    feats = spec.features()
+    assert not any(v for k, v in feats.items() if k not in ("sensor_period", "sensor_draws", "payload")) and feats["payload"] == "none"
+    assert not any(feats["sensor_draws"])
     cfg = spec.sim_config()
     res = jax.device_get(rollout_batch(config.stack([config.to_params(spec, c) for c in spec.sim.controllers]), cfg))
     got = {k: _hex(v) for k, v in res._asdict().items() if k not in ("trace", "metrics", "event_time")}
@@ -303,6 +305,28 @@ def test_sensor_noise_has_the_asked_statistics_and_independent_keys():
     r = np.corrcoef(e0[:, 0, 0], e1[:, 0, 0])[0, 1]
     assert abs(r) < 4 / math.sqrt(20_000)  # samples 0 and 1 draw independent noise
     assert not np.array_equal(e0, e1)
+
+
+def test_zero_terms_are_skipped_and_change_nothing(tmp_path):
+    """Sensor groups whose std (or walk) is zero draw no normals (SimConfig.sensor_draws), and
+    with no quadratic drag its norm is not computed (SimConfig.quadratic_drag): the rollout is
+    bit for bit the one that computes everything."""
+    import dataclasses
+
+    spec = config.load(PAPER, ["sim.dtype='float32'", "sim.horizon=0.3", "sim.trace_every=0", "sensors.noise_std=[0, 0.01, 0.1, 0]",
+                               "sensors.bias_walk=[0, 0, 0.01, 0.01]", "wind.air_velocity=[2.0, 1.0, 0.0]"])  # fmt: skip
+    cfg = spec.sim_config()
+    assert cfg.sensor_draws == (False, True, True, False, False, False, True, True)
+    assert cfg.air and not cfg.quadratic_drag
+    p = config.to_params(spec)
+    skip = rollout_jit(p, cfg)
+    every = rollout_jit(p, dataclasses.replace(cfg, sensor_draws=(True,) * 8, quadratic_drag=True))
+    for a, b in zip(jax.tree.leaves(skip), jax.tree.leaves(every)):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+    # a swept noise axis turns every noise group on (the drawn values may be > 0)
+    f = tmp_path / "s.toml"
+    f.write_text(f'base = "{os.path.abspath(PAPER)}"\nn = 2\n[axes."sensors.noise_std"]\ndist = "uniform"\nlow = 0.0\nhigh = 0.01\n')
+    assert sampling.load(f).sim_config().sensor_draws == (True,) * 4 + (False,) * 4
 
 
 # ----------------------------------------------------------------------------- sweeps, replay, gradients

@@ -20,6 +20,7 @@ from __future__ import annotations
 import math
 from fractions import Fraction
 
+import jax
 import jax.numpy as jnp
 
 PI = Fraction("3.14159265358979323846264338327950288419716939937510582097494459")
@@ -46,11 +47,24 @@ _HALF_PI = {False: split(PI / 2, 12), True: split(PI / 2, 26)}
 _LN2 = {False: split(LN2, 12), True: split(LN2, 26)}
 
 
+def _frexp_normal(x):
+    """``(m, e)`` with ``x = m 2^e``, ``m`` in [1/2, 1), for positive *normal* ``x``, read off the
+    bits (``jnp.frexp`` also handles zeros, subnormals and infinities, with selects that cost
+    as much as the rest of :func:`log`)."""
+    double = _double(x)
+    ints, bits, bias = (jnp.int64, 52, 1022) if double else (jnp.int32, 23, 126)
+    b = jax.lax.bitcast_convert_type(x, ints)
+    frac = ints((1 << bits) - 1)
+    m = jax.lax.bitcast_convert_type((b & frac) | ints(bias << bits), x.dtype)
+    return m, (b >> bits) - bias
+
+
 def log(x):
-    """``log x`` for positive finite ``x``: the exponent by ``frexp``, the mantissa ``m`` in
-    [sqrt(1/2), sqrt(2)) by the series ``log m = 2 atanh(s)``, ``s = (m - 1) / (m + 1)``,
-    ``|s| < 0.172`` (within 2 ulp, tested)."""
-    m, e = jnp.frexp(x)
+    """``log x`` for positive normal ``x`` (no zeros, subnormals or infinities): the exponent
+    and the mantissa ``m`` from the bits, ``m`` in [sqrt(1/2), sqrt(2)), by the series
+    ``log m = 2 atanh(s)``, ``s = (m - 1) / (m + 1)``, ``|s| < 0.172`` (within 2 ulp, tested; a
+    divide-free polynomial in ``m - 1`` measured no faster in the all-on step)."""
+    m, e = _frexp_normal(x)
     low = m < math.sqrt(0.5)
     m, e = jnp.where(low, 2 * m, m), jnp.where(low, e - 1, e)
     t = (m - 1) / (m + 1)

@@ -51,11 +51,15 @@ class SimConfig:
     peak_after: float = 1.0  # s, the peak rotor command is taken after this initial transient
     # scenarios (qjax.sim.scenarios): off is not traced at all
     air: bool = False  # air-velocity model: drag on the air-relative velocity
+    quadratic_drag: bool = False  # with air: some rollout has drag_quadratic > 0 (off: the term is skipped)
     turbulence: bool = False  # Dryden turbulence in the air velocity
     gust: bool = False  # "1 - cos" gust in the air velocity
     payload: str = "none"  # "none" | "attach" | "release"
     sensors: bool = False  # noisy, biased, possibly held measurements
     sensor_period: int = 1  # control periods between measurements
+    # per group (noise std of position, velocity, attitude, rates; then their bias walks): False
+    # where every rollout's value is zero, so that the step draws no normals for it
+    sensor_draws: tuple = (True,) * 8
     motor_lag: bool = False  # first-order motors
     rotor_fault: bool = False  # per-rotor effectiveness from fault_time
     max_delay: int = 0  # length of the command delay line (0: no latency)
@@ -120,6 +124,9 @@ class Extra(NamedTuple):
     # the normals of the current step, drawn one step ahead (see _draw_ahead)
     noise_turbulence: Any = None
     noise_sensors: Any = None
+    # the hash words of the next step's normals (see _draw_ahead)
+    words_turbulence: Any = None
+    words_sensors: Any = None
 
 
 class Carry(NamedTuple):
@@ -178,7 +185,7 @@ def model(p: Params, cfg: SimConfig | None = None) -> Model:
     md = Model(plant.body(p.vehicle), plant.disturbance(p.wind), controllers.family(cfg.controller).law(p.controller))
     flat = _scalars
     if cfg.air:
-        md = md._replace(dist=md.dist._replace(drag_linear=V3.of(p.wind.drag_linear), drag_quadratic=V3.of(p.wind.drag_quadratic)),
+        md = md._replace(dist=md.dist._replace(drag_linear=V3.of(p.wind.drag_linear), drag_quadratic=V3.of(p.wind.drag_quadratic) if cfg.quadratic_drag else None),
                          air=scenarios.air_model(p))  # fmt: skip
     if cfg.rotor_fault:
         md = md._replace(effectiveness=flat(p.actuator.effectiveness))
@@ -220,31 +227,43 @@ def initial_carry(p: Params, cfg: SimConfig | None = None, md: Model | None = No
     return Carry(ps, controllers.family(cfg.controller).initial_state(p.controller), metrics, jnp.array(0, jnp.int32), V3(z, z, z), extra)
 
 
-def _draw_ahead(cfg: SimConfig, md: Model, ex: Extra, k) -> Extra:
-    """``ex`` with the normals of step ``k`` (a pure function of the rollout's key and k).
+def _sensor_need(cfg: SimConfig) -> tuple:
+    """Which of the 24 sensor normals (noise, then walk; 3 axes per group) the step uses."""
+    return tuple(on for on in cfg.sensor_draws for _ in range(3))
 
-    The step draws the normals of the *next* step into the carry instead of its own: the
-    values are the same, but a carry leaf is a buffer, so each draw is computed once. Drawn
-    where they are used, XLA's CPU fusion copied the hash into the fusion of every consumer
-    (6x the work). Does nothing when neither the turbulence nor the sensors are on."""
+
+def _draw_ahead(cfg: SimConfig, md: Model, ex: Extra, k, carried: bool = False) -> Extra:
+    """``ex`` with the normals of step ``k`` (a pure function of the rollout's key and k) and the
+    hash words of step ``k + 1``. With ``carried``, the words of step k are those in ``ex``.
+
+    The step draws the *next* step's normals into the carry, from words hashed one step before
+    that: the values are the same as drawing in place, but a carry leaf is a buffer, so each
+    hash and each transform is computed once (drawn where they are used, XLA's CPU fusion
+    copied the integer hash into the loop of every consumer). Does nothing when neither the
+    turbulence nor the sensors are on."""
     dtype = md.body.mass.dtype
+    streams = []
     if cfg.turbulence:
-        ex = ex._replace(noise_turbulence=scenarios.normals(md.key_turbulence, k, scenarios.DRYDEN_NORMALS, dtype))
+        streams.append(("turbulence", md.key_turbulence, scenarios.DRYDEN_NORMALS, None))
     if cfg.sensors:
-        ex = ex._replace(noise_sensors=scenarios.normals(md.key_sensors, k, 24, dtype))
+        streams.append(("sensors", md.key_sensors, 24, _sensor_need(cfg)))
+    for name, key, n, need in streams:
+        words = getattr(ex, "words_" + name) if carried else scenarios.noise_words(key, k, n, need)
+        nxt = scenarios.noise_words(key, k + 1, n, need)
+        ex = ex._replace(**{"noise_" + name: scenarios.normals_of(words, n, dtype, need), "words_" + name: nxt})
     return ex
 
 
 def _measure(cfg: SimConfig, md: Model, ex: Extra, k, truth: tuple):
     """What the sensors give the controller (see qjax.sim.scenarios): ``(12 measured values,
     extra)`` for the 12 true values (position, inertial velocity, ZYX attitude, body rates)."""
-    e = ex.noise_sensors
+    e = ex.noise_sensors  # None where cfg.sensor_draws has the group off (its value is 0)
     std, walk = md.sensors
-    fresh = tuple(truth[i] + ex.bias[i] + std[i] * e[i] for i in range(12))
+    fresh = tuple(truth[i] + ex.bias[i] + std[i] * e[i] if e[i] is not None else truth[i] + ex.bias[i] for i in range(12))
     if cfg.sensor_period > 1:
         now = k % cfg.sensor_period == 0
         fresh = tuple(jnp.where(now, a, b) for a, b in zip(fresh, ex.measurement))
-    bias = tuple(ex.bias[i] + walk[i] * e[12 + i] for i in range(12))
+    bias = tuple(ex.bias[i] + walk[i] * e[12 + i] if e[12 + i] is not None else ex.bias[i] for i in range(12))
     return fresh, ex._replace(measurement=fresh, bias=bias)
 
 
@@ -350,7 +369,7 @@ def step(cfg: SimConfig, p: Params, md: Model, carry: Carry):
             window_sq=m.window_sq + jnp.where(inside, cfg.dt * e * e, zero),
             window_max=jnp.where(inside, jnp.maximum(m.window_max, e), m.window_max),
         )
-    nxt = Carry(ps_next, ctrl_next, metrics, carry.k + 1, comp, _draw_ahead(cfg, md, ex, carry.k + 1))
+    nxt = Carry(ps_next, ctrl_next, metrics, carry.k + 1, comp, _draw_ahead(cfg, md, ex, carry.k + 1, carried=True))
     sample = Trace(
         t=t,
         position=ps.position.array(),

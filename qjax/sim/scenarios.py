@@ -284,8 +284,11 @@ def mean_wind(p: Params, t) -> V3:
     return mean_of(air_model(p), t)
 
 
-def drag_force(v_rel: V3, k_lin: V3, k_quad: V3) -> V3:
-    """Drag at O_b in body axes for the air-relative body velocity ``v_rel``."""
+def drag_force(v_rel: V3, k_lin: V3, k_quad: V3 | None) -> V3:
+    """Drag at O_b in body axes for the air-relative body velocity ``v_rel`` (``k_quad`` None:
+    no quadratic term, and no norm to compute)."""
+    if k_quad is None:
+        return V3(-k_lin.x * v_rel.x, -k_lin.y * v_rel.y, -k_lin.z * v_rel.z)
     speed = v_rel.norm()
     return V3(
         -(k_lin.x + k_quad.x * speed) * v_rel.x,
@@ -382,10 +385,25 @@ def box_muller(a, b, dtype):
     return r * c, r * s
 
 
-def normals(key: tuple, counter, n: int, dtype) -> tuple:
-    """``n`` standard normals of draw ``counter`` (the step) of a rollout's stream, as scalars."""
+def noise_words(key: tuple, counter, n: int, need: tuple | None = None) -> tuple:
+    """The Threefry words behind :func:`normals`: one ``(a, b)`` pair per two normals (None for a
+    pair of which ``need`` wants neither)."""
     c = jnp.asarray(counter).astype(jnp.uint32)
+    need = need or (True,) * n
+    return tuple(threefry2x32(key[0], key[1], c, jnp.uint32(j)) if any(need[2 * j : 2 * j + 2]) else None for j in range((n + 1) // 2))
+
+
+def normals_of(words: tuple, n: int, dtype, need: tuple | None = None) -> tuple:
+    """The ``n`` normals of :func:`noise_words`'s pairs (Box-Muller); None where not needed."""
+    need = need or (True,) * n
     out = []
-    for j in range((n + 1) // 2):
-        out += box_muller(*threefry2x32(key[0], key[1], c, jnp.uint32(j)), dtype)
-    return tuple(out[:n])
+    for w in words:
+        out += [None, None] if w is None else box_muller(*w, dtype)
+    return tuple(x if need[i] else None for i, x in enumerate(out[:n]))
+
+
+def normals(key: tuple, counter, n: int, dtype, need: tuple | None = None) -> tuple:
+    """``n`` standard normals of draw ``counter`` (the step) of a rollout's stream, as scalars.
+    With ``need`` (n static bools), a pair of which neither normal is needed is not computed and
+    its entries are None; the others have the same values as without ``need``."""
+    return normals_of(noise_words(key, counter, n, need), n, dtype, need)

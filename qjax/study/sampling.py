@@ -340,6 +340,10 @@ class Sweep:
             for prefix, feat in FEATURE_OF.items():
                 if not path.startswith(prefix):
                     continue
+                if feat == "sensors" and path.startswith(("sensors.noise_std", "sensors.bias_walk")):
+                    # a swept noise or walk draws for every group of its kind (values may be > 0)
+                    first = 0 if path.startswith("sensors.noise_std") else 4
+                    feats["sensor_draws"] = tuple(on or first <= g < first + 4 for g, on in enumerate(feats["sensor_draws"]))
                 if feat == "max_delay":
                     lo, hi = constraints.support(dist, shape, get_path(self.base_params, path))
                     feats["max_delay"] = max(feats["max_delay"], int(math.ceil(float(np.max(hi)))))
@@ -347,6 +351,8 @@ class Sweep:
                     feats[feat] = True
                 if feat in ("turbulence", "gust"):
                     feats["air"] = True
+                if path.startswith("wind.drag_quadratic"):
+                    feats["quadratic_drag"] = True
             if path.startswith("payload.") and feats["payload"] == "none":
                 raise ConfigError(f"{self.source}: axes.{path}: set payload.mode = \"attach\" or \"release\" (and a payload.mass > 0) in the base config to sweep the payload")
         return feats
