@@ -237,10 +237,11 @@ def _draw_ahead(cfg: SimConfig, md: Model, ex: Extra, k, carried: bool = False) 
     hash words of step ``k + 1``. With ``carried``, the words of step k are those in ``ex``.
 
     The step draws the *next* step's normals into the carry, from words hashed one step before
-    that: the values are the same as drawing in place, but a carry leaf is a buffer, so each
-    hash and each transform is computed once (drawn where they are used, XLA's CPU fusion
-    copied the integer hash into the loop of every consumer). Does nothing when neither the
-    turbulence nor the sensors are on."""
+    that: the same arithmetic as drawing in place (XLA may fuse its multiply-adds into FMAs
+    differently, so the last bits can differ), but a carry leaf is a buffer, so each hash and
+    each transform is computed once (drawn where they are used, XLA's CPU fusion copied the
+    integer hash into the loop of every consumer). Does nothing when neither the turbulence
+    nor the sensors are on."""
     dtype = md.body.mass.dtype
     streams = []
     if cfg.turbulence:
