@@ -95,6 +95,18 @@ def test_closed_form_dryden_discretisation_equals_van_loan(t):
         np.testing.assert_allclose(np.array(qd, float), qd_ref, rtol=1e-8, atol=1e-14 * np.abs(qd_ref).max())
 
 
+def test_closed_form_dryden_discretisation_is_finite_far_beyond_the_filter_bandwidth():
+    """h / T = 100, where Van Loan's expm overflows: e^{AT} -> 0 and Q_d -> the stationary
+    covariance (1 / (2T) for u; diag(T^3 / 4, T / 4) for v, w), with finite gradients."""
+    t, h = 1e-5, 1e-3
+    (ad_u, qd_u), (ad_v, qd_v) = scenarios.dryden_discrete(jnp.asarray(t), jnp.asarray(h))
+    assert np.abs(np.array(ad_u, float)).max() < 1e-40 and np.abs(np.array(ad_v, float)).max() < 1e-30
+    np.testing.assert_allclose(np.array(qd_u, float), [[1 / (2 * t), 0], [0, 0]], rtol=1e-12)
+    np.testing.assert_allclose(np.array(qd_v, float), [[t**3 / 4, 0], [0, t / 4]], rtol=1e-12, atol=1e-30)
+    g = jax.grad(lambda x: sum(jax.tree.leaves(scenarios.dryden_discrete(x, jnp.asarray(h))[1][1])))(jnp.asarray(t))
+    assert np.isfinite(float(g))
+
+
 def test_discrete_dryden_has_the_continuous_stationary_covariance():
     sigma, length = np.array([1.5, 1.2, 0.8]), np.array([40.0, 12.0, 6.0])
     p = _dryden_params(sigma, length, 3.0)

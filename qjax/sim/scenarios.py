@@ -147,18 +147,20 @@ def _chol2(q):
 def _gamma_p(k: int, a):
     """The regularised lower incomplete gamma ``P(k + 1, a) = 1 - e^{-a} sum_{j <= k} a^j / j!``
     for ``a >= 0``, without cancellation: for ``a < 1`` as the tail ``e^{-a} sum_{j > k} a^j / j!``
-    (float32: 12 terms, float64: 20; the first omitted one is below the rounding)."""
+    (float32: 12 terms, float64: 20; the first omitted one is below the rounding). The tail runs
+    on ``min(a, 1)``, so a large ``a`` (a filter much faster than the control period) gives
+    finite values and gradients in the branch that is not taken."""
     terms = 20 if jnp.dtype(a.dtype).itemsize == 8 else 12
+    small = jnp.minimum(a, 1.0)
     tail, term = jnp.zeros_like(a), jnp.ones_like(a)
-    head = jnp.zeros_like(a)
     for j in range(k + 1 + terms):
-        if j <= k:
-            head = head + term
-        else:
+        if j > k:
             tail = tail + term
-        term = term * a / (j + 1)
-    decay = exact.exp(-a)
-    return jnp.where(a < 1, decay * tail, 1 - decay * head)
+        term = term * small / (j + 1)
+    head, term = jnp.zeros_like(a), jnp.ones_like(a)
+    for j in range(k + 1):
+        head, term = head + term, term * a / (j + 1)
+    return jnp.where(a < 1, exact.exp(-small) * tail, 1 - exact.exp(-a) * head)
 
 
 def dryden_discrete(t, h):
