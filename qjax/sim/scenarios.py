@@ -384,7 +384,7 @@ def box_muller(a, b, dtype):
     u2 = (b >> jnp.uint32(32 - bits)).astype(dtype) * scale
     r = jnp.sqrt(-2 * exact.log(u1))
     s, c = exact.sincos_turns(u2)
-    return r * c, r * s
+    return exact.together(r * c, r * s)
 
 
 def noise_words(key: tuple, counter, n: int, need: tuple | None = None) -> tuple:
@@ -392,7 +392,7 @@ def noise_words(key: tuple, counter, n: int, need: tuple | None = None) -> tuple
     pair of which ``need`` wants neither)."""
     c = jnp.asarray(counter).astype(jnp.uint32)
     need = need or (True,) * n
-    return tuple(threefry2x32(key[0], key[1], c, jnp.uint32(j)) if any(need[2 * j : 2 * j + 2]) else None for j in range((n + 1) // 2))
+    return tuple(exact.together(*threefry2x32(key[0], key[1], c, jnp.uint32(j))) if any(need[2 * j : 2 * j + 2]) else None for j in range((n + 1) // 2))
 
 
 def normals_of(words: tuple, n: int, dtype, need: tuple | None = None) -> tuple:
