@@ -193,3 +193,18 @@ def test_sincos_of_exact_operations_is_accurate(dtype, tol):
     # quarter turns are exact: the "1 - cos" gust peaks at exactly its peak
     q = np.asarray(exact.sincos_turns(jnp.asarray(np.array([0, 0.25, 0.5, 0.75, 1.0], dtype))))
     np.testing.assert_array_equal(q, [[0, 1, 0, -1, 0], [1, 0, -1, 0, 1]])
+
+
+def test_together_returns_both_arrays_bit_for_bit():
+    """exact.together fuses two outputs into one XLA loop; the values must be untouched,
+    signed zeros, infinities and NaN payloads included."""
+    rng = np.random.default_rng(3)
+    for dtype in (np.uint32, np.float32, np.float64):
+        if dtype == np.uint32:
+            a, b = (rng.integers(0, 2**32, 1000, dtype=np.uint64).astype(np.uint32) for _ in range(2))
+        else:
+            a, b = (np.concatenate([rng.normal(size=996), [-0.0, np.inf, -np.inf, np.nan]]).astype(dtype) for _ in range(2))
+        ra, rb = jax.jit(jax.vmap(exact.together))(jnp.asarray(a), jnp.asarray(b))
+        for got, want in ((ra, a), (rb, b)):
+            got = np.asarray(got)
+            assert got.dtype == want.dtype and got.tobytes() == want.tobytes()
