@@ -319,6 +319,29 @@ def test_sensor_noise_has_the_asked_statistics_and_independent_keys():
     assert not np.array_equal(e0, e1)
 
 
+def test_a_sensor_period_holds_each_measurement_for_its_periods():
+    """sensors.period = 3: the controller sees sample k at steps k, k + 1, k + 2 (zero-order
+    hold); with period 1 nothing is held and no measurement is carried."""
+    from qjax.sim import rollout as ro
+
+    spec = config.load(PAPER, ["sim.dtype='float64'", "sensors.noise_std=[0.01, 0.01, 0.1, 0.1]", "sensors.period=3"])
+    cfg, p = spec.sim_config(), config.to_params(spec)
+    assert cfg.sensor_period == 3
+    md = ro.model(p, cfg)
+    ex = ro.initial_carry(p, cfg, md).extra
+    truth = (jnp.zeros(()),) * 12
+    seen = []
+    for k in range(7):
+        y, ex = ro._measure(cfg, md, ex, k, truth)
+        seen.append(np.asarray(jnp.stack(y)))
+        ex = ro._draw_ahead(cfg, md, ex, k + 1)
+    for k in range(7):
+        np.testing.assert_array_equal(seen[k], seen[k - k % 3])
+    assert not np.array_equal(seen[0], seen[3]) and not np.array_equal(seen[3], seen[6])
+    one = config.load(PAPER, ["sensors.noise_std=[0.01, 0.01, 0.1, 0.1]"])
+    assert ro.initial_carry(config.to_params(one), one.sim_config()).extra.measurement is None
+
+
 def test_zero_terms_are_skipped_and_change_nothing(tmp_path):
     """Sensor groups whose std (or walk) is zero draw no normals (SimConfig.sensor_draws), and
     with no quadratic drag its norm is not computed (SimConfig.quadratic_drag): the rollout is

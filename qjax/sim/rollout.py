@@ -117,7 +117,7 @@ class Extra(NamedTuple):
     """Scenario state carried through the scan (None when off)."""
 
     turbulence: Any = None  # 6 Dryden filter states
-    measurement: Any = None  # 12 held measurements (position, velocity, attitude, rates)
+    measurement: Any = None  # 12 held measurements (position, velocity, attitude, rates); sensor_period > 1 only
     bias: Any = None  # 12 sensor biases
     motor: Any = None  # 4 rotor w^2 of the motors
     delay: Any = None  # max_delay 4-tuples of commands in flight, newest first
@@ -219,7 +219,7 @@ def initial_carry(p: Params, cfg: SimConfig | None = None, md: Model | None = No
     if cfg.turbulence:
         extra = extra._replace(turbulence=scenarios.dryden_init(md.dryden, md.key_turbulence))
     if cfg.sensors:
-        extra = extra._replace(measurement=(z,) * 12, bias=_scalars(p.sensors.bias))
+        extra = extra._replace(measurement=(z,) * 12 if cfg.sensor_period > 1 else None, bias=_scalars(p.sensors.bias))
     if cfg.motor_lag:
         extra = extra._replace(motor=(hover,) * 4)
     if cfg.max_delay > 0:
@@ -261,10 +261,11 @@ def _measure(cfg: SimConfig, md: Model, ex: Extra, k, truth: tuple):
     e = ex.noise_sensors  # None where cfg.sensor_draws has the group off (its value is 0)
     std, walk = md.sensors
     fresh = tuple(truth[i] + ex.bias[i] + std[i] * e[i] if e[i] is not None else truth[i] + ex.bias[i] for i in range(12))
-    if cfg.sensor_period > 1:
-        now = k % cfg.sensor_period == 0
-        fresh = tuple(jnp.where(now, a, b) for a, b in zip(fresh, ex.measurement))
     bias = tuple(ex.bias[i] + walk[i] * e[12 + i] if e[12 + i] is not None else ex.bias[i] for i in range(12))
+    if cfg.sensor_period == 1:  # nothing is held: no measurement in the carry
+        return fresh, ex._replace(bias=bias)
+    now = k % cfg.sensor_period == 0
+    fresh = tuple(jnp.where(now, a, b) for a, b in zip(fresh, ex.measurement))
     return fresh, ex._replace(measurement=fresh, bias=bias)
 
 

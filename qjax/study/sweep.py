@@ -830,13 +830,10 @@ def replay_row(sweep: sampling.Sweep, sample: int) -> dict[str, dict]:
     """The table row of draw ``sample`` for each controller, recomputed bit for bit: the same
     segmented programs, sharding and row padding as :func:`run` (see MIN_ROWS_PER_DEVICE).
     ``{controller: {summary column: value}}``."""
-    replay_params(sweep, sample)  # validates the sample
     controllers = list(sweep.spec.controllers)
     nd = len(jax.devices())
     pad = _plan(sweep, 1, nd).pad_draws
-    idx = np.array([sample])
-    values, _ = sampling.draw(sweep, idx)
-    host = params_for(sweep, values, idx, pad_to=pad)
+    host = replay_params(sweep, sample, pad_to=pad)
     sharding, cfg = _sharding(nd), sweep.sim_config()
 
     def run(sub, fcfg):
@@ -847,8 +844,8 @@ def replay_row(sweep: sampling.Sweep, sample: int) -> dict[str, dict]:
     return {c: {k: np.asarray(v)[i] for k, v in summary.items()} for i, c in enumerate(controllers)}
 
 
-def replay_params(sweep: sampling.Sweep, sample: int) -> Params:
-    """Host params (one row per controller) of draw ``sample``."""
+def replay_params(sweep: sampling.Sweep, sample: int, pad_to: int | None = None) -> Params:
+    """Host params (one row per controller) of draw ``sample`` (padded to ``pad_to`` draws)."""
     if not 0 <= sample < sweep.n_samples:
         raise ConfigError(f"--sample: must be in [0, {sweep.n_samples - 1}], got {sample}")
     idx = np.array([sample])
@@ -856,4 +853,4 @@ def replay_params(sweep: sampling.Sweep, sample: int) -> Params:
     bad, why = constraints.invalid(sweep, values, 1)
     if bad[0]:
         raise ConfigError(f"--sample {sample}: this draw was rejected by the sweep ({why[0]}); it has no rollout to replay")
-    return params_for(sweep, values, idx)
+    return params_for(sweep, values, idx, pad_to=pad_to)
