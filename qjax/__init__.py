@@ -117,14 +117,15 @@ def use_cpu_devices(n: int | None = None) -> None:
 
 
 def use_distributed(coordinator: str | None = None, num_processes: int | None = None, process_id: int | None = None,
-                    heartbeat_timeout_s: int = 10) -> bool:  # fmt: skip
+                    heartbeat_timeout_s: int = 10, connect_timeout_s: int = 60) -> bool:  # fmt: skip
     """Join a multi-process JAX run (``jax.distributed``) before anything touches a device.
 
     With flags: ``coordinator = "HOST:PORT"``, ``num_processes``, ``process_id``. Without them,
     under SLURM with more than one task (``SLURM_NTASKS > 1``), ``jax.distributed.initialize()``
     reads them from the environment. CPU processes use gloo collectives. A process that dies is
     noticed by the others within ``heartbeat_timeout_s`` (they then stop with an error, and the
-    chunks already written stay: ``--resume`` finishes the folder). Returns whether it joined."""
+    chunks already written stay: ``--resume`` finishes the folder). A coordinator that does not
+    answer within ``connect_timeout_s`` is one line. Returns whether it joined."""
     import os
 
     import jax
@@ -136,12 +137,40 @@ def use_distributed(coordinator: str | None = None, num_processes: int | None = 
         if int(os.environ.get("SLURM_NTASKS", "1")) <= 1:
             return False
         kwargs = {}
-    elif any(f is None for f in flags):
-        raise ConfigError("--coordinator, --num-processes and --process-id go together")
     else:
-        if num_processes < 1 or not 0 <= process_id < num_processes:
-            raise ConfigError(f"--process-id: must be in [0, {num_processes - 1}], got {process_id}")
+        check_distributed(coordinator, num_processes, process_id)
         kwargs = {"coordinator_address": coordinator, "num_processes": num_processes, "process_id": process_id}
     jax.config.update("jax_cpu_collectives_implementation", "gloo")
-    jax.distributed.initialize(**kwargs, heartbeat_timeout_seconds=heartbeat_timeout_s, shutdown_timeout_seconds=heartbeat_timeout_s)
+    try:
+        jax.distributed.initialize(**kwargs, heartbeat_timeout_seconds=heartbeat_timeout_s, shutdown_timeout_seconds=heartbeat_timeout_s,
+                                   initialization_timeout=connect_timeout_s)  # fmt: skip
+    except Exception as e:  # noqa: BLE001  (XLA raises its own runtime error types)
+        where = kwargs.get("coordinator_address", "the SLURM coordinator")
+        raise ConfigError(f"--coordinator {where}: could not join the run within {connect_timeout_s} s "
+                          f"({str(e).splitlines()[0][:200] if str(e) else type(e).__name__})") from None
     return True
+
+
+def check_distributed(coordinator: str | None, num_processes: int | None, process_id: int | None) -> None:
+    """The multi-process flags, checked before any process starts: all three or none, a port in
+    [1, 65535], a host name that resolves, and 0 <= process id < number of processes."""
+    import socket
+
+    from qjax.config import ConfigError
+
+    flags = (coordinator, num_processes, process_id)
+    if all(f is None for f in flags):
+        return
+    if any(f is None for f in flags):
+        raise ConfigError("--coordinator, --num-processes and --process-id go together")
+    if num_processes < 1:
+        raise ConfigError(f"--num-processes: must be >= 1, got {num_processes}")
+    if not 0 <= process_id < num_processes:
+        raise ConfigError(f"--process-id: must be in [0, {num_processes - 1}], got {process_id}")
+    host, sep, port = coordinator.rpartition(":")
+    if not sep or not host or not port.isdigit() or not 1 <= int(port) <= 65535:
+        raise ConfigError(f"--coordinator: expected HOST:PORT with a port in [1, 65535], got {coordinator!r}")
+    try:
+        socket.getaddrinfo(host.strip("[]"), int(port))
+    except (OSError, UnicodeError) as e:
+        raise ConfigError(f"--coordinator: host {host!r} does not resolve ({e.strerror or e})") from None

@@ -32,6 +32,17 @@ def _formats(args) -> tuple[str, ...]:
     return () if args.format == "png" else (args.format,)
 
 
+def _devices(args) -> None:
+    """``--devices K``: 0 = one CPU device per core (the default), 1 .. cores otherwise."""
+    import os
+
+    cores = len(os.sched_getaffinity(0))
+    if not 0 <= args.devices <= cores:
+        raise qjax.ConfigError(f"--devices: must be in [0, {cores}] (0: one device per core; this machine has {cores} cores), got {args.devices}")
+    if args.devices != 1:
+        qjax.use_cpu_devices(args.devices or None)
+
+
 def _fmt(v, spec: str, unit: str = "") -> str:
     return "n/a" if v is None else f"{v:{spec}}{unit}"
 
@@ -70,11 +81,15 @@ def _supervise(argv: list[str], out: str, sweep_file: str) -> int:
 def _sweep(args) -> int:
     import os
 
+    qjax.check_distributed(args.coordinator, args.num_processes, args.process_id)
     if args.coordinator is not None and os.environ.get("QJAX_SUPERVISED") != "1":
         return _supervise(sys.argv[1:] if args.argv is None else args.argv, args.out, args.sweep)
+    cores = len(os.sched_getaffinity(0))
+    if not 0 <= args.devices <= cores:
+        raise qjax.ConfigError(f"--devices: must be in [0, {cores}] (0: one device per core; this machine has {cores} cores), got {args.devices}")
     distributed = qjax.use_distributed(args.coordinator, args.num_processes, args.process_id)
-    if args.devices != 1 and not distributed:
-        qjax.use_cpu_devices(args.devices or None)
+    if not distributed:
+        _devices(args)
     from qjax.study import sampling, sweep
 
     shard = sweep.parse_shard(args.shard) if args.shard is not None else None
@@ -111,8 +126,7 @@ def _sweep(args) -> int:
         f"compile {m.get('compile_s') or 0:.1f} s, run {m.get('run_s') or 0:.1f} s"
         + (f", {rate:,.0f} rollouts/s ({m['env_steps_per_s'] / 1e6:.1f} M env-steps/s)" if rate else "")
     )
-    for (ctrl, status), k in sorted(res.counts.items()):
-        print(f"  {ctrl:>13} {status:>12}: {k}")
+    _print_convergence(res, sw)
     if not m["complete"]:
         print(f"incomplete: run again with --resume to finish {out}", file=sys.stderr)
         return 1
@@ -123,6 +137,22 @@ def _sweep(args) -> int:
         print(f"report: {page}")
     print(f"results: {out / 'results.parquet'}")
     return 0
+
+
+def _print_convergence(res, sw) -> None:
+    """Each controller's count by the report's own criterion, named, then its statuses."""
+    from qjax.study import sweep
+
+    table = res.table
+    if not len(table) or "converged" not in table:
+        return
+    tol = sw.run.sim.settle_tol
+    print(f"converged = {sweep.criterion_text(sw.spec.criterion, tol, sw.run.sim.final_window)}:")
+    for ctrl in res.manifest["controllers"]:
+        df = table[table.controller == ctrl]
+        ran = df[df.status != "rejected"]
+        statuses = ", ".join(f"{st} {k}" for st, k in df.status.value_counts().sort_index().items())
+        print(f"  {ctrl:>18}: {int(ran.converged.astype(bool).sum())}/{len(ran)} converged  (status: {statuses})")
 
 
 def _replay(args) -> int:
@@ -158,8 +188,7 @@ def _replay(args) -> int:
 
 
 def _tune(args) -> int:
-    if args.devices != 1:
-        qjax.use_cpu_devices(args.devices or None)
+    _devices(args)
     from qjax import tune
 
     summary = tune.run(args.config, args.out)
@@ -170,6 +199,9 @@ def _tune(args) -> int:
         h = summary["holdout"]
         print(f"held out: mean ISE {h['mean_ise']['initial']:.4g} -> {h['mean_ise']['tuned']:.4g} ({h['ise_reduction']:.2f}x), "
               f"diverged {h['diverged']['tuned']}, max peak tilt {h['max_peak_tilt_deg']['tuned']:.1f} deg")  # fmt: skip
+    if (summary.get("bounds") or {}).get("warning"):
+        print(f"warning: {summary['bounds']['warning']}")
+    print(f"gradient: rotor clip {summary['gradient']['clip'].replace('_', '-')}")
     print(f"wrote {args.out}/tuned_gains.toml, tune.json, loss_curve.png" + (", compare/report.html" if "holdout" in summary else ""))
     return 0
 
@@ -198,6 +230,8 @@ def _plan(args) -> int:
         except ValueError as e:
             raise qjax.ConfigError(str(e)) from None
 
+    if args.from_dir and args.p is not None:
+        raise qjax.ConfigError("--p: not with --from (the rates then come from the sweep folder); give one of them")
     if args.from_dir:
         from qjax.study import report
 
@@ -207,6 +241,7 @@ def _plan(args) -> int:
         for row in conv.itertuples():
             print(f"{row.controller}: rate {row.rate:.4g} ({crit}, n = {row.n}) -> {needed(row.rate)} draws for a 95 % half-width of {args.half_width:g}")
         return 0
+    args.p = 0.5 if args.p is None else args.p
     print(f"{needed(args.p)} draws per controller for a 95 % interval of half-width {args.half_width:g} around p = {args.p:g}")
     if args.sequential:
         n = stats.sequential_stop_n(args.half_width, args.p)
@@ -216,8 +251,7 @@ def _plan(args) -> int:
 
 
 def _bench(args) -> int:
-    if args.devices != 1:
-        qjax.use_cpu_devices(args.devices or None)
+    _devices(args)
     from qjax import bench
 
     mode = "quick" if args.quick else "full" if args.full else "default"
@@ -225,7 +259,7 @@ def _bench(args) -> int:
     sizes = tuple(args.sizes) if args.sizes else sizes
     if any(n < 1 for n in sizes):
         raise qjax.ConfigError(f"--sizes: every batch size must be >= 1, got {list(sizes)}")
-    horizon = args.horizon or horizon
+    horizon = horizon if args.horizon is None else args.horizon
     if not 0 < horizon <= 600:
         raise qjax.ConfigError(f"--horizon: must be in (0, 600] s, got {horizon}")
     if args.json:
@@ -234,11 +268,11 @@ def _bench(args) -> int:
         storage.check_writable(Path(args.json).parent or Path("."), "--json")
     if args.scenario or args.controllers or args.segments:
         if args.segments:
-            report = {"segments": bench.segment_overhead(horizon=args.horizon or 10.0)}
+            report = {"segments": bench.segment_overhead(horizon=10.0 if args.horizon is None else args.horizon)}
         elif args.scenario:
-            report = {"scenarios": bench.scenarios(args.scenario, horizon=args.horizon or 2.0)}
+            report = {"scenarios": bench.scenarios(args.scenario, horizon=2.0 if args.horizon is None else args.horizon)}
         else:
-            report = {"controllers": bench.controllers(args.controllers, horizon=args.horizon or 2.0)}
+            report = {"controllers": bench.controllers(args.controllers, horizon=2.0 if args.horizon is None else args.horizon)}
         report["machine"] = bench.machine()
         if args.json:
             bench.write_json(report, args.json)
@@ -260,6 +294,13 @@ def _worst(args) -> int:
 
     r = worst.run(args.sweep, args.out, args.metric, args.budget, args.controller, starts=args.starts)
     mc = r["monte_carlo_same_budget"]
+    if r.get("diverged"):
+        d = r["diverged"]
+        print(f"worst case of {r['controller']}: a {d['status']} rollout inside the supports (sample {d['sample']}, found by {d['found_by']}; "
+              f"{d['count']} of {d['of']} rollouts there diverged); plain Monte-Carlo with the same budget: {mc['diverged']} of {mc['n']} diverged")
+        print(f"replay: {r['replay']}")
+        print(f"wrote {Path(args.out) / 'worst.json'}")
+        return 0
     print(f"worst {r['column']} of {r['controller']}: {r['value']:.6g} (found by {r['found_by']}, {r['used']:.0f} of {r['budget']} rollouts); "
           f"plain Monte-Carlo with the same budget: {mc['max']:.6g}")  # fmt: skip
     print(f"replay: {r['replay']}")
@@ -356,9 +397,9 @@ def build_parser() -> argparse.ArgumentParser:
     _format_option(rp)
 
     pl = _command(sub, "plan", "draws needed for a convergence-rate interval of a given half-width",
-                  "How many draws per controller give a 95 %% interval of a given half-width on a convergence rate.", _plan)  # fmt: skip
+                  "How many draws per controller give a 95 % interval of a given half-width on a convergence rate.", _plan)  # fmt: skip
     pl.add_argument("--half-width", type=float, required=True, help="95 %% half-width, in [1e-6, 0.5], e.g. 0.01 for +-1 point")
-    pl.add_argument("--p", type=float, default=0.5, help="expected rate in [0, 1] (default 0.5, the worst case)")
+    pl.add_argument("--p", type=float, help="expected rate in [0, 1] (default 0.5, the worst case)")
     pl.add_argument("--sequential", action="store_true", help="also: the median draws at which --until-half-width stops (simulated, checks every 64 draws)")
     pl.add_argument("--from", dest="from_dir", metavar="DIR", help="instead of --p: each controller's rate in a sweep folder, by the sweep's criterion")
 

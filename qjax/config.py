@@ -52,6 +52,7 @@ ControllerName = Literal[tuple(CONTROLLERS)]  # derived: a new law is named in o
 # the longest rollout: t = k dt is formed in the state's dtype, and in float32 its resolution
 # at 1e4 s (2^-10 s ~ 1 ms) reaches a 1 ms control period
 MAX_STEPS = 10_000_000
+MAX_MASS = 1e6  # kg: far above any multirotor; products like m |r|^2 stay finite in float32
 
 
 def check_controllers(names) -> None:
@@ -91,8 +92,14 @@ class VehicleSpec(_Section):
         i_o = self.inertia_matrix()
         if not np.allclose(i_o, i_o.T):
             raise ValueError("inertia: must be symmetric")
+        lam_o = np.linalg.eigvalsh(i_o).min()
+        if lam_o <= 0:
+            raise ValueError(f"inertia: must be positive definite (its smallest eigenvalue is {lam_o:.3g} kg m^2)")
         r = np.asarray(self.com)
-        i_c = i_o - self.mass * (r @ r * np.eye(3) - np.outer(r, r))  # parallel axis
+        with np.errstate(over="ignore", invalid="ignore"):
+            i_c = i_o - self.mass * (r @ r * np.eye(3) - np.outer(r, r))  # parallel axis
+        if not np.all(np.isfinite(i_c)) or self.mass > MAX_MASS:
+            raise ValueError(f"mass: must be at most {MAX_MASS:g} kg (the parallel-axis terms overflow), got {self.mass:g}")
         if np.linalg.eigvalsh(i_c).min() <= 0:
             raise ValueError(
                 "com: the inertia about the centre of mass (inertia - m (|r|^2 I - r r^T)) must be "
@@ -176,6 +183,7 @@ class PayloadSpec(_Section):
     mass: NonNegative = 0.0  # kg
     position: Vec3 = (0.0, 0.0, -0.05)  # m, body frame
     time: Time = 5.0  # s
+    velocity: Literal["rest", "vehicle"] = "rest"  # attach: the payload at rest (inertial) before the capture, or moving with the vehicle
 
 
 class SensorSpec(_Section):
@@ -185,6 +193,7 @@ class SensorSpec(_Section):
     bias: tuple[Finite | Vec3, Finite | Vec3, Finite | Vec3, Finite | Vec3] = (0.0, 0.0, 0.0, 0.0)
     bias_walk: tuple[NonNegative | NonNegVec3, NonNegative | NonNegVec3, NonNegative | NonNegVec3, NonNegative | NonNegVec3] = (0.0, 0.0, 0.0, 0.0)
     period: Annotated[int, Field(strict=True, ge=1, le=1000)] = 1  # control periods between measurements
+    delay_steps: Annotated[int, Field(strict=True, ge=0, le=1000)] = 0  # control periods from measurement to controller (latency)
 
     def arrays(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """(4, 3) arrays in SI units (degrees converted to radians)."""
@@ -272,6 +281,10 @@ class GeometricSpec(_GainSection):
     i_max: Positive | PosVec3 = 5.0  # N
     k_r: Positive | PosVec3 = 40.0  # N m/rad
     k_w: Positive | PosVec3 = 10.0  # N m s/rad
+    # b1 of the desired frame: "heading_plane" keeps it in the vertical plane of the heading, so
+    # the ZYX yaw is exactly psi_d as for every other law (the default: yaw references compare);
+    # "lee" projects the heading onto the plane normal to b3, as Lee et al. (2010) and RotorPy
+    desired_frame: Literal["heading_plane", "lee"] = "heading_plane"
 
 
 class ControllerSpec(_Section):
@@ -330,7 +343,7 @@ class SimSpec(_Section):
     def _horizon(self):
         n = n_steps_for(self.horizon, self.dt)  # raises with the key named
         if n > MAX_STEPS:
-            raise ValueError(f"horizon: at most {MAX_STEPS:.0e} control periods ({MAX_STEPS * self.dt:g} s at dt = {self.dt:g} s), got {n:.3g}")
+            raise ValueError(f"horizon: at most {MAX_STEPS} control periods ({MAX_STEPS * self.dt:g} s at dt = {self.dt:g} s), got {n} ({self.horizon:g} s)")
         if self.trace_every > n:
             raise ValueError(f"trace_every: must be at most the number of steps ({n}), got {self.trace_every}")
         check_controllers(self.controllers)
@@ -358,8 +371,9 @@ class RunSpec(_Section):
     def _events(self):
         h = self.sim.horizon
         n = n_steps_for(h, self.sim.dt)
-        if self.actuator.delay_steps >= n:
-            raise ValueError(f"actuator.delay_steps: must be shorter than the horizon ({n} steps), got {self.actuator.delay_steps}")
+        for key, d in (("actuator.delay_steps", self.actuator.delay_steps), ("sensors.delay_steps", self.sensors.delay_steps)):
+            if d >= n:
+                raise ValueError(f"{key}: must be shorter than the horizon ({n} steps), got {d}")
         if self.payload.mode != "none":
             if self.payload.time > h:
                 raise ValueError(f"payload.time: the event must lie inside the horizon [0, {h:g}] s, got {self.payload.time:g}")
@@ -382,12 +396,14 @@ class RunSpec(_Section):
             "turbulence": self.wind.turbulence.on,
             "gust": self.wind.gust.peak != 0,
             "payload": self.payload.mode if self.payload.mass > 0 else "none",
+            "payload_velocity": self.payload.velocity,
             "sensors": self.sensors.on,
             "sensor_period": self.sensors.period,
             "sensor_draws": self.sensors.draws,
             "motor_lag": self.actuator.tau_m is not None,
             "rotor_fault": self.actuator.fault,
             "max_delay": self.actuator.delay_steps,
+            "max_measurement_delay": self.sensors.delay_steps,
         }
 
     def sim_config(self, trace_every: int | None = None, **features) -> SimConfig:
@@ -415,13 +431,21 @@ def _fmt_loc(loc) -> str:
     return ".".join(str(p) for p in loc if not (isinstance(p, str) and ("[" in p or p in ("tuple", "float", "int"))))
 
 
+def _short_repr(value) -> str:
+    import reprlib
+
+    r = reprlib.Repr()
+    r.maxlevel, r.maxstring, r.maxother = 3, 60, 60
+    return r.repr(value)
+
+
 def format_validation_error(err: ValidationError, source: str = "") -> str:
     """One line naming the first failing key (and how many more failed)."""
     errors = err.errors()
     e = errors[0]
     loc = _fmt_loc(e["loc"])
     msg = e["msg"].removeprefix("Value error, ")
-    got = "" if e["type"] in ("missing", "value_error") else f" (got {e['input']!r})"
+    got = "" if e["type"] in ("missing", "value_error") else f" (got {_short_repr(e['input'])})"
     more = f" [+{len(errors) - 1} more]" if len(errors) > 1 else ""
     prefix = f"{source}: " if source else ""
     if e["type"] == "value_error" and ": " in msg:  # model validators already name their field
@@ -446,11 +470,31 @@ def read_text(path: str | Path) -> str:
         raise ConfigError(f"{path}: cannot be read ({e.strerror})") from None
 
 
+MAX_DEPTH = 32  # tables and arrays nested deeper than any qjax key needs (the deepest: 4)
+
+
+def nesting_depth(obj) -> int:
+    """How deeply tables and arrays nest (iterative: a hostile file cannot exhaust the stack)."""
+    depth, todo = 0, [(obj, 1)]
+    while todo:
+        node, d = todo.pop()
+        if isinstance(node, (dict, list, tuple)):
+            depth = max(depth, d)
+            if d <= MAX_DEPTH:
+                todo.extend((v, d + 1) for v in (node.values() if isinstance(node, dict) else node))
+    return depth
+
+
 def parse_toml(text: str, path: str | Path) -> dict:
     try:
-        return tomllib.loads(text)
+        raw = tomllib.loads(text)
     except tomllib.TOMLDecodeError as e:
         raise ConfigError(f"{path}: not valid TOML: {e}") from None
+    except RecursionError:
+        raise ConfigError(f"{path}: tables or arrays nested too deeply (at most {MAX_DEPTH} levels)") from None
+    if nesting_depth(raw) > MAX_DEPTH:
+        raise ConfigError(f"{path}: tables or arrays nested too deeply (at most {MAX_DEPTH} levels)")
+    return raw
 
 
 def read_toml(path: str | Path) -> dict:
@@ -466,6 +510,10 @@ def parse_override(text: str) -> tuple[list[str], Any]:
         parsed = tomllib.loads(f"v = {value.strip()}")["v"]
     except tomllib.TOMLDecodeError:
         parsed = value.strip()  # a bare word: a string (e.g. sim.plant=paper)
+    except RecursionError:
+        parsed = None
+    if parsed is None or nesting_depth(parsed) > MAX_DEPTH:
+        raise ConfigError(f"--set {key.strip()}: value nested too deeply (at most {MAX_DEPTH} levels)")
     return key.strip().split("."), parsed
 
 
@@ -577,7 +625,8 @@ def to_params(spec: RunSpec, controller: str = "adaptive") -> Params:
             inertia=a(c.inertia_estimate or np.diag(v.inertia_matrix())),
             adaptive_full=FullGains(k_mass_z=a(spec.adaptive_full.k_mass_z), k_mass_xy=a(spec.adaptive_full.k_mass_xy)),
             pid=PidGains(k_p=vec3(spec.pid.k_p), k_d=vec3(spec.pid.k_d), k_i=vec3(spec.pid.k_i), i_max=vec3(spec.pid.i_max)),
-            geometric=GeometricGains(**{k: vec3(getattr(spec.geometric, k)) for k in ("k_x", "k_v", "k_i", "i_max", "k_r", "k_w")}),
+            geometric=GeometricGains(**{k: vec3(getattr(spec.geometric, k)) for k in ("k_x", "k_v", "k_i", "i_max", "k_r", "k_w")},
+                                     lee_frame=a(float(spec.geometric.desired_frame == "lee"))),  # fmt: skip
         ),
         reference=Reference(
             position=a(r.position),
@@ -600,7 +649,7 @@ def to_params(spec: RunSpec, controller: str = "adaptive") -> Params:
             omega=a(i.omega),
         ),
         payload=Payload(mass=a(spec.payload.mass), position=a(spec.payload.position), time=a(spec.payload.time)),
-        sensors=Sensors(noise_std=a(noise_std), bias=a(bias), bias_walk=a(walk)),
+        sensors=Sensors(noise_std=a(noise_std), bias=a(bias), bias_walk=a(walk), delay_steps=a(spec.sensors.delay_steps)),
         actuator=Actuator(
             tau_m=a(spec.actuator.tau_m or 0.02),
             effectiveness=a(spec.actuator.effectiveness),

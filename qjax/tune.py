@@ -11,8 +11,9 @@ of perturbations drawn with the sweep sampler it is aggregated as the mean or as
 (they stay positive) with optax (Adam, global-norm clipping); a step whose gradient is not
 finite is skipped and counted; training stops early when the loss on a validation batch drawn
 with another seed has not improved for ``patience`` evaluations, and the best validation gains
-are kept. Rotor and tilt clips are straight-through (:func:`qjax.rotations.clip_st`), so a
-saturated step does not silently zero the gradient. A step with a non-finite loss or
+are kept. Rotor and tilt clips are straight-through (:func:`qjax.rotations.clip_st`) by default,
+so a saturated step does not silently zero the gradient; ``[grad] clip = "exact"`` gives the
+rotor clip its true derivative instead (tune.json says which was used). A step with a non-finite loss or
 gradient is undone (back to the last finite point, learning rate halved) and counted; gains
 whose validation batch has any diverged, non-finite or over-tilted rollout are never kept. Long horizons are checkpointed
 (``jax.checkpoint`` over chunks of ``checkpoint_every`` steps): reverse-mode memory grows as
@@ -34,7 +35,7 @@ import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, ValidationError
 
 from qjax import config
-from qjax.study import constraints, sampling, sweep
+from qjax.study import constraints, sampling, storage, sweep
 from qjax.config import ConfigError, NonNegative, Positive, format_validation_error
 from qjax.sim.params import Params
 from qjax.controllers import family_of
@@ -66,6 +67,14 @@ class LossSpec(BaseModel):
     diverged_penalty: Positive = 1e6  # loss of a rollout that diverged or went non-finite
 
 
+class GradSpec(BaseModel):
+    model_config = ConfigDict(extra="forbid", frozen=True)
+    # the rotor clip's derivative: "straight_through" (identity: a saturated step still passes a
+    # gradient, the descent direction of an unclipped law) or "exact" (the true derivative of the
+    # simulated loss, 0 while a rotor is clipped); the controller's tilt clips stay straight-through
+    clip: Literal["straight_through", "exact"] = "straight_through"
+
+
 class TuneSpec(BaseModel):
     model_config = ConfigDict(extra="forbid", frozen=True)
     sweep: str = "../sweeps/wind_com.toml"  # perturbations (base config and axes), relative to this file
@@ -83,6 +92,8 @@ class TuneSpec(BaseModel):
     patience: Count = 4
     checkpoint_every: Annotated[int, Field(strict=True, ge=0)] = 25
     tilt_bound_deg: Annotated[float, Field(strict=True, gt=0, lt=90)] = 30.0
+    tilt_margin_deg: Annotated[float, Field(strict=True, ge=0, lt=90)] = 5.0  # held-out peak tilt closer to the bound than this: warned
+    grad: GradSpec = GradSpec()
     loss: LossSpec = LossSpec()
     holdout_n: Annotated[int, Field(strict=True, ge=0)] = 512  # before/after comparison draws
     holdout_seed: Annotated[int, Field(strict=True, ge=0)] = 300
@@ -192,7 +203,8 @@ def problem(spec: TuneSpec, dtype: str | None = None) -> Problem:
     if dtype is not None:
         sw = sw.with_sim(dtype=dtype)
     cfg = dataclasses.replace(
-        sw.sim_config(), controller=family_of(spec.controller), trace_every=0, checkpoint_every=spec.checkpoint_every, tilt_bound=math.radians(spec.tilt_bound_deg)
+        sw.sim_config(), controller=family_of(spec.controller), trace_every=0, checkpoint_every=spec.checkpoint_every, tilt_bound=math.radians(spec.tilt_bound_deg),
+        clip_grad=spec.grad.clip,
     )
     train = _draw_batch(sw, spec.n_train, spec.seed_train)
     val = _draw_batch(sw, spec.n_val, spec.seed_val)
@@ -362,7 +374,8 @@ def compare(pb: Problem, gains_after: dict, out: Path) -> dict:
     traces = [pd.read_parquet(out / n / "traces.parquet").assign(controller=n) for n in ("tuned", "initial") if (out / n / "traces.parquet").is_file()]
     if traces:
         pd.concat(traces, ignore_index=True).to_parquet(out / "traces.parquet", index=False)
-    manifest = {**manifest, "controllers": ["tuned", "initial"], "sweep_file": f"{manifest['sweep_file']} (held out: tuned vs initial {spec.controller} gains)"}
+    manifest = {**manifest, "controllers": ["tuned", "initial"], "sweep_file": f"{manifest['sweep_file']} (held out: tuned vs initial {spec.controller} gains)",
+                "results_sha256": storage.file_sha256(out / "results.parquet"), "chunk_sha256": None}  # fmt: skip
     (out / "manifest.json").write_text(json.dumps(manifest, indent=2, default=str))
     report.build(out)
     g = table.groupby("controller")
@@ -388,8 +401,21 @@ def run(path: str | Path, out_dir: str | Path, log=print) -> dict:
         summary["holdout"] = compare(pb, result["gains_after"], out / "compare")
         ise = summary["holdout"]["mean_ise"]
         summary["holdout"]["ise_reduction"] = ise["initial"] / ise["tuned"]
+        summary["bounds"] = bound_margins(spec, summary["holdout"])
+    summary["gradient"] = {"clip": spec.grad.clip}
     (out / "tune.json").write_text(json.dumps(summary, indent=2) + "\n")
     return summary
+
+
+def bound_margins(spec: TuneSpec, holdout: dict) -> dict:
+    """The held-out peak tilt's margin to the tilt bound, and a warning inside ``tilt_margin_deg``."""
+    peak = float(holdout["max_peak_tilt_deg"]["tuned"])
+    margin = spec.tilt_bound_deg - peak
+    out = {"tilt_bound_deg": spec.tilt_bound_deg, "held_out_peak_tilt_deg": peak, "margin_deg": margin, "tilt_margin_deg": spec.tilt_margin_deg}
+    if margin < spec.tilt_margin_deg:
+        out["warning"] = (f"the tuned gains reach {peak:.1f} deg of peak tilt on the held-out draws, {margin:.1f} deg from the "
+                          f"{spec.tilt_bound_deg:g} deg bound (margin asked: {spec.tilt_margin_deg:g} deg): they sit at the bound")  # fmt: skip
+    return out
 
 
 # ----------------------------------------------------------------------------- bench --grad

@@ -241,7 +241,7 @@ def test_heatmap_axes_are_checked_when_the_sweep_is_loaded(tmp_path):
         (b'n = 2\n[axes."vehicle.mass"]\ndist = "normal"\nmean = 1.5\nstd = 0.1\nlow = 2.0\nhigh = 1.0\n', "the truncation needs low < high"),
         (b'n = 2\n[axes."vehicle.mass"]\ndist = "choice"\nvalues = [1.0, 2.0]\nweights = [0.0, 0.0]\n', "weights: at least one weight must be > 0"),
         (b'n = 2\n[axes."vehicle.mass"]\ndist = "choice"\nvalues = [1.0, 2.0]\nweights = [1.0]\n', "weights: needs one weight per value (2), got 1"),
-        (b"n = 2\nhorizon = 1e9\n", "horizon: at most 1e+07 control periods"),
+        (b"n = 2\nhorizon = 1e9\n", "horizon: at most 10000000 control periods"),
         (b"n = 2\ncontrollers = ['adaptive', 'adaptive']\n", "controllers: adaptive listed twice"),
         (b"n = 2\ntrace_every = 5000\nkeep_traces = 1\nhorizon = 1.0\n", "trace_every"),
         (b'n = 2\n[axes."vehicle.mass"]\ndist = "normal"\nmean = 0.1\nstd = 1.0\n', "vehicle.mass must be > 0"),

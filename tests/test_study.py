@@ -105,13 +105,14 @@ def test_sobol_indices_of_the_ishigami_function_match_the_analytic_values(tmp_pa
     """Through the sweep's own Saltelli path (design, mapping through the axes, SALib analysis),
     with the Ishigami function standing in for the rollout: S1 = (0.3139, 0.4424, 0),
     ST = (0.5576, 0.4424, 0.2437) for a = 7, b = 0.1."""
-    body = 'n = 16384\nsampling = "saltelli"\ncontrollers = ["adaptive"]\n' + "".join(
-        f'[axes."{p}"]\ndist = "uniform"\nlow = {-math.pi}\nhigh = {math.pi}\n' for p in ("reference.yaw", "reference.start_yaw", "reference.climb_rate")
-    )
+    axes = {"reference.yaw": (-math.pi, math.pi), "reference.start_yaw": (-math.pi, math.pi), "reference.duration": (1.0, 1.0 + 2 * math.pi)}
+    body = 'n = 16384\nsampling = "saltelli"\ncontrollers = ["adaptive"]\n[set]\n"reference.kind" = "min_jerk"\n' + "".join(
+        f'[axes."{p}"]\ndist = "uniform"\nlow = {lo}\nhigh = {hi}\n' for p, (lo, hi) in axes.items()
+    )  # three axes a min-jerk reference reads (an axis no rollout reads is refused); x3 = duration - 1 - pi
     sw = sampling.load(_sweep(tmp_path, body))
     assert sw.n_samples == 16384 * 5
     values, _ = sampling.draw(sw, np.arange(sw.n_samples))
-    x1, x2, x3 = (values[p] for p in ("reference.yaw", "reference.start_yaw", "reference.climb_rate"))
+    x1, x2, x3 = values["reference.yaw"], values["reference.start_yaw"], values["reference.duration"] - 1.0 - math.pi
     y = np.sin(x1) + 7 * np.sin(x2) ** 2 + 0.1 * x3**4 * np.sin(x1)
     s = sensitivity.sobol_indices(sw.axes, y, resamples=100)
     np.testing.assert_allclose(s.S1, [0.3139, 0.4424, 0.0], atol=0.02)
@@ -165,7 +166,7 @@ spread = 0.1
     [
         (["stress", "{s}", "--axis", "wind.torque", "--out", "{o}"], "--axis: 'wind.torque' is not an axis of this sweep; allowed: wind.force, vehicle.com"),
         (["worst", "{s}", "--metric", "settling_time", "--out", "{o}"], "--metric: 'settling_time' is not differentiable"),
-        (["worst", "{s}", "--budget", "0", "--out", "{o}"], "--budget: must be a positive number of rollouts, got 0"),
+        (["worst", "{s}", "--budget", "0", "--out", "{o}"], "--budget: must be a whole number of rollouts in [1, 1000000], got 0"),
         (["worst", "{s}", "--budget", "-5", "--out", "{o}"], "--budget"),
     ],
 )

@@ -143,6 +143,18 @@ def yaw_frame(f: V3, psi) -> M3:
     return M3(V3(b1.x, b2.x, b3.x), V3(b1.y, b2.y, b3.y), V3(b1.z, b2.z, b3.z))
 
 
+def lee_frame(f: V3, psi) -> M3:
+    """Lee et al.'s desired frame: ``b3 = f / |f|``, ``b2 = b3 x c1 / |b3 x c1|`` with the
+    heading ``c1 = (cos psi, sin psi, 0)``, ``b1 = b2 x b3`` (the heading projected onto the
+    plane normal to b3; its ZYX yaw differs from ``psi`` by O(tilt^2))."""
+    b3 = f * (1.0 / f.norm())
+    c1 = V3(jnp.cos(psi), jnp.sin(psi), jnp.zeros_like(psi))
+    b2 = b3.cross(c1)
+    b2 = b2 * (1.0 / b2.norm())
+    b1 = b2.cross(b3)
+    return M3(V3(b1.x, b2.x, b3.x), V3(b1.y, b2.y, b3.y), V3(b1.z, b2.z, b3.z))
+
+
 def vee_skew(a: M3) -> V3:
     """``vee((A - A^T) / 2)``: the axial vector of A's skew part."""
     return V3(0.5 * (a.r2.y - a.r1.z), 0.5 * (a.r0.z - a.r2.x), 0.5 * (a.r1.x - a.r0.y))

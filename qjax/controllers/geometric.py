@@ -5,7 +5,9 @@ With ``e_x = p - p_d``, ``e_v = v - v_d`` (inertial):
 
 * ``F = -k_x e_x - k_v e_v - I + m_hat (p''_d + g e_z)``, thrust ``f = F . R e_z``;
 * ``R_d = [b1, b3 x b1, b3]`` with ``b3 = F / |F|`` and ``b1`` in the vertical plane of the
-  heading psi_d (:func:`qjax.controllers.common.yaw_frame`);
+  heading psi_d (:func:`qjax.controllers.common.yaw_frame`, the default), or Lee's frame, the
+  heading projected onto the plane normal to b3 (``geometric.desired_frame = "lee"``,
+  :func:`qjax.controllers.common.lee_frame`);
 * ``e_R = vee(R_d^T R - R^T R_d) / 2``, ``e_W = W - R^T R_d W_d``;
 * ``M = -k_R e_R - k_W e_W + W x J W - J (hat(W) R^T R_d W_d - R^T R_d W_d')``.
 
@@ -27,12 +29,14 @@ from typing import Any, NamedTuple
 
 import jax.numpy as jnp
 
-from qjax.controllers.common import (Command, Estimates, Measured, flat_rates, mat_tmul, reference_force,
+import jax
+
+from qjax.controllers.common import (Command, Estimates, Measured, flat_rates, lee_frame, mat_tmul, reference_force,
                                      time_derivatives, vee_skew, yaw_frame)  # fmt: skip
 from qjax.controllers.pid import clamped_integrate
 from qjax.sim.params import GRAVITY, Controller
 from qjax.sim.reference import RefPoint
-from qjax.sim.rotations import V3, attitude
+from qjax.sim.rotations import M3, V3, attitude
 
 
 class Law(NamedTuple):
@@ -49,6 +53,7 @@ class Law(NamedTuple):
     b: Any
     d: Any
     l: Any  # noqa: E741
+    lee: Any  # 1: Lee's desired frame, 0: the heading-plane frame
 
 
 class State(NamedTuple):
@@ -61,7 +66,7 @@ class State(NamedTuple):
 def law(c: Controller) -> Law:
     g = c.geometric
     return Law(V3.of(g.k_x), V3.of(g.k_v), V3.of(g.k_i), V3.of(g.i_max), V3.of(g.k_r), V3.of(g.k_w), V3.of(c.inertia),
-               c.gamma_z0 / GRAVITY, c.adapt_z, c.adapt_xy, c.thrust_coeff, c.drag_coeff, c.arm_length)  # fmt: skip
+               c.gamma_z0 / GRAVITY, c.adapt_z, c.adapt_xy, c.thrust_coeff, c.drag_coeff, c.arm_length, g.lee_frame)  # fmt: skip
 
 
 def initial_state(c: Controller) -> State:
@@ -72,6 +77,11 @@ def initial_state(c: Controller) -> State:
 def estimates(st: State, lw: Law) -> Estimates:
     z = jnp.zeros_like(st.i_x)
     return Estimates(lw.mass * GRAVITY - st.i_z, -st.i_x, -st.i_y, z, z, lw.mass)
+
+
+def desired_frame(f: V3, psi, lee) -> M3:
+    """The heading-plane frame, or Lee's where ``lee`` is 1 (a data switch: one compile)."""
+    return jax.tree.map(lambda a, b: jnp.where(lee > 0.5, a, b), lee_frame(f, psi), yaw_frame(f, psi))
 
 
 def _mul(a: V3, b: V3) -> V3:
@@ -86,11 +96,11 @@ def control(st: State, lw: Law, ref: RefPoint, meas: Measured, dt, ref_at, t):
     f = ff - _mul(lw.k_x, e_x) - _mul(lw.k_v, e_v)
     rot = meas.rot
     thrust = f.dot(V3(rot.r0.z, rot.r1.z, rot.r2.z))
-    r_d = yaw_frame(f, ref.yaw)
+    r_d = desired_frame(f, ref.yaw, lw.lee)
 
     def frame_at(s):
         r = ref_at(s)
-        return yaw_frame(reference_force(r, lw.mass, lw.mass, -integral), r.yaw)
+        return desired_frame(reference_force(r, lw.mass, lw.mass, -integral), r.yaw, lw.lee)
 
     rf, drf, ddrf = time_derivatives(frame_at, t)
     w_d, dw_d = flat_rates(rf, drf, ddrf)

@@ -117,6 +117,7 @@ class GeometricGains:
     i_max: jnp.ndarray  # (3,) N, clamp of the integral term
     k_r: jnp.ndarray  # (3,) N m/rad, attitude
     k_w: jnp.ndarray  # (3,) N m s/rad, body rates
+    lee_frame: jnp.ndarray  # () 1: Lee's desired frame (heading projected normal to b3); 0: b1 in the heading's vertical plane
 
 
 @pytree
@@ -186,6 +187,7 @@ class Sensors:
     noise_std: jnp.ndarray  # (4, 3) white noise per measurement
     bias: jnp.ndarray  # (4, 3) initial (constant) bias
     bias_walk: jnp.ndarray  # (4, 3) random-walk intensity, per sqrt(s)
+    delay_steps: jnp.ndarray  # () control periods from measurement to controller, whole number <= SimConfig.max_measurement_delay
 
 
 @pytree

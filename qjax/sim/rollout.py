@@ -55,6 +55,8 @@ class SimConfig:
     turbulence: bool = False  # Dryden turbulence in the air velocity
     gust: bool = False  # "1 - cos" gust in the air velocity
     payload: str = "none"  # "none" | "attach" | "release"
+    clip_grad: str = "straight_through"  # the rotor clip's derivative: "straight_through" (identity) or "exact" (0 while clipped)
+    payload_velocity: str = "rest"  # an attached payload's velocity before the capture: "rest" | "vehicle"
     sensors: bool = False  # noisy, biased, possibly held measurements
     sensor_period: int = 1  # control periods between measurements
     # per group (noise std of position, velocity, attitude, rates; then their bias walks): False
@@ -63,6 +65,7 @@ class SimConfig:
     motor_lag: bool = False  # first-order motors
     rotor_fault: bool = False  # per-rotor effectiveness from fault_time
     max_delay: int = 0  # length of the command delay line (0: no latency)
+    max_measurement_delay: int = 0  # length of the measurement delay line (0: the controller reads the current measurement)
     window_steps: int = 0  # final window of the window metrics (0: none)
     soft_tilt: float = 0.0  # > 0: keep a log-sum-exp of beta (1 - cos tilt) with this beta (qjax worst)
 
@@ -104,6 +107,7 @@ class Model(NamedTuple):
     dist: plant.Disturbance
     law: Any  # the controller family's Law
     body_after: plant.Body | None = None  # after the payload event
+    attach_jump: tuple | None = None  # 36 scalars, row-major: nu+ = J nu- at a capture from rest
     dryden: scenarios.Dryden | None = None
     motor: tuple | None = None  # (decay, mean gain)
     key_turbulence: Any = None
@@ -121,6 +125,7 @@ class Extra(NamedTuple):
     bias: Any = None  # 12 sensor biases
     motor: Any = None  # 4 rotor w^2 of the motors
     delay: Any = None  # max_delay 4-tuples of commands in flight, newest first
+    measurement_delay: Any = None  # max_measurement_delay 12-tuples of measurements in flight, newest first
     # the normals of the current step, drawn one step ahead (see _draw_ahead)
     noise_turbulence: Any = None
     noise_sensors: Any = None
@@ -193,6 +198,8 @@ def model(p: Params, cfg: SimConfig | None = None) -> Model:
         with_p = scenarios.with_payload(p.vehicle, p.payload)
         before, after = (md.body, plant.body(with_p)) if cfg.payload == "attach" else (plant.body(with_p), md.body)
         md = md._replace(body=before, body_after=after)
+        if cfg.payload == "attach" and cfg.payload_velocity == "rest":
+            md = md._replace(attach_jump=flat(scenarios.attach_jump(p.vehicle, p.payload)))
     if cfg.turbulence:
         md = md._replace(dryden=scenarios.dryden(p, cfg.dt), key_turbulence=scenarios.rollout_key(p, scenarios.STREAM_TURBULENCE))
     if cfg.sensors:
@@ -224,6 +231,11 @@ def initial_carry(p: Params, cfg: SimConfig | None = None, md: Model | None = No
         extra = extra._replace(motor=(hover,) * 4)
     if cfg.max_delay > 0:
         extra = extra._replace(delay=((hover,) * 4,) * cfg.max_delay)
+    if cfg.max_measurement_delay > 0:  # before the first measurement arrives: the initial state's
+        rot = quat_to_rot(q)
+        att0 = attitude(rot)
+        truth = (*ps.position, *(rot @ ps.velocity), att0.phi, att0.theta, att0.psi, *ps.omega)
+        extra = extra._replace(measurement_delay=(tuple(truth),) * cfg.max_measurement_delay)
     return Carry(ps, controllers.family(cfg.controller).initial_state(p.controller), metrics, jnp.array(0, jnp.int32), V3(z, z, z), extra)
 
 
@@ -276,6 +288,14 @@ def _max(*xs):
     return out
 
 
+def _capture(ps, jump: tuple, now):
+    """The body velocities after an inelastic capture (``nu+ = J nu-``) at the step ``now``."""
+    nu = (*ps.velocity, *ps.omega)
+    out = tuple(sum(jump[6 * i + j] * nu[j] for j in range(6)) for i in range(6))
+    out = tuple(jnp.where(now, a, b) for a, b in zip(out, nu))
+    return ps._replace(velocity=V3(*out[:3]), omega=V3(*out[3:]))
+
+
 def step(cfg: SimConfig, p: Params, md: Model, carry: Carry):
     """One control period. Returns ``(next carry, trace sample of the current state)``."""
     ps, bd = carry.plant, md.body
@@ -288,9 +308,13 @@ def step(cfg: SimConfig, p: Params, md: Model, carry: Carry):
 
     ex = carry.extra
     meas = Measured(ps.position, rot @ ps.velocity, att, ps.omega, rot)
-    if cfg.sensors:
-        truth = (*meas.position, *meas.velocity, att.phi, att.theta, att.psi, *meas.omega)
-        y, ex = _measure(cfg, md, ex, carry.k, truth)
+    if cfg.sensors or cfg.max_measurement_delay > 0:
+        y = (*meas.position, *meas.velocity, att.phi, att.theta, att.psi, *meas.omega)
+        if cfg.sensors:
+            y, ex = _measure(cfg, md, ex, carry.k, y)
+        if cfg.max_measurement_delay > 0:
+            buf, y = scenarios.delay_push(ex.measurement_delay, y, jnp.round(p.sensors.delay_steps).astype(jnp.int32))
+            ex = ex._replace(measurement_delay=buf)
         att_m = attitude_of(*y[6:9])
         meas = Measured(V3(*y[0:3]), V3(*y[3:6]), att_m, V3(*y[9:12]), rot_of(att_m))
     lw, law_mod = md.law, controllers.family(cfg.controller)
@@ -298,7 +322,8 @@ def step(cfg: SimConfig, p: Params, md: Model, carry: Carry):
     cmd, ctrl_next = law_mod.control(carry.ctrl, lw, ref, meas, cfg.dt, ref_at, t)
     est = law_mod.estimates(carry.ctrl, lw)
     u_cmd = allocation.allocate(cfg.allocation, cmd.z, cmd.k, cmd.m, cmd.n, est.com_x, est.com_y, lw.b, lw.d, lw.l)
-    u = tuple(clip_st(x, p.vehicle.min_rotor_speed_sq, bd.u_max) for x in u_cmd)
+    clip = jnp.clip if cfg.clip_grad == "exact" else clip_st
+    u = tuple(clip(x, p.vehicle.min_rotor_speed_sq, bd.u_max) for x in u_cmd)
     clipped = _max(*(jnp.abs(a - b) for a, b in zip(u, u_cmd))) > 0
     u_act = u
     if cfg.max_delay > 0:
@@ -313,6 +338,8 @@ def step(cfg: SimConfig, p: Params, md: Model, carry: Carry):
     if cfg.payload != "none":
         after = t >= p.payload.time
         bd = jax.tree.map(lambda a, b: jnp.where(after, a, b), md.body_after, bd)
+        if md.attach_jump is not None:
+            ps = _capture(ps, md.attach_jump, after & (((carry.k - 1) * cfg.dt).astype(t.dtype) < p.payload.time))
     dist = md.dist
     if cfg.air:
         air = scenarios.mean_of(md.air, t)
@@ -547,6 +574,8 @@ def segments(cfg: SimConfig, max_segments: int = 16, min_steps: int = 1000) -> l
     """Lengths of the host-loop segments of the horizon before the final window: at most
     ``max_segments`` of at least ``min_steps`` steps (the last takes the remainder)."""
     n = cfg.n_steps - cfg.window_steps
+    if n <= 0:  # the final window is the whole horizon
+        return []
     k = max(1, min(max_segments, n // max(min_steps, 1)))
     size = -(-n // k)
     out = [size] * (n // size)

@@ -36,14 +36,24 @@ linearly over ``step_ramp`` seconds (0: a step).
 
 **Payload**: a point mass ``m_p`` at body position ``r_p`` attaches (or is released) at
 ``time``. Mass, CoM and the inertia about O_b change at that step (``I_O += m_p (|r_p|^2 1 -
-r_p r_p^T)``). The payload moves rigidly with the vehicle at that instant, so the body state
-(``v``, ``omega`` of O_b) is continuous and the linear momentum of vehicle plus payload is
-conserved across the event.
+r_p r_p^T)``). A *release* leaves the body state (``v``, ``omega`` of O_b) continuous: the
+payload leaves with its own velocity, and the momentum of vehicle plus payload is conserved. An
+*attach* is a perfectly inelastic capture: linear and angular momentum of vehicle plus payload
+are conserved (the capture's impulses are internal), so with ``nu = (v, omega)`` in body axes
+``nu+ = M+^-1 (M nu- + m_p (v_p, r_p x v_p))``, ``M = [[m 1, -m S(r_C)], [m S(r_C), I_O]]`` the
+rigid body's generalized mass about O_b, ``M+`` that of vehicle plus payload and ``v_p`` the
+payload's velocity: at rest in the inertial frame (``payload.velocity = "rest"``, the default:
+``v_p = 0``, and a pick-up from rest scales the CoM velocity by ``m / (m + m_p)``), or already
+moving with the vehicle (``"vehicle"``: ``v_p = v + omega x r_p``, and ``nu`` is continuous).
 
 **Sensors**: the controller sees ``y = x + bias + noise`` for the position, the inertial
 velocity, the ZYX attitude and the body rates; ``noise ~ N(0, std^2)`` per measurement,
 ``bias = bias0 + random walk (std per sqrt(s))``; optionally held for ``sensor_period``
 control periods (zero-order hold).
+
+**Measurement latency**: the controller at step ``k`` reads the measurement taken at
+``k - sensors.delay_steps`` (noise and bias as measured then); before the first measurement
+arrives it reads the initial state's. It adds to the command latency (``actuator.delay_steps``).
 
 **Actuators**: first-order motors ``du/dt = (u_c - u) / tau_m`` on ``u = w^2``, integrated
 exactly over a period (the plant gets the period's mean ``u``, so the thrust impulse is exact);
@@ -313,6 +323,24 @@ def with_payload(vehicle, payload):
     return dataclasses.replace(vehicle, mass=total, com=(m * r + mp * rp) / total, inertia=inertia)
 
 
+def generalized_mass(mass, com, inertia):
+    """The rigid body's 6x6 generalized mass about O_b, ``[[m 1, -m S(r)], [m S(r), I_O]]``:
+    ``M (v, omega)`` is (linear momentum, angular momentum about O_b), body axes."""
+    x, y, z = com[0], com[1], com[2]
+    zero = jnp.zeros_like(x)
+    skew = jnp.stack([jnp.stack([zero, -z, y]), jnp.stack([z, zero, -x]), jnp.stack([-y, x, zero])])
+    eye = jnp.eye(3, dtype=com.dtype)
+    return jnp.block([[mass * eye, -mass * skew], [mass * skew, inertia]])
+
+
+def attach_jump(vehicle, payload):
+    """``J`` with ``nu+ = J nu-`` for a payload picked up at rest (see the module doc)."""
+    after = with_payload(vehicle, payload)
+    before_m = generalized_mass(vehicle.mass, vehicle.com, vehicle.inertia)
+    after_m = generalized_mass(after.mass, after.com, after.inertia)
+    return jnp.linalg.solve(after_m, before_m)
+
+
 # ----------------------------------------------------------------------------- actuators
 
 
@@ -330,11 +358,11 @@ def motor_constants(tau, dt):
 
 
 def delay_push(buffer: tuple, u: tuple, n_delay):
-    """Shift register of commands, newest first: ``buffer[i] = u_{k-1-i}`` (a tuple of 4-tuples,
-    so the shift is a renaming). Returns ``(buffer', u delayed by n_delay)``; ``n_delay = 0``
-    passes ``u`` through, ``n_delay <= len(buffer)``."""
+    """Shift register, newest first: ``buffer[i] = u_{k-1-i}`` (a tuple of tuples, so the shift
+    is a renaming); for the commands (4-tuples) and the measurements (12-tuples). Returns
+    ``(buffer', u delayed by n_delay)``; ``n_delay = 0`` passes ``u`` through, ``n_delay <= len(buffer)``."""
     full = (tuple(u),) + tuple(buffer)
-    out = tuple(sum(jnp.where(n_delay == i, full[i][j], 0.0) for i in range(len(full))) for j in range(4))
+    out = tuple(sum(jnp.where(n_delay == i, full[i][j], 0.0) for i in range(len(full))) for j in range(len(u)))
     return full[:-1], out
 
 

@@ -28,7 +28,7 @@ POSITIVE = {
 }  # fmt: skip
 NON_NEGATIVE = {
     "wind.turbulence.sigma", "wind.turbulence.intensity", "wind.drag_linear", "wind.drag_quadratic", "wind.step_ramp",
-    "payload.mass", "sensors.noise_std", "sensors.bias_walk", "actuator.delay_steps", "vehicle.min_rotor_speed_sq",
+    "payload.mass", "sensors.noise_std", "sensors.bias_walk", "actuator.delay_steps", "sensors.delay_steps", "vehicle.min_rotor_speed_sq",
 }  # fmt: skip
 POSITIVE_PREFIX = "controller.gains."
 OPEN_RANGE = {"controller.max_tilt": (0.0, math.pi / 2)}  # rad
@@ -137,10 +137,13 @@ def invalid(sweep, values: dict[str, np.ndarray], n: int) -> tuple[np.ndarray, l
             why[i] = reason
         bad[:] |= mask
 
+    dtype = np.dtype(sweep.run.sim.dtype)
     for path, arr in values.items():
         if path.startswith("__"):
             continue
         flat = arr.reshape(n, -1)
+        with np.errstate(over="ignore"):
+            flag(~np.all(np.isfinite(flat.astype(dtype)), axis=1), f"{path} must be finite in {dtype} (|value| <= {np.finfo(dtype).max:.3g})")
         if _positive(path):
             flag(~np.all(flat > 0, axis=1), f"{path} must be > 0")
         if path in NON_NEGATIVE:

@@ -82,11 +82,15 @@ def load(out_dir: str | Path) -> tuple[pd.DataFrame, dict, pd.DataFrame | None]:
     for f in ("results.parquet", "manifest.json"):
         if not (out / f).is_file():
             raise ConfigError(f"{out}: no {f}: not a finished sweep folder (run qjax sweep, or --resume it)")
-    manifest = storage.read_json(out / "manifest.json")
+    manifest = storage.read_manifest(out / "manifest.json")
     for key in ("controllers", "run_config", "horizon_s", "n_samples"):
         if key not in manifest:
             raise ConfigError(f"{out / 'manifest.json'}: corrupt (no {key!r})")
     table = storage.read_parquet(out / "results.parquet")
+    want = manifest.get("results_sha256")
+    if want is not None and storage.file_sha256(out / "results.parquet") != want:
+        raise ConfigError(f"{out / 'results.parquet'}: does not match the checksum in manifest.json (edited or damaged); delete it and run "
+                          "the same qjax sweep with --resume to merge it again from the chunks")  # fmt: skip
     missing = {"controller", "sample", "status"} - set(table.columns)
     if missing:
         raise ConfigError(f"{out / 'results.parquet'}: not a sweep table (no column {sorted(missing)[0]!r})")

@@ -55,12 +55,13 @@ Number = Finite
 Value = Union[Finite, list[Finite], list[list[Finite]]]
 ALIASES = {"gains.": "controller.gains.", "pid.": "controller.pid.", "geometric.": "controller.geometric.",
            "adaptive_full.": "controller.adaptive_full."}  # fmt: skip
-FROZEN = {"controller.adapt_z", "controller.adapt_xy", "controller.adapt_com", "noise.seed", "noise.sample"}  # set by the sweep
+FROZEN = {"controller.adapt_z", "controller.adapt_xy", "controller.adapt_com", "noise.seed", "noise.sample",
+          "controller.geometric.lee_frame"}  # set by the sweep, or a choice of the config (geometric.desired_frame)
 # a swept path under one of these prefixes compiles its scenario in (see qjax.sim.scenarios)
 FEATURE_OF = {
     "wind.air_velocity": "air", "wind.drag_": "air", "wind.step_": "air", "wind.turbulence.": "turbulence",
     "wind.gust.": "gust", "sensors.": "sensors", "actuator.tau_m": "motor_lag", "actuator.effectiveness": "rotor_fault",
-    "actuator.fault_time": "rotor_fault", "actuator.delay_steps": "max_delay",
+    "actuator.fault_time": "rotor_fault", "actuator.delay_steps": "max_delay", "sensors.delay_steps": "max_measurement_delay",
 }  # fmt: skip
 
 
@@ -267,6 +268,7 @@ class Sweep:
             if path in self.axes:
                 raise ConfigError(f"{source}: axes.{raw}: given twice")
             _check_shape(source, raw, dist, shapes[path])
+            _check_integer(source, raw, path, dist, run.sim_config().n_steps)
             self.axes[path] = (dist, shapes[path])
         self.grid_axes = [p for p, (d, _) in self.axes.items() if isinstance(d, Grid)]
         self.grid_sizes = [len(self.axes[p][0].points()) for p in self.grid_axes]
@@ -284,6 +286,7 @@ class Sweep:
                 raise ConfigError(f"{source}: n: sampling = \"saltelli\" needs a power of two, got {spec.n}")
             self.n_samples = sensitivity.saltelli_rows(spec.n, len(self.axes))
         self.heatmap_columns = self._heatmap_columns()
+        _check_effect(self)
         n_steps = run.sim_config().n_steps
         if spec.criterion == "bounded" and run.sim.final_window <= 0:
             raise ConfigError(f"{source}: criterion: \"bounded\" needs a final window (final_window = seconds, > 0)")
@@ -338,15 +341,15 @@ class Sweep:
         feats = self.run.features()
         for path, (dist, shape) in self.axes.items():
             for prefix, feat in FEATURE_OF.items():
-                if not path.startswith(prefix):
+                if not path.startswith(prefix) or (prefix == "sensors." and path == "sensors.delay_steps"):
                     continue
                 if feat == "sensors" and path.startswith(("sensors.noise_std", "sensors.bias_walk")):
                     # a swept noise or walk draws for every group of its kind (values may be > 0)
                     first = 0 if path.startswith("sensors.noise_std") else 4
                     feats["sensor_draws"] = tuple(on or first <= g < first + 4 for g, on in enumerate(feats["sensor_draws"]))
-                if feat == "max_delay":
+                if feat in ("max_delay", "max_measurement_delay"):
                     lo, hi = constraints.support(dist, shape, get_path(self.base_params, path))
-                    feats["max_delay"] = max(feats["max_delay"], int(math.ceil(float(np.max(hi)))))
+                    feats[feat] = max(feats[feat], int(math.ceil(float(np.max(hi)))))
                 else:
                     feats[feat] = True
                 if feat in ("turbulence", "gust"):
@@ -359,6 +362,65 @@ class Sweep:
 
     def sim_config(self, trace_every: int = 0):
         return self.run.sim_config(trace_every=trace_every, **self.features())
+
+
+# which tables of gains each law family reads (a swept gain no listed controller reads is refused)
+FAMILY_READS = {
+    "adaptive": ("controller.gains.",), "adaptive_full": ("controller.gains.", "controller.adaptive_full."),
+    "pid": ("controller.pid.", "controller.gains.k_p_att", "controller.gains.k_v_att"), "geometric": ("controller.geometric.",),
+}  # fmt: skip
+GAIN_TABLES = ("controller.gains.", "controller.adaptive_full.", "controller.pid.", "controller.geometric.")
+# the reference fields each kind reads (yaw and yaw_mode: every kind)
+REFERENCE_READS = {
+    "step": ("position",), "min_jerk": ("position", "start_position", "start_yaw", "duration"),
+    "circle": ("centre", "radius", "period"), "helix": ("centre", "radius", "period", "climb_rate"),
+    "figure8": ("centre", "radius", "period"), "lissajous": ("centre", "radius", "period", "shape"),
+    "waypoints": ("waypoints", "segment_time"),
+}  # fmt: skip
+
+
+def _inert_reason(sw: "Sweep", path: str) -> str | None:
+    """Why a swept ``path`` cannot change any rollout under the base config's switches (None if it can)."""
+    base = lambda p: np.asarray(get_path(sw.base_params, p), float)  # noqa: E731
+    swept = lambda p: p in sw.axes  # noqa: E731
+    turb = "wind.turbulence."
+    if path.startswith(turb) and path != turb + "sigma" and not swept(turb + "sigma") and not np.any(base(turb + "sigma")):
+        return 'the base config\'s turbulence is off (wind.turbulence.level = "none", sigma 0): set wind.turbulence.level or sigma'
+    if path.startswith(turb) and path != turb + "intensity" and not swept(turb + "intensity") and not np.any(base(turb + "intensity")):
+        return "the base config's wind.turbulence.intensity is 0: set it > 0"
+    if path.startswith("wind.gust.") and path != "wind.gust.peak" and not swept("wind.gust.peak") and not np.any(base("wind.gust.peak")):
+        return "the base config has no gust (wind.gust.peak = 0): set wind.gust.peak"
+    if path in ("wind.step_velocity", "wind.step_ramp") and not swept("wind.step_time") and not np.isfinite(base("wind.step_time")):
+        return "the base config has no wind step (wind.step_time = inf): set wind.step_time"
+    if path == "wind.step_time" and not swept("wind.step_velocity") and not np.any(base("wind.step_velocity")):
+        return "the base config's wind.step_velocity is 0: set it"
+    if path == "actuator.effectiveness" and not swept("actuator.fault_time") and not np.isfinite(base("actuator.fault_time")):
+        return "the base config has no rotor fault (actuator.fault_time = inf): set actuator.fault_time"
+    if path == "actuator.fault_time" and not swept("actuator.effectiveness") and np.all(base("actuator.effectiveness") == 1):
+        return "the base config's actuator.effectiveness is 1 for every rotor: set it below 1"
+    if path.startswith(GAIN_TABLES):
+        families = {controllers_family(c) for c in sw.spec.controllers}
+        if not any(path.startswith(FAMILY_READS[f]) for f in families):
+            return f"none of the sweep's controllers ({', '.join(sw.spec.controllers)}) reads it"
+    if path.startswith("reference."):
+        field, kind = path.removeprefix("reference."), sw.run.reference.kind
+        if field not in ("yaw",) + REFERENCE_READS[kind]:
+            return f'reference.kind = "{kind}" does not read it (it reads {", ".join(REFERENCE_READS[kind])} and yaw)'
+    return None
+
+
+def controllers_family(name: str) -> str:
+    from qjax.controllers import family_of
+
+    return family_of(name)
+
+
+def _check_effect(sw: "Sweep") -> None:
+    """Refuse an axis that cannot change the simulation (a study would read 'no effect' into it)."""
+    for path in sw.axes:
+        why = _inert_reason(sw, path)
+        if why is not None:
+            raise ConfigError(f"{sw.source}: axes.{path}: has no effect on any rollout: {why}")
 
 
 def _check_shape(source, raw, dist, shape):
@@ -380,6 +442,34 @@ def _check_shape(source, raw, dist, shape):
             np.broadcast_to(np.asarray(v, float), shape)
         except ValueError:
             raise ConfigError(f"{where}: value {v!r} does not fit the parameter's shape {shape}") from None
+
+
+# parameters that are whole numbers (a count of control periods): the axis must draw whole
+# numbers, in [0, the config's bound], and shorter than the horizon. A continuous distribution is
+# refused rather than rounded, so the table records exactly what was simulated.
+INTEGER_AXES = {"actuator.delay_steps": ("actuator", "delay_steps"), "sensors.delay_steps": ("sensors", "delay_steps")}
+
+
+def integer_bound(path: str) -> int:
+    """The config's upper bound of an integer parameter (from its pydantic field, stated once)."""
+    section, field = INTEGER_AXES[path]
+    info = config.RunSpec.model_fields[section].annotation.model_fields[field]
+    return int(next(m.le for m in info.metadata if getattr(m, "le", None) is not None))
+
+
+def _check_integer(source, raw, path, dist, n_steps: int) -> None:
+    if path not in INTEGER_AXES:
+        return
+    where = f"{source}: axes.{raw}"
+    if not isinstance(dist, (Fixed, Grid, Choice)):
+        raise ConfigError(f"{where}: is a whole number of control periods; draw it with dist = \"grid\", \"list\", \"choice\" or "
+                          f"\"fixed\" and whole values (a dist = {dist.dist!r} draw would be rounded, not simulated as recorded)")
+    values = [dist.value] if isinstance(dist, Fixed) else dist.points() if isinstance(dist, Grid) else dist.values
+    top = min(integer_bound(path), n_steps - 1)
+    for v in np.asarray(values, float).ravel():
+        if v != math.floor(v) or not 0 <= v <= top:
+            raise ConfigError(f"{where}: values must be whole numbers in [0, {top}] (the config's bound, and shorter than the "
+                              f"horizon's {n_steps} steps), got {v:g}")
 
 
 def resolve(name: str | Path, referrer: str | Path) -> Path:
@@ -431,12 +521,20 @@ def _normal(rng, mean, std, low, high, size):
     mean, std = np.asarray(mean, float), np.asarray(std, float)
     if low is None and high is None:
         return mean + std * rng.standard_normal(size)
-    from scipy.special import ndtr, ndtri  # noqa: PLC0415  (scipy only for truncated normals)
+    from scipy.special import log_ndtr, ndtri_exp  # noqa: PLC0415  (scipy only for truncated normals)
 
-    lo = -np.inf if low is None else (np.asarray(low, float) - mean) / np.where(std > 0, std, 1)
-    hi = np.inf if high is None else (np.asarray(high, float) - mean) / np.where(std > 0, std, 1)
-    u = rng.uniform(ndtr(lo), ndtr(hi), size)
-    return mean + std * ndtri(u)
+    s = np.where(std > 0, std, 1)
+    lo = np.broadcast_to(-np.inf if low is None else (np.asarray(low, float) - mean) / s, size)
+    hi = np.broadcast_to(np.inf if high is None else (np.asarray(high, float) - mean) / s, size)
+    # inverse CDF in log space, on the lower tail (an interval above the mean is mirrored), so an
+    # interval far out in a tail (150 sigma) still draws inside it instead of at +-inf
+    flip = lo > 0
+    a, b = np.where(flip, -hi, lo), np.where(flip, -lo, hi)
+    la, lb = log_ndtr(a), log_ndtr(b)
+    u = rng.uniform(0.0, 1.0, size)
+    log_p = lb + np.log1p(-(1 - u) * -np.expm1(la - lb))  # log(Phi(a) + u (Phi(b) - Phi(a)))
+    z = np.clip(ndtri_exp(log_p), a, b)
+    return mean + std * np.where(flip, -z, z)
 
 
 def _scalar(rng, d, size):
@@ -521,7 +619,7 @@ def draw(sweep: Sweep, idx: np.ndarray | None = None) -> tuple[dict[str, np.ndar
     if idx.size and np.any(np.diff(idx) != 1):
         raise ValueError("draw: idx must be a contiguous range")
     start = int(idx[0]) if idx.size else 0
-    cell = idx // sweep.spec.n
+    cell = (idx // sweep.spec.n) % sweep.n_cells  # past the last cell (stress draws more), the cells repeat
     values: dict[str, np.ndarray] = {}
     if sweep.spec.sampling == "saltelli":
         from qjax.study import sensitivity

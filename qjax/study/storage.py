@@ -26,6 +26,14 @@ class DiskFull(ConfigError):
     """No space left for a file: the message names the folder, the size and the free space."""
 
 
+class FolderBusy(ConfigError):
+    """Another qjax process holds the folder's lock."""
+
+
+class ChunksMissing(ConfigError):
+    """A merge was asked for while some chunks of the sweep are not computed yet."""
+
+
 def _mb(n: float) -> str:
     return f"{n / 2**20:.1f} MB"
 
@@ -140,6 +148,37 @@ def read_json(path: Path) -> dict:
     return obj
 
 
+def read_manifest(path: Path) -> dict:
+    """A sweep folder's ``manifest.json``; a corrupt one is one line that says how to rebuild it."""
+    try:
+        return read_json(path)
+    except ConfigError as e:
+        if not Path(path).is_file():
+            raise
+        raise ConfigError(f"{e}; delete it and run the same qjax sweep with --resume to rebuild it from the chunks") from None
+
+
+def frame_sha256(df) -> str:
+    """A checksum of a table's columns and values (row hashes of pandas, index left out)."""
+    import hashlib
+
+    import pandas as pd
+
+    h = hashlib.sha256(json.dumps([str(c) for c in df.columns]).encode())
+    h.update(pd.util.hash_pandas_object(df, index=False).to_numpy().tobytes())
+    return h.hexdigest()
+
+
+def file_sha256(path: Path) -> str:
+    import hashlib
+
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for block in iter(lambda: f.read(1 << 20), b""):
+            h.update(block)
+    return h.hexdigest()
+
+
 class FolderLock:
     """A lock on an output folder for the life of a ``with`` block (or the process): exclusive
     by default; ``shared=True`` for the shards of one sweep, which may run side by side but
@@ -160,7 +199,7 @@ class FolderLock:
         except BlockingIOError:
             holder = os.pread(fd, 32, 0).decode(errors="replace").strip() or "unknown"
             os.close(fd)
-            raise ConfigError(f"{self.folder}: in use by another qjax process (PID {holder}); wait for it to finish or choose another --out") from None
+            raise FolderBusy(f"{self.folder}: in use by another qjax process (PID {holder}); wait for it to finish or choose another --out") from None
         if not self.shared:
             os.ftruncate(fd, 0)
             os.pwrite(fd, f"{os.getpid()}\n".encode(), 0)

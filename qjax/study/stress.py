@@ -61,42 +61,70 @@ def default_range(sw: sampling.Sweep, path: str) -> tuple[float, float]:
     raise ConfigError(f"--range: give the levels to search for {path} (LOW HIGH)")
 
 
-def probit_fit(x: np.ndarray, k: np.ndarray, n: np.ndarray, iters: int = 50):
-    """MLE of ``P = Phi(a + b x)`` from ``k`` of ``n`` at levels ``x``; ``(a, b, cov)`` or None
-    when the data do not pin a crossing down (every rollout converged, or none did)."""
-    if k.sum() == 0 or k.sum() == n.sum():
+def probit_fit(x: np.ndarray, k: np.ndarray, n: np.ndarray):
+    """MLE of ``P = Phi(a + b x)`` from ``k`` of ``n`` at levels ``x``: ``(a, b, cov)``, or None
+    when the data do not pin a crossing down (see :func:`why_no_fit`). The likelihood is
+    maximised on a standardised level with log-space Phi (scipy), from a start that cannot
+    overshoot, then mapped back to the level's units; cov is the inverse Fisher information."""
+    from scipy.optimize import minimize
+    from scipy.special import log_ndtr
+
+    if why_no_fit(x, k, n) is not None:
         return None
-    theta = np.array([0.0, 0.0])
-    xs = (x - x.mean()) / (x.std() or 1.0)  # fit on a standardised level, map back at the end
-    X = np.stack([np.ones_like(xs), xs], 1)
-    for _ in range(iters):
-        eta = X @ theta
-        p = np.clip(ndtr(eta), 1e-12, 1 - 1e-12)
-        phi = np.exp(-0.5 * eta**2) / math.sqrt(2 * math.pi)
-        w = phi**2 / (p * (1 - p)) * n
-        z = eta + (k - n * p) / (n * np.maximum(phi, 1e-300)) * 1.0
-        try:
-            new = np.linalg.solve(X.T @ (w[:, None] * X), X.T @ (w * z))
-        except np.linalg.LinAlgError:
-            return None
-        if not np.all(np.isfinite(new)) or np.abs(new).max() > 1e6:
-            return None
-        done = np.abs(new - theta).max() < 1e-10
-        theta = new
-        if done:
-            break
-    eta = X @ theta
-    p = np.clip(ndtr(eta), 1e-12, 1 - 1e-12)
-    phi = np.exp(-0.5 * eta**2) / math.sqrt(2 * math.pi)
-    info = X.T @ ((phi**2 / (p * (1 - p)) * n)[:, None] * X)
-    cov_s = np.linalg.inv(info)
     s, m = (x.std() or 1.0), x.mean()
+    xs = (x - m) / s
+
+    def nll(theta):
+        eta = theta[0] + theta[1] * xs
+        return -float(np.sum(k * log_ndtr(eta) + (n - k) * log_ndtr(-eta)))
+
+    def grad(theta):
+        eta = theta[0] + theta[1] * xs
+        r = k * np.exp(_log_phi(eta) - log_ndtr(eta)) - (n - k) * np.exp(_log_phi(eta) - log_ndtr(-eta))
+        return -np.array([r.sum(), (r * xs).sum()])
+
+    opt = minimize(nll, np.zeros(2), jac=grad, method="BFGS", options={"gtol": 1e-10, "maxiter": 500})
+    theta = opt.x
+    if not np.all(np.isfinite(theta)) or np.abs(theta).max() > 1e6:
+        return None
+    eta = theta[0] + theta[1] * xs
+    p = np.clip(ndtr(eta), 1e-300, 1 - 1e-16)
+    w = np.exp(2 * _log_phi(eta)) / (p * (1 - p)) * n
+    X = np.stack([np.ones_like(xs), xs], 1)
+    try:
+        cov_s = np.linalg.inv(X.T @ (w[:, None] * X))
+    except np.linalg.LinAlgError:
+        return None
     a, b = theta[0] - theta[1] * m / s, theta[1] / s  # back to the level's units
     jac = np.array([[1.0, -m / s], [0.0, 1.0 / s]])
     return a, b, jac @ cov_s @ jac.T
 
 
-def boundary(fit, q: float, z: float = stats.Z95) -> dict:
+def _log_phi(eta):
+    return -0.5 * eta**2 - 0.5 * math.log(2 * math.pi)
+
+
+def why_no_fit(x: np.ndarray, k: np.ndarray, n: np.ndarray) -> str | None:
+    """Why the data cannot locate a boundary by a probit fit (None when they can): every rollout
+    converged, none did, or the levels separate perfectly (all converged below a level and none
+    above it: the likelihood has no maximum, the boundary lies in the gap but no fit places it)."""
+    if k.sum() == n.sum():
+        return "all"
+    if k.sum() == 0:
+        return "none"
+    order = np.argsort(x)
+    kk, nn = k[order], n[order]
+    for cut in range(1, len(x)):
+        if (np.all(kk[:cut] == nn[:cut]) and np.all(kk[cut:] == 0)) or (np.all(kk[:cut] == 0) and np.all(kk[cut:] == nn[cut:])):
+            return f"separated between {x[order][cut - 1]:.4g} and {x[order][cut]:.4g}"
+    return None
+
+
+def boundary(fit, q: float, z: float = stats.Z95, data=None) -> dict:
+    """The level where the fitted rate crosses ``q``, with its 95 % CI: the profile-likelihood
+    interval when the data ``(x, k, n)`` are given (it stays honest where few levels carry the
+    information and the delta method's normal approximation explodes), else the delta method.
+    A profile interval that reaches the edge of its search is open on that side (+-inf)."""
     a, b, cov = fit
     if b == 0:
         return {"level": math.nan, "ci_low": math.nan, "ci_high": math.nan}
@@ -104,7 +132,47 @@ def boundary(fit, q: float, z: float = stats.Z95) -> dict:
     lev = (c - a) / b
     g = np.array([-1.0 / b, -(c - a) / b**2])
     se = float(math.sqrt(max(g @ cov @ g, 0.0)))
-    return {"level": lev, "se": se, "ci_low": lev - z * se, "ci_high": lev + z * se}
+    out = {"level": lev, "se": se, "ci_low": lev - z * se, "ci_high": lev + z * se, "ci": "delta method"}
+    if data is not None:
+        out.update(zip(("ci_low", "ci_high"), _profile_ci(data, c, lev, b, z * z)))
+        out["ci"] = "profile likelihood"
+    return out
+
+
+def _profile_ci(data, c: float, lev: float, slope: float, crit: float) -> tuple[float, float]:
+    """Levels L whose profile deviance ``2 (min_b nll(c + b (x - L)) - nll_min) <= crit``."""
+    from scipy.optimize import minimize_scalar
+    from scipy.special import log_ndtr
+
+    x, k, n = (np.asarray(v, float) for v in data)
+    span = max(float(x.max() - x.min()), 1e-12)
+
+    def nll(b, L):
+        eta = c + b * (x - L)
+        return -float(np.sum(k * log_ndtr(eta) + (n - k) * log_ndtr(-eta)))
+
+    def profile(L):
+        sign = -1.0 if slope < 0 else 1.0  # the rate's direction is the fit's
+        r = minimize_scalar(lambda t: nll(sign * math.exp(t), L), bounds=(-30.0, 30.0), method="bounded")
+        return r.fun
+
+    best = profile(lev)
+    dev = lambda L: 2 * (profile(L) - best) - crit  # noqa: E731
+
+    def edge(direction: float) -> float:
+        inner, step = lev, span / 50
+        for _ in range(60):
+            outer = inner + direction * step
+            if dev(outer) > 0:
+                lo_, hi_ = inner, outer
+                for _ in range(50):  # bisection on the crossing
+                    mid = 0.5 * (lo_ + hi_)
+                    lo_, hi_ = (mid, hi_) if dev(mid) <= 0 else (lo_, mid)
+                return 0.5 * (lo_ + hi_)
+            inner, step = outer, step * 1.5
+        return direction * math.inf
+
+    return edge(-1.0), edge(1.0)
 
 
 def _converged(sw, res, cfg) -> np.ndarray:
@@ -124,6 +192,11 @@ def stress(sw: sampling.Sweep, axis: str, low: float | None = None, high: float 
         if not 0 < q < 1:
             raise ConfigError(f"--threshold: must be in (0, 1), got {q}")
     lo, hi = default_range(sw, path) if low is None or high is None else (low, high)
+    if path in sw.grid_axes:  # the level replaces the grid's values: draw the rest of the sweep without this grid axis
+        dist, shape = sw.axes[path]
+        first = np.broadcast_to(np.asarray(dist.points()[0], float), shape).tolist()
+        axes = {p: (sampling.Fixed(dist="fixed", value=first) if p == path else d) for p, (d, _) in sw.axes.items()}
+        sw = sampling.Sweep(sw.spec.model_copy(update={"axes": axes, "heatmap": None}), sw.run, sw.source, sw.text)
     if not (math.isfinite(lo) and math.isfinite(hi) and lo < hi):
         raise ConfigError(f"--range: needs LOW < HIGH, both finite, got {lo}, {hi}")
     controllers = list(sw.spec.controllers)
@@ -175,20 +248,28 @@ def stress(sw: sampling.Sweep, axis: str, low: float | None = None, high: float 
         entry = {"levels": [{"level": float(x), "n": int(mm), "converged": int(kk), "rate": kk / mm,
                              "wilson": list(stats.wilson(int(kk), int(mm)))} for x, kk, mm in zip(u, k, m)]}  # fmt: skip
         if fit is None:
-            allk = sum(int(kk) for kk in k) == sum(int(mm) for mm in m)
-            entry["boundaries"] = {str(q): {"level": None, "note": f"converged at every level up to {hi:g}" if allk else f"converged at no level from {lo:g}"}
-                                   for q in thresholds}  # fmt: skip
+            entry["boundaries"] = {str(q): {"level": None, "note": _no_fit_note(why_no_fit(u, k, m), lo, hi)} for q in thresholds}
         else:
             entry["probit"] = {"a": fit[0], "b": fit[1]}
             entry["boundaries"] = {}
             for q in thresholds:
-                bd = boundary(fit, q)
+                bd = boundary(fit, q, data=(u, k, m))
                 bd["inside_range"] = bool(lo <= bd["level"] <= hi)
                 if not bd["inside_range"]:
                     bd["note"] = f"outside the searched range [{lo:g}, {hi:g}]: the fit extrapolates to {bd['level']:.4g}"
                 entry["boundaries"][str(q)] = bd
         result["controllers"][c] = entry
     return result
+
+
+def _no_fit_note(why: str | None, lo: float, hi: float) -> str:
+    if why == "all":
+        return f"converged at every level up to {hi:g}: the boundary lies above the range"
+    if why == "none":
+        return f"converged at no level from {lo:g}: the boundary lies below the range"
+    if why is not None:
+        return f"the data {why}: the boundary lies in that gap, but no probit fit can place it; add levels or draws there"
+    return "the probit fit failed on these data (no maximum found)"
 
 
 def figure(result: dict, path: Path) -> str:
@@ -203,6 +284,7 @@ def figure(result: dict, path: Path) -> str:
     fig, ax = plt.subplots(figsize=(8, 4.5))
     lo, hi = result["range"]
     grid = np.linspace(lo, hi, 200)
+    drawn = 0
     for i, (c, e) in enumerate(result["controllers"].items()):
         col, ls = color_of(c, i), linestyle_of(c, i)
         x = np.array([v["level"] for v in e["levels"]])
@@ -214,12 +296,16 @@ def figure(result: dict, path: Path) -> str:
             ax.plot(grid, ndtr(e["probit"]["a"] + e["probit"]["b"] * grid), color=col, ls=ls, label=f"{c}: probit fit")
             for q, bd in e["boundaries"].items():
                 if bd.get("level") is not None and math.isfinite(bd["level"]) and bd.get("inside_range", True):
-                    ax.errorbar([bd["level"]], [float(q)], xerr=[[bd["level"] - bd["ci_low"]], [bd["ci_high"] - bd["level"]]],
+                    lo_ci, hi_ci = max(bd["ci_low"], lo - (hi - lo)), min(bd["ci_high"], hi + (hi - lo))  # an open side drawn to the edge
+                    ax.errorbar([bd["level"]], [float(q)], xerr=[[bd["level"] - lo_ci], [hi_ci - bd["level"]]],
                                 fmt="D", ms=6, capsize=4, color=col, mfc="white")  # fmt: skip
+                    drawn += 1
     for q in result["thresholds"]:
         ax.axhline(q, color="gray", lw=0.8, ls=":")
-    ax.set(xlabel=f"stress level: {axis_label(result['axis'])}", ylabel="convergence rate", ylim=(-0.03, 1.03),
-           title="Failure boundary (diamonds: boundary level at each threshold, 95 % CI)")  # fmt: skip
+    title = ("Failure boundary (diamonds: boundary level at each threshold, 95 % profile-likelihood CI)" if drawn else
+             "No boundary located inside the range (see the notes in stress.json)")  # fmt: skip
+    ax.set(xlabel=f"stress level: {axis_label(result['axis'])}", ylabel="convergence rate", ylim=(-0.03, 1.03), xlim=(lo - 0.03 * (hi - lo), hi + 0.03 * (hi - lo)),
+           title=title)  # fmt: skip
     ax.grid(alpha=0.3)
     ax.legend(fontsize=7)
     return save(fig, path).name

@@ -62,9 +62,18 @@ def chunk_rows(sweep: sampling.Sweep, n_devices: int) -> int:
     if sweep.spec.chunk_size is not None:
         draws = sweep.spec.chunk_size
     else:
-        budget_rows = int(sweep.spec.memory_budget_mb * 2**20 / BYTES_PER_ROW[sweep.run.sim.dtype])
+        budget_rows = int(sweep.spec.memory_budget_mb * 2**20 / bytes_per_row(sweep))
         draws = max(1, budget_rows // c)
     return max(1, min(draws, device_row_cap(sweep.run.sim.dtype, n_devices) // c, sweep.n_samples))
+
+
+def bytes_per_row(sweep: sampling.Sweep) -> int:
+    """Memory per rollout row, estimated before running: the measured base, plus the delay
+    lines (``max_delay`` steps of 4 rotor commands, ``max_measurement_delay`` steps of 12
+    measurements), with the same 5x for copies."""
+    item = 8 if sweep.run.sim.dtype == "float64" else 4
+    feats = sweep.features()
+    return BYTES_PER_ROW[sweep.run.sim.dtype] + 5 * item * (4 * int(feats["max_delay"]) + 12 * int(feats["max_measurement_delay"]))
 
 
 def device_row_cap(dtype: str, n_devices: int) -> int:
@@ -323,11 +332,21 @@ class _Folder:
             got = "no qjax metadata" if meta is None else ", ".join(f"{k} {meta.get(k)!r} != {v!r}" for k, v in expect.items() if meta.get(k) != v)
             self.set_aside(path, f"belongs to another sweep or chunk ({got})")
             return None
+        try:
+            self.read_chunk(i, plan)
+        except ConfigError as e:
+            self.set_aside(path, str(e).removeprefix(f"{path}: ").split("; delete it")[0])
+            return None
         return meta
 
     def read_chunk(self, i: int, plan: _Plan) -> pd.DataFrame:
-        """A chunk's rows, with its (controller, sample) pairs checked against its range."""
+        """A chunk's rows, with its (controller, sample) pairs checked against its range and its
+        data against the checksum in its metadata."""
         df = storage.read_parquet(self.path(i))
+        meta = storage.parquet_metadata(self.path(i)) or {}
+        if meta.get("data_sha256") != storage.frame_sha256(df):
+            why = "has no data checksum" if "data_sha256" not in meta else "its data do not match the checksum in its metadata (edited or damaged)"
+            raise ConfigError(f"{self.path(i)}: {why}; delete it and run again with --resume")
         start, stop = plan.rng(i, self.sweep.n_samples)
         c = len(self.controllers)
         ok = (
@@ -382,7 +401,32 @@ def run(
         raise ConfigError("--until-half-width: cannot be combined with --shard (the stopping rule needs the chunks in order)")
     if out_dir is None:
         return _run(sweep, None, resume, n_devices, quiet, max_chunks, until=until_half_width, until_metric=until_metric)
-    out = storage.check_writable(out_dir)
+    fresh = not Path(out_dir).exists() or not any(Path(out_dir).iterdir())
+    try:
+        return _run_in(sweep, storage.check_writable(out_dir), resume, n_devices, quiet, max_chunks, shard, until_half_width, until_metric)
+    except storage.FolderBusy:
+        raise
+    except ConfigError:
+        if fresh:  # a refusal leaves nothing behind (a folder with finished chunks stays, to resume)
+            _remove_fresh(Path(out_dir))
+        raise
+
+
+def _remove_fresh(out: Path) -> None:
+    """Undo what a refused sweep made in a folder that was empty before it, unless chunks exist."""
+    chunks = out / "chunks"
+    if chunks.is_dir() and any(chunks.glob("chunk-*.parquet")):
+        return
+    for p in [*out.glob(".lock*"), out / "manifest.json"]:
+        p.unlink(missing_ok=True)
+    for d in (chunks, out):
+        try:
+            d.rmdir()
+        except OSError:
+            pass
+
+
+def _run_in(sweep, out, resume, n_devices, quiet, max_chunks, shard, until_half_width, until_metric) -> SweepResult:
     if jax.process_count() > 1:
         if resume or shard is not None:
             raise ConfigError("--resume and --shard run in one process; a multi-process run starts a fresh folder (resume it with one process)")
@@ -395,13 +439,11 @@ def run(
         try:
             with storage.FolderLock(out):
                 return _run(sweep, out, True, n_devices, quiet, None, merge_only=True)
-        except ConfigError as e:
-            if "in use by another qjax process" in str(e):
-                _say(f"qjax: shard {i}/{k} done; the last shard to finish merges {out}", quiet)
-            elif "chunks are missing" in str(e):
-                _say(f"qjax: shard {i}/{k} done; {e}", quiet)
-            else:
-                raise
+        except storage.FolderBusy:
+            _say(f"qjax: shard {i}/{k} done; the last shard to finish merges {out}", quiet)
+            return res
+        except storage.ChunksMissing as e:
+            _say(f"qjax: shard {i}/{k} done; {e}", quiet)
             return res
     with storage.FolderLock(out):
         return _run(sweep, out, resume, n_devices, quiet, max_chunks, until=until_half_width, until_metric=until_metric)
@@ -432,6 +474,16 @@ SEQUENTIAL_METRICS = ("final_position_error_m", "rms_position_error_m", "ise_pos
                       "max_position_error_m", "final_window_rms_m", "effort")  # fmt: skip
 
 
+NO_RULE = {"until_half_width": None, "metric": None}
+
+
+def describe_rule(rule: dict) -> str:
+    if rule.get("until_half_width") is None:
+        return "no stopping rule (all n draws)"
+    metric = f" --metric {rule['metric']}" if rule.get("metric") else ""
+    return f"--until-half-width {rule['until_half_width']:g}{metric}"
+
+
 def _run(sweep, out, resume, n_devices, quiet, max_chunks, shard=None, merge_only=False, until=None, until_metric=None) -> SweepResult:
     t_start = time.perf_counter()
     n_devices = n_devices or len(jax.devices())
@@ -441,6 +493,7 @@ def _run(sweep, out, resume, n_devices, quiet, max_chunks, shard=None, merge_onl
     shapes = {p: s for p, (_, s) in sweep.axes.items()}
     plan = _plan(sweep, chunk_rows(sweep, n_devices), n_devices)
     folder = _Folder(out, sweep, quiet) if out is not None else None
+    rule = {"until_half_width": until, "metric": until_metric}
 
     manifest = {
         "sweep_file": sweep.source,
@@ -463,6 +516,7 @@ def _run(sweep, out, resume, n_devices, quiet, max_chunks, shard=None, merge_onl
         "discrete_axes": [p for p, (d, _) in sweep.axes.items() if isinstance(d, (sampling.Grid, sampling.Choice))],
         "heatmap_columns": sweep.heatmap_columns,
         "on_invalid": sweep.spec.on_invalid,
+        "stopping_rule": rule,
         "versions": versions(),
         "devices": [str(d) for d in jax.devices()[:n_devices]],
         "platform": jax.devices()[0].platform,
@@ -473,7 +527,7 @@ def _run(sweep, out, resume, n_devices, quiet, max_chunks, shard=None, merge_onl
         with storage.FolderLock(out, name=".lock-manifest", blocking=True):  # the first shard fixes the chunking
             prev = out / "manifest.json"
             if prev.exists():
-                old = storage.read_json(prev)
+                old = storage.read_manifest(prev)
                 if old.get("digest") != sweep.digest:
                     raise ConfigError(f"{out}: --shard: the folder holds a different sweep (digest {old.get('digest')} != {sweep.digest})")
                 plan = _plan(sweep, old["chunk_draws"], n_devices)
@@ -486,7 +540,7 @@ def _run(sweep, out, resume, n_devices, quiet, max_chunks, shard=None, merge_onl
     elif folder is not None:
         prev = out / "manifest.json"
         if prev.exists():
-            old = storage.read_json(prev)
+            old = storage.read_manifest(prev)
             if not resume:
                 raise ConfigError(f"{out}: already holds a sweep; pass --resume to finish it or choose another --out")
             if old.get("digest") != sweep.digest:
@@ -499,9 +553,14 @@ def _run(sweep, out, resume, n_devices, quiet, max_chunks, shard=None, merge_onl
                     meta = storage.parquet_metadata(out / "results.parquet") or {}
                 except ValueError:
                     meta = {}
-                if meta.get("digest") == sweep.digest and meta.get("rows") == sweep.n_samples * c:
-                    _say(f"qjax: {out}: already complete ({sweep.n_samples * c} rows); nothing to do", quiet)
+                n_done = (old.get("sequential") or {}).get("n_used", sweep.n_samples)  # a sequential sweep stopped early is complete
+                if meta.get("digest") == sweep.digest and meta.get("rows") == n_done * c:
+                    _say(f"qjax: {out}: already complete ({n_done * c} rows); nothing to do", quiet)
                     return SweepResult(None, old, out, _counts_of(storage.read_parquet(out / "results.parquet")))
+            if old.get("stopping_rule", NO_RULE) != rule:
+                was = old.get("stopping_rule", NO_RULE)
+                raise ConfigError(f"{out}: --resume: the folder was started with {describe_rule(was)}, this run asks for {describe_rule(rule)}; "
+                                  "resume with the same stopping rule (or choose another --out)")  # fmt: skip
             for k in ("wall_s", "compile_s"):  # kept from the runs that computed the chunks
                 if k in old:
                     manifest[k + "_before"] = old[k]
@@ -533,7 +592,7 @@ def _run(sweep, out, resume, n_devices, quiet, max_chunks, shard=None, merge_onl
         todo = list(range(plan.n_chunks))  # in order: the rule looks at a prefix of the draws
     if merge_only and todo:
         shown = ", ".join(str(i) for i in todo[:20]) + (" ..." if len(todo) > 20 else "")
-        raise ConfigError(f"{out}: {len(todo)} of {plan.n_chunks} chunks are missing ({shown}); run the shards that compute them, or --resume to compute them here")
+        raise storage.ChunksMissing(f"{out}: {len(todo)} of {plan.n_chunks} chunks are missing ({shown}); run the shards that compute them, or --resume to compute them here")
     sharding = _sharding(n_devices)
     compiled: dict = {}  # family -> its AOT-compiled segment programs (static dispatch: one set each)
     compile_times: dict = {}
@@ -592,7 +651,7 @@ def _run(sweep, out, resume, n_devices, quiet, max_chunks, shard=None, merge_onl
             else:
                 meta = {"digest": sweep.digest, "chunk": i, "start": start, "stop": stop, "controllers": controllers,
                         "chunk_draws": plan.draws, "run_s": chunk_run, "compile_s": chunk_compile, "n_steps": cfg.n_steps,
-                        "devices": n_devices}  # fmt: skip
+                        "devices": n_devices, "data_sha256": storage.frame_sha256(frame)}  # fmt: skip
                 if jax.process_index() == 0:
                     storage.write_parquet(frame, folder.path(i), meta)
                 metas[i] = meta
@@ -641,6 +700,8 @@ def _run(sweep, out, resume, n_devices, quiet, max_chunks, shard=None, merge_onl
     if folder is not None and jax.process_index() == 0 and (shard is None or not (out / "manifest.json").exists()):
         if complete:
             counts = _merge(folder, plan, out / "results.parquet", n_used)
+            manifest["chunk_sha256"] = {str(i): (storage.parquet_metadata(folder.path(i)) or {}).get("data_sha256") for i in range(n_used)}
+            manifest["results_sha256"] = storage.file_sha256(out / "results.parquet")
             if sweep.spec.keep_traces > 0:
                 storage.write_parquet(kept_traces(sweep, controllers), out / "traces.parquet")
             if sweep.spec.sensitivity_draws > 0:
@@ -774,6 +835,17 @@ def _frame(sweep, res, cfg, host, idx, values, cell, shapes, controllers, reject
     return pd.concat([pd.DataFrame(cols), df], axis=1)
 
 
+STATUS_TEXT = {"ok": "inside settle_tol at the end", "not_settled": "ran to the end, outside it",
+               "diverged": "left the diverge_position bound", "non_finite": "a NaN or inf in the state"}  # fmt: skip
+
+
+def criterion_text(criterion: str, tol: float, window: float) -> str:
+    """The convergence criterion in words, as the report and the console name it."""
+    if criterion == "bounded":
+        return f"criterion bounded: ran to the end and the largest |e_p| over the final {window:g} s <= {tol:g} m"
+    return f"criterion settled: status ok (|e_p| <= {tol:g} m at the end, never diverged)"
+
+
 def converged_mask(criterion: str, status, window_max, tol: float) -> np.ndarray:
     """The sweep's convergence criterion on status names: ``settled`` = ok at the end;
     ``bounded`` = ran to the end (ok or not_settled) with the final-window max |e| <= tol."""
@@ -815,7 +887,7 @@ def from_manifest(out_dir: str | Path) -> tuple[sampling.Sweep, dict]:
     path = out / "manifest.json"
     if not path.is_file():
         raise ConfigError(f"{out}: no manifest.json: not a sweep folder")
-    man = storage.read_json(path)
+    man = storage.read_manifest(path)
     try:
         spec = sampling.SweepSpec.model_validate(man["sweep"])
         run_spec = config.RunSpec.model_validate(man["run_config"])

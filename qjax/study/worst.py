@@ -39,7 +39,7 @@ import numpy as np
 
 from qjax.config import ConfigError
 from qjax.controllers import family_of
-from qjax.sim.rollout import rollout, soft_peak_tilt_deg, summarize
+from qjax.sim.rollout import STATUS_NAMES, rollout, soft_peak_tilt_deg, summarize
 from qjax.study import constraints, sampling, sweep as sweep_mod
 
 # metric -> (column of the results table, what it needs)
@@ -56,6 +56,9 @@ NOT_DIFFERENTIABLE = {
     "final_window_p95": "a sampled quantile (use final_window_rms)", "clipped_fraction": "a count of steps",
 }  # fmt: skip
 SOFT_TILT_BETA = 200.0
+MAX_BUDGET = 1_000_000  # rollouts: about 3 h of 10 s rollouts on two cores; more is a typo
+MC_CHUNK = 4096  # draws per Monte-Carlo call (memory bounded whatever the budget)
+BAD = tuple(STATUS_NAMES.index(s) for s in ("diverged", "non_finite"))
 
 
 def check_metric(metric: str) -> str:
@@ -184,12 +187,53 @@ def _batch(sw, idx):
     return values, sweep_mod.params_for(sw, values, idx, rejected=bad), bad
 
 
+def check_budget(budget, starts) -> None:
+    if not isinstance(budget, int) or not 1 <= budget <= MAX_BUDGET:
+        raise ConfigError(f"--budget: must be a whole number of rollouts in [1, {MAX_BUDGET}], got {budget}")
+    if not isinstance(starts, int) or starts < 1:
+        raise ConfigError(f"--starts: must be >= 1 gradient ascents, got {starts}")
+
+
+def _phase(sw, run, n: int, keep: int = 0):
+    """The sweep's first ``n`` draws in chunks of ``MC_CHUNK``: their metric (NaN where rejected),
+    status, and the ``keep`` highest-surrogate draws ``(samples, values, host params)``."""
+    true, status, sur = [], [], []
+    for s in range(0, n, MC_CHUNK):
+        idx = np.arange(s, min(n, s + MC_CHUNK))
+        _, host, bad = _batch(sw, idx)
+        out = run(jax.tree.map(jnp.asarray, host))
+        v, st = np.asarray(out[-2], float), np.asarray(out[-1])
+        v[bad] = np.nan
+        st = np.where(bad, -1, st)
+        true.append(v)
+        status.append(st)
+        if keep:
+            u = np.asarray(out[0], float)
+            u[bad] = -np.inf
+            sur.append(u)
+    true, status = np.concatenate(true), np.concatenate(status)
+    if not keep:
+        return true, status, None
+    sur = np.concatenate(sur)
+    sur[np.isin(status, BAD)] = np.inf  # a diverged draw is the worst there is
+    order = np.argsort(-np.nan_to_num(sur, nan=-np.inf), kind="stable")[:keep]
+    values, host, _ = _batch_at(sw, order)
+    return true, status, (order, values, host)
+
+
+def _batch_at(sw, idx):
+    """Draws at arbitrary sample indices (one contiguous draw each), stacked."""
+    parts = [_batch(sw, np.array([i])) for i in idx]
+    values = {p: np.concatenate([v[p] for v, _, _ in parts]) for p in parts[0][0]}
+    host = jax.tree.map(lambda *xs: np.concatenate(xs), *[h for _, h, _ in parts])
+    return values, host, np.concatenate([b for _, _, b in parts])
+
+
 def search(sw: sampling.Sweep, metric: str = "final_position_error", budget: int = 1024, controller: str | None = None,
            starts: int = 4, sigmas: float = 3.0, learning_rate: float = 0.25, checkpoint_every: int = 25, log=print) -> dict:  # fmt: skip
     """Projected gradient ascent of ``metric`` over the supports of ``sw`` (see the module doc)."""
     metric = check_metric(metric)
-    if not isinstance(budget, int) or budget <= 0:
-        raise ConfigError(f"--budget: must be a positive number of rollouts, got {budget}")
+    check_budget(budget, starts)
     sw, controller = _one_controller(sw, controller)
     cfg = dataclasses.replace(sw.sim_config(), controller=family_of(controller), checkpoint_every=checkpoint_every,
                               soft_tilt=SOFT_TILT_BETA if metric == "peak_tilt" else 0.0)  # fmt: skip
@@ -203,28 +247,33 @@ def search(sw: sampling.Sweep, metric: str = "final_position_error", budget: int
 
     def forward(batch):
         res = jax.vmap(rollout, in_axes=(0, None))(batch, cfg)
-        return surrogate(res, cfg, metric), summarize(res, cfg)[column]
+        s = summarize(res, cfg)
+        return surrogate(res, cfg, metric), s[column], s["status"]
 
     fwd = jax.jit(forward)
 
     # 1. Monte-Carlo phase: the sweep's first draws, the worst become the starts
-    starts = max(1, min(starts, budget))
+    starts = min(starts, budget)
     n_mc = max(starts, budget // 4)
-    idx = np.arange(n_mc)
-    values, host, bad = _batch(sw, idx)
-    sur_mc, true_mc = (np.asarray(v, float) for v in fwd(jax.tree.map(jnp.asarray, host)))
-    sur_mc[bad] = -np.inf
-    order = np.argsort(-np.nan_to_num(sur_mc, nan=-np.inf), kind="stable")[:starts]
-    sel = idx[order]
-    x0 = {p: np.asarray(values[p], float)[order] for p in sup}
-    start_batch = jax.tree.map(lambda a: jnp.asarray(np.asarray(a)[order]), host)
+    true_mc, status_mc, (sel, values, host) = _phase(sw, fwd, n_mc, keep=starts)
+    diverged = divergence(sw, controller, sel, values, status_mc, "monte-carlo phase")
+    if diverged is not None:  # the worst case there is: report it, no ascent needed
+        log(f"worst: {diverged['count']} of {n_mc} Monte-Carlo draws diverged inside the supports (first: sample {diverged['sample']})")
+        mc = monte_carlo(sw, cfg, column, budget)
+        return {"metric": metric, "column": column, "controller": controller, "value": math.inf, "found_by": diverged["found_by"],
+                "status": diverged["status"], "diverged": diverged, "params": diverged["params"], "held": diverged["held"],
+                "start_sample": diverged["sample"], "budget": budget, "used": n_mc, "monte_carlo_phase": n_mc, "starts": starts,
+                "iterations": 0, "gradient_cost_rollouts": None, "sigmas": sigmas, "history": [{"used": n_mc, "best": math.inf}],
+                "monte_carlo_same_budget": mc, "replay": diverged["replay"]}  # fmt: skip
+    x0 = {p: np.asarray(values[p], float) for p in sup}
+    start_batch = jax.tree.map(jnp.asarray, host)
 
     # 2. the gradient's cost relative to a forward pass, measured on the starts' batch
     scales = {p: jnp.asarray(s.scale) for p, s in sup.items()}
 
     def objective(u, batch):
-        vals, true = forward(_insert(batch, {p: u[p] * scales[p] for p in u}))
-        return jnp.sum(vals), (vals, true)
+        vals, true, status = forward(_insert(batch, {p: u[p] * scales[p] for p in u}))
+        return jnp.sum(vals), (vals, true, status)
 
     vg = jax.jit(jax.value_and_grad(objective, has_aux=True))
     u = {p: jnp.asarray(x0[p] / sup[p].scale) for p in sup}
@@ -249,11 +298,16 @@ def search(sw: sampling.Sweep, metric: str = "final_position_error", budget: int
     # 3. ascent
     opt = optax.adam(learning_rate)
     state = opt.init(u)
-    history = [{"used": n_mc, "best": float(np.nanmax(true_mc[~bad])) if (~bad).any() else math.nan}]
+    history = [{"used": n_mc, "best": float(np.nanmax(true_mc)) if np.isfinite(true_mc).any() else math.nan}]
     best_true, best_x = -math.inf, None
     for it in range(iterations):
-        (_, (vals, true)), g = vg(u, start_batch)
+        (_, (vals, true, status)), g = vg(u, start_batch)
         true = np.asarray(true, float)
+        hit = _ascent_divergence(sw, controller, sel, values, u, scales, status, sup)
+        if hit is not None:
+            log(f"worst: gradient ascent step {it + 1} reached a diverged rollout (start sample {hit['sample']})")
+            return _diverged_result(hit, metric, column, controller, budget, n_mc + (it + 1) * step_cost, n_mc, starts, it + 1, ratio,
+                                    sigmas, history, monte_carlo(sw, cfg, column, budget))  # fmt: skip
         if np.isfinite(true).any() and np.nanmax(true) > best_true:
             j = int(np.nanargmax(true))
             best_true, best_x = float(true[j]), ({p: np.asarray(u[p][j] * scales[p]) for p in u}, j)
@@ -262,8 +316,12 @@ def search(sw: sampling.Sweep, metric: str = "final_position_error", budget: int
         u = optax.apply_updates(u, upd)
         u = {p: jnp.asarray(sup[p].project(np.asarray(u[p]) * sup[p].scale) / sup[p].scale) for p in u}
         history.append({"used": n_mc + (it + 1) * step_cost, "best": max(best_true, history[0]["best"])})
-    _, (vals, true) = objective(u, start_batch)  # the end points
+    _, (vals, true, status) = objective(u, start_batch)  # the end points
     true = np.asarray(true, float)
+    hit = _ascent_divergence(sw, controller, sel, values, u, scales, status, sup)
+    if hit is not None:
+        return _diverged_result(hit, metric, column, controller, budget, n_mc + iterations * step_cost + starts, n_mc, starts, iterations,
+                                ratio, sigmas, history, monte_carlo(sw, cfg, column, budget))  # fmt: skip
     if np.isfinite(true).any() and np.nanmax(true) > best_true:
         j = int(np.nanargmax(true))
         best_true, best_x = float(true[j]), ({p: np.asarray(u[p][j] * scales[p]) for p in u}, j)
@@ -273,35 +331,69 @@ def search(sw: sampling.Sweep, metric: str = "final_position_error", budget: int
     mc = monte_carlo(sw, cfg, column, budget)
     mc_best = int(np.nanargmax(true_mc)) if np.isfinite(true_mc).any() else 0
     if best_x is None or (np.isfinite(true_mc).any() and true_mc[mc_best] > best_true):
-        point = {p: np.asarray(values[p][mc_best], float) for p in sup}
-        sample, best_true, source = int(idx[mc_best]), float(true_mc[mc_best]), "monte-carlo phase"
+        j = int(np.flatnonzero(sel == mc_best)[0]) if mc_best in sel else None
+        mc_values = values if j is not None else _batch(sw, np.array([mc_best]))[0]
+        j = 0 if j is None else j
+        point = {p: np.asarray(mc_values[p][j], float) for p in sup}
+        held = {p: np.asarray(mc_values[p][j], float).tolist() for p in sw.axes if p not in sup}
+        sample, best_true, source = mc_best, float(true_mc[mc_best]), "monte-carlo phase"
     else:
         point, j = best_x
         sample, source = int(sel[j]), "gradient ascent"
-    held = {p: np.asarray(values[p][list(idx).index(sample)], float).tolist() for p in sw.axes if p not in sup}
+        held = {p: np.asarray(values[p][j], float).tolist() for p in sw.axes if p not in sup}
     return {
         "metric": metric, "column": column, "controller": controller, "value": best_true, "found_by": source,
         "params": {p: np.asarray(v, float).tolist() for p, v in point.items()}, "held": held, "start_sample": sample,
         "budget": budget, "used": used, "monte_carlo_phase": n_mc, "starts": starts, "iterations": iterations,
-        "gradient_cost_rollouts": ratio, "sigmas": sigmas, "history": history, "monte_carlo_same_budget": mc,
+        "gradient_cost_rollouts": ratio, "sigmas": sigmas, "history": history, "monte_carlo_same_budget": mc, "diverged": None,
         "replay": replay_command(sw, controller, {**held, **{p: np.asarray(v).tolist() for p, v in point.items()}}, sample),
     }  # fmt: skip
 
 
-def monte_carlo(sw: sampling.Sweep, cfg, column: str, n: int, chunk: int = 4096) -> dict:
-    """The largest true ``column`` over the sweep's first ``n`` draws, and the running maximum."""
-    run = jax.jit(lambda b: summarize(jax.vmap(rollout, in_axes=(0, None))(b, cfg), cfg)[column])
-    vals = []
-    for s in range(0, n, chunk):
-        idx = np.arange(s, min(n, s + chunk))
-        _, host, bad = _batch(sw, idx)
-        v = np.asarray(run(jax.tree.map(jnp.asarray, host)), float)
-        v[bad] = np.nan
-        vals.append(v)
-    v = np.concatenate(vals)
-    running = np.fmax.accumulate(np.nan_to_num(v, nan=-np.inf))
-    j = int(np.nanargmax(v)) if np.isfinite(v).any() else 0
-    return {"n": n, "max": float(v[j]), "sample": j, "running_max": running.tolist()}
+def divergence(sw, controller, sel, values, status, found_by: str) -> dict | None:
+    """The first diverged (or non-finite) draw among the kept ``sel`` ones (they are ranked with
+    diverged draws first), with its point and a replay command; None when no draw diverged."""
+    status = np.asarray(status)
+    bad = np.isin(status, BAD)
+    if not bad.any():
+        return None
+    j = int(np.flatnonzero(np.isin(status[sel], BAD))[0])
+    point = {p: np.asarray(values[p][j], float).tolist() for p in sw.axes}
+    sample = int(sel[j])
+    return {"count": int(bad.sum()), "of": int(status.size), "sample": sample, "status": STATUS_NAMES[int(status[sample])],
+            "found_by": found_by, "params": point, "held": {}, "replay": replay_command(sw, controller, point, sample)}  # fmt: skip
+
+
+def _ascent_divergence(sw, controller, sel, values, u, scales, status, sup) -> dict | None:
+    status = np.asarray(status)
+    if not np.isin(status, BAD).any():
+        return None
+    j = int(np.flatnonzero(np.isin(status, BAD))[0])
+    point = {p: np.asarray(values[p][j], float).tolist() for p in sw.axes if p not in sup}
+    point.update({p: np.asarray(u[p][j] * scales[p], float).tolist() for p in sup})
+    sample = int(sel[j])
+    return {"count": int(np.isin(status, BAD).sum()), "of": int(status.size), "sample": sample, "status": STATUS_NAMES[int(status[j])],
+            "found_by": "gradient ascent", "params": point, "held": {}, "replay": replay_command(sw, controller, point, sample)}  # fmt: skip
+
+
+def _diverged_result(hit, metric, column, controller, budget, used, n_mc, starts, iterations, ratio, sigmas, history, mc) -> dict:
+    return {"metric": metric, "column": column, "controller": controller, "value": math.inf, "found_by": hit["found_by"],
+            "status": hit["status"], "diverged": hit, "params": hit["params"], "held": {}, "start_sample": hit["sample"], "budget": budget,
+            "used": used, "monte_carlo_phase": n_mc, "starts": starts, "iterations": iterations, "gradient_cost_rollouts": ratio,
+            "sigmas": sigmas, "history": history + [{"used": used, "best": math.inf}], "monte_carlo_same_budget": mc,
+            "replay": hit["replay"]}  # fmt: skip
+
+
+def monte_carlo(sw: sampling.Sweep, cfg, column: str, n: int) -> dict:
+    """The largest true ``column`` over the sweep's first ``n`` draws, the running maximum, and
+    how many diverged (a diverged draw counts as +inf: it is worse than any finite value)."""
+    run = jax.jit(lambda b: (lambda s: (s[column], s["status"]))(summarize(jax.vmap(rollout, in_axes=(0, None))(b, cfg), cfg)))
+    v, status, _ = _phase(sw, run, n)
+    bad = np.isin(status, BAD)
+    v = np.where(bad, np.inf, v)
+    running = np.fmax.accumulate(np.nan_to_num(v, nan=-np.inf, posinf=np.inf))
+    j = int(np.nanargmax(v)) if (np.isfinite(v) | bad).any() else 0
+    return {"n": n, "max": float(v[j]), "sample": j, "diverged": int(bad.sum()), "running_max": running.tolist()}
 
 
 def _toml(v) -> str:
@@ -357,8 +449,7 @@ def run(sweep_path: str, out_dir: str, metric: str = "final_position_error", bud
     from qjax.study import report, storage
 
     check_metric(metric)
-    if budget <= 0:
-        raise ConfigError(f"--budget: must be a positive number of rollouts, got {budget}")
+    check_budget(budget, starts)
     out = storage.check_writable(out_dir)
     sw = sampling.load(sweep_path)
     result = search(sw, metric, budget, controller, starts=starts, log=log)

@@ -1,0 +1,431 @@
+"""Regression corpus of the trust pass: results that looked right and were not, hangs,
+tracebacks and refusals in the wrong words. Each test names the defect it holds fixed.
+
+Sweeps here are tiny (0.2 s horizons, a few draws): what is tested is the bookkeeping."""
+
+import json
+import time
+
+import jax.numpy as jnp
+import numpy as np
+import pandas as pd
+import pytest
+
+from qjax import config
+from qjax.config import ConfigError
+from qjax.study import report, sampling, storage, stress, sweep, worst
+from tests.test_hardening import BASE, SWEEP, one_line_exit_2, sweep_file
+
+
+def _load(tmp_path, body, name="s.toml"):
+    return sampling.load(sweep_file(tmp_path, body, name))
+
+
+# ----------------------------------------------------------------------------- silent wrong results
+
+
+def test_an_integer_axis_refuses_continuous_and_fractional_draws(tmp_path):
+    """A latency grid [0, 0.5, 1] ran its 0.5 cell as 0 (rounded) and recorded 0.5."""
+    head = "n = 2\nhorizon = 0.2\nkeep_traces = 0\n"
+    with pytest.raises(ConfigError, match=r"axes.actuator.delay_steps: is a whole number of control periods"):
+        _load(tmp_path, head + '[axes."actuator.delay_steps"]\ndist = "uniform"\nlow = 0\nhigh = 1e9\n')
+    with pytest.raises(ConfigError, match=r"whole numbers in \[0, 199\].*got 0.5"):
+        _load(tmp_path, head + '[axes."actuator.delay_steps"]\ndist = "grid"\nvalues = [0.0, 0.5, 1.0]\n')
+    with pytest.raises(ConfigError, match=r"whole numbers in \[0, 199\].*got 1e\+09"):
+        _load(tmp_path, head + '[axes."actuator.delay_steps"]\ndist = "grid"\nvalues = [0, 1e9]\n')
+    sw = _load(tmp_path, head + '[axes."actuator.delay_steps"]\ndist = "grid"\nvalues = [0, 2]\n')
+    t = sweep.run(sw, quiet=True).table
+    assert sorted(t["actuator.delay_steps"].unique()) == [0.0, 2.0]
+    a = t[t.controller == "adaptive"].groupby("actuator.delay_steps").final_position_error_m.first()
+    assert a[0.0] != a[2.0]  # each recorded value is the one simulated
+
+
+def test_an_axis_that_cannot_change_the_simulation_is_refused(tmp_path):
+    """Intensity swept with the turbulence level "none" gave 16 identical rows and no warning."""
+    head = "n = 2\nhorizon = 0.2\nkeep_traces = 0\n"
+    with pytest.raises(ConfigError, match=r"axes.wind.turbulence.intensity: has no effect.*set wind.turbulence.level or sigma"):
+        _load(tmp_path, head + '[axes."wind.turbulence.intensity"]\ndist = "grid"\nvalues = [0.5, 1.0]\n')
+    with pytest.raises(ConfigError, match=r"axes.wind.gust.onset: has no effect.*set wind.gust.peak"):
+        _load(tmp_path, head + '[axes."wind.gust.onset"]\ndist = "uniform"\nlow = 0.0\nhigh = 0.1\n')
+    with pytest.raises(ConfigError, match=r"axes.controller.pid.k_p: has no effect.*none of the sweep's controllers"):
+        _load(tmp_path, head + '[axes."pid.k_p"]\ndist = "uniform"\nlow = 1.0\nhigh = 2.0\n')
+    with pytest.raises(ConfigError, match=r'axes.reference.radius: has no effect.*reference.kind = "step"'):
+        _load(tmp_path, head + '[axes."reference.radius"]\ndist = "uniform"\nlow = 1.0\nhigh = 2.0\n')
+    # switched on by the base config (or by another axis), the same axes are accepted
+    _load(tmp_path, head + '[set]\n"wind.turbulence.level" = "light"\n[axes."wind.turbulence.intensity"]\ndist = "grid"\nvalues = [0.5, 1.0]\n')
+    _load(tmp_path, head + '[axes."wind.gust.peak"]\ndist = "grid"\nvalues = [0.0, 2.0]\n[axes."wind.gust.onset"]\ndist = "uniform"\nlow = 0.0\nhigh = 0.1\n')
+
+
+def _diverging(tmp_path):
+    return _load(tmp_path, """n = 16
+horizon = 0.3
+keep_traces = 0
+controllers = ["non_adaptive"]
+[set]
+"sim.diverge_position" = 0.5
+[axes."wind.force"]
+dist = "horizontal"
+magnitude = { dist = "uniform", low = 0.0, high = 400.0 }
+""", "div.toml")
+
+
+def test_worst_reports_a_diverged_rollout_first(tmp_path):
+    """qjax worst reported a finite worst error on draws that diverged, and never said so."""
+    sw = _diverging(tmp_path)
+    table = sweep.run(sw, quiet=True).table
+    assert (table.status == "diverged").any()
+    r = worst.search(sw, "final_position_error", budget=64, log=lambda *_: None)
+    assert r["value"] == np.inf and r["diverged"]["status"] == "diverged"
+    d = r["diverged"]
+    assert table.status.iloc[d["sample"]] == "diverged" and d["count"] == int((table.status == "diverged").sum())
+    assert "qjax run" in r["replay"] and f"sim.noise_sample={d['sample']}" in r["replay"]
+    assert r["monte_carlo_same_budget"]["diverged"] > 0 and r["monte_carlo_same_budget"]["max"] == np.inf
+    json.dumps(r)  # worst.json is written from it
+
+
+def test_a_complete_sequential_folder_stays_as_it_is(tmp_path, capsys):
+    """A --until-half-width sweep stopped complete at 16 draws; a later --resume without the flag
+    grew it to 256."""
+    path = sweep_file(tmp_path, SWEEP.replace("n = 6", "n = 64").replace("chunk_size = 2", "chunk_size = 16"))
+    out = tmp_path / "seq"
+    res = sweep.run(sampling.load(path), out, quiet=True, until_half_width=0.4)
+    assert res.manifest["sequential"]["stopped"] and res.manifest["complete"]
+    n_used = res.manifest["sequential"]["n_used"]
+    before = (out / "results.parquet").read_bytes()
+    again = sweep.run(sampling.load(path), out, resume=True)
+    assert "already complete" in capsys.readouterr().err and (out / "results.parquet").read_bytes() == before
+    assert again.manifest["sequential"]["n_used"] == n_used
+    # an unfinished folder remembers its rule: resuming with another one is refused
+    part = tmp_path / "part"
+    sweep.run(sampling.load(path), part, quiet=True, max_chunks=1)
+    with pytest.raises(ConfigError, match=r"was started with no stopping rule .* asks for --until-half-width 0.4"):
+        sweep.run(sampling.load(path), part, resume=True, quiet=True, until_half_width=0.4)
+
+
+def _edit_chunk(chunk):
+    meta = storage.parquet_metadata(chunk)
+    df = pd.read_parquet(chunk)
+    df["final_position_error_m"] = df["final_position_error_m"] * 0.5
+    storage.write_parquet(df, chunk, meta)
+
+
+def test_an_edited_chunk_is_caught_on_resume_merge_and_report(tmp_path, capsys):
+    """A chunk rewritten with other metric values but its metadata kept was merged silently."""
+    path = sweep_file(tmp_path)
+    table = sweep.run(sampling.load(path), quiet=True).table
+    out = tmp_path / "edit"
+    sweep.run(sampling.load(path), out, quiet=True, max_chunks=2)
+    _edit_chunk(out / "chunks" / "chunk-00001.parquet")
+    res = sweep.run(sampling.load(path), out, resume=True)
+    assert "chunk-00001.parquet: its data do not match the checksum" in capsys.readouterr().err
+    assert res.manifest["new_rollouts"] == 8  # chunks 1 and 2
+    pd.testing.assert_frame_equal(pd.read_parquet(out / "results.parquet"), table)
+    man = json.loads((out / "manifest.json").read_text())
+    assert len(man["chunk_sha256"]) == 3 and man["results_sha256"] == storage.file_sha256(out / "results.parquet")
+    # the merged table: report refuses an edited one
+    df = pd.read_parquet(out / "results.parquet")
+    df.loc[0, "final_position_error_m"] = 0.0
+    df.to_parquet(out / "results.parquet", index=False)
+    with pytest.raises(ConfigError, match="results.parquet: does not match the checksum in manifest.json"):
+        report.build(out)
+    # a merge (qjax report of a sharded folder) reads every chunk through the check
+    (out / "results.parquet").unlink()
+    _edit_chunk(out / "chunks" / "chunk-00000.parquet")
+    with pytest.raises(storage.ChunksMissing, match=r"1 of 3 chunks are missing \(0\)"):
+        sweep.merge(out, quiet=False)
+    assert "chunk-00000.parquet: its data do not match the checksum" in capsys.readouterr().err
+    assert len(list((out / "chunks" / "rejected").iterdir())) == 2  # set aside, not merged
+
+
+def test_the_console_prints_the_reports_criterion_by_name(tmp_path, capsys):
+    """The console said "adaptive ok: 117" where the report's headline was 84/144 converged."""
+    from qjax.cli import main
+
+    body = 'criterion = "bounded"\nfinal_window = 0.1\nsettle_tol = 1.0\n' + SWEEP
+    path = sweep_file(tmp_path, body)
+    assert main(["sweep", str(path), "--out", str(tmp_path / "o"), "--no-report", "--quiet"]) == 0
+    out = capsys.readouterr().out
+    assert "converged = criterion bounded: ran to the end and the largest |e_p| over the final 0.1 s <= 1 m" in out
+    t = pd.read_parquet(tmp_path / "o" / "results.parquet")
+    for ctrl, df in t.groupby("controller"):
+        assert f"{ctrl}: {int(df.converged.sum())}/{len(df)} converged" in out
+
+
+# ----------------------------------------------------------------------------- hangs
+
+
+@pytest.mark.parametrize("address, words", [("127.0.0.1:99999", "a port in [1, 65535]"), ("no.such.host.invalid:1234", "does not resolve")])
+def test_a_bad_coordinator_is_one_line_at_once(tmp_path, capsys, address, words):
+    """--coordinator no.such.host.invalid:1234 or port 99999 gave no output and no exit after 60 s."""
+    t0 = time.perf_counter()
+    err = one_line_exit_2(capsys, ["sweep", str(sweep_file(tmp_path)), "--out", str(tmp_path / "o"), "--coordinator", address,
+                                   "--num-processes", "2", "--process-id", "0"])  # fmt: skip
+    assert words in err and time.perf_counter() - t0 < 10
+    assert not (tmp_path / "o").exists()
+
+
+def test_the_delay_line_enters_the_memory_estimate(tmp_path):
+    head = "n = 2\nhorizon = 2.0\nkeep_traces = 0\n"
+    small = _load(tmp_path, head + '[axes."actuator.delay_steps"]\ndist = "grid"\nvalues = [0, 1]\n', "a.toml")
+    large = _load(tmp_path, head + '[axes."actuator.delay_steps"]\ndist = "grid"\nvalues = [0, 1000]\n', "b.toml")
+    assert sweep.bytes_per_row(large) - sweep.bytes_per_row(small) == 5 * 4 * 4 * 999
+
+
+# ----------------------------------------------------------------------------- tracebacks
+
+
+def test_deeply_nested_toml_is_one_line(tmp_path, capsys):
+    deep = tmp_path / "deep.toml"
+    deep.write_text("a = " + "[" * 3000 + "]" * 3000 + "\n")
+    assert "nested too deeply" in one_line_exit_2(capsys, ["run", str(deep)])
+    tables = tmp_path / "tables.toml"
+    tables.write_text("[" + ".".join(["t"] * 200) + "]\nx = 1\n")
+    assert "nested too deeply" in one_line_exit_2(capsys, ["run", str(tables)])
+    assert "nested too deeply" in one_line_exit_2(capsys, ["run", "configs/paper.toml", "--set", "vehicle.mass=" + "[" * 50 + "]" * 50])
+    with pytest.raises(ConfigError, match=r"vehicle.mass: Input should be a valid number \(got \[\[\[\[\.\.\.\]\]\]\]\)"):
+        config.validate({"vehicle": {"mass": [[[[[[1.0]]]]]]}})
+
+
+def test_a_truncated_normal_far_in_its_tail_draws_inside_its_bounds(tmp_path):
+    """mean 1.5, std 0.01 truncated to [3, 4] (150 sigma out) raised LinAlgError mid-sweep."""
+    sw = _load(tmp_path, 'n = 4000\nhorizon = 0.2\nkeep_traces = 0\n[axes."vehicle.mass"]\ndist = "normal"\nmean = 1.5\nstd = 0.01\nlow = 3\nhigh = 4\n')
+    m = sampling.draw(sw)[0]["vehicle.mass"]
+    assert np.all((m >= 3) & (m <= 4))
+    # 150 sigma out, the truncated normal is an exponential of rate 150 / sigma from the bound
+    assert np.mean(m - 3) == pytest.approx(0.01 / 150, rel=0.05)
+    from scipy import stats as st
+
+    sw = _load(tmp_path, 'n = 20000\nhorizon = 0.2\nkeep_traces = 0\n[axes."vehicle.mass"]\ndist = "normal"\nmean = 1.5\nstd = 0.1\nlow = 1.45\nhigh = 1.8\n', "b.toml")
+    m = sampling.draw(sw)[0]["vehicle.mass"]
+    assert st.kstest(m, st.truncnorm(-0.5, 3.0, loc=1.5, scale=0.1).cdf).pvalue > 1e-3
+
+
+def test_a_horizon_equal_to_the_final_window_runs(tmp_path):
+    """--horizon equal to final_window raised ZeroDivisionError in the progress segments."""
+    sw = _load(tmp_path, "n = 2\nhorizon = 0.2\nfinal_window = 0.2\nkeep_traces = 0\ncriterion = \"bounded\"\n")
+    t = sweep.run(sw, quiet=True).table
+    assert len(t) == 4 and t.final_window_max_m.notna().all()
+
+
+def test_worst_refuses_an_impossible_budget_and_zero_starts(tmp_path, capsys):
+    path = str(sweep_file(tmp_path))
+    out = str(tmp_path / "w")
+    assert "--budget: must be a whole number of rollouts in [1, 1000000]" in one_line_exit_2(capsys, ["worst", path, "--out", out, "--budget", "1000000000000"])
+    assert "--starts: must be >= 1" in one_line_exit_2(capsys, ["worst", path, "--out", out, "--starts", "0"])
+
+
+def test_stress_on_a_grid_axis_runs(tmp_path):
+    """qjax stress on a grid axis raised IndexError in grid_values."""
+    body = "n = 4\nhorizon = 0.2\nkeep_traces = 0\n[axes.\"wind.gust.peak\"]\ndist = \"grid\"\nvalues = [0.0, 4.0]\n[axes.\"vehicle.com\"]\ndist = \"disk\"\nradius = 0.05\n"
+    sw = _load(tmp_path, body)
+    r = stress.stress(sw, "wind.gust.peak", 0.0, 8.0, levels=2, n=4, rounds=0, log=lambda *_: None)
+    assert [lv["level"] for lv in r["controllers"]["adaptive"]["levels"]] == [0.0, 8.0]
+
+
+# ----------------------------------------------------------------------------- stress: the answer it gives
+
+
+def test_stress_fits_clear_data_and_tells_a_failed_fit_from_data_that_cannot_locate():
+    """8/8, 8/8, 2/8, 0/8 converged was reported as "converged at no level from 0"."""
+    x, n = np.array([0.0, 0.5, 1.0, 1.5]), np.full(4, 8)
+    fit = stress.probit_fit(x, np.array([8, 8, 2, 0]), n)
+    assert fit is not None
+    b = stress.boundary(fit, 0.5, data=(x, np.array([8, 8, 2, 0]), n))
+    assert 0.5 < b["level"] < 1.5 and 0.5 <= b["ci_low"] < b["level"] < b["ci_high"] <= 1.5
+    assert stress.why_no_fit(x, np.array([8, 8, 0, 0]), n) == "separated between 0.5 and 1"
+    assert stress.why_no_fit(x, n, n) == "all" and stress.why_no_fit(x, 0 * n, n) == "none"
+    assert "in that gap" in stress._no_fit_note("separated between 0.5 and 1", 0.0, 1.5)
+    # with informative data the profile interval is the delta method's
+    from scipy.special import ndtr
+
+    x = np.linspace(0, 1, 8)
+    k = np.round(100 * ndtr(3 - 6 * x)).astype(int)
+    fit = stress.probit_fit(x, k, np.full(8, 100))
+    prof, delta = stress.boundary(fit, 0.5, data=(x, k, np.full(8, 100))), stress.boundary(fit, 0.5)
+    assert prof["ci_low"] == pytest.approx(delta["ci_low"], abs=2e-3) and prof["ci_high"] == pytest.approx(delta["ci_high"], abs=2e-3)
+
+
+# ----------------------------------------------------------------------------- refusals
+
+
+@pytest.mark.parametrize("argv, words", [
+    (["bench", "--devices", "-1"], "--devices: must be in [0, "),
+    (["bench", "--devices", "1000"], "--devices: must be in [0, "),
+    (["tune", "configs/tune.toml", "--out", "/tmp/qjax-never", "--devices", "-1"], "--devices: must be in [0, "),
+    (["bench", "--horizon", "0"], "--horizon: must be in (0, 600] s, got 0"),
+    (["plan", "--half-width", "0.01", "--p", "0.3", "--from", "reports"], "--p: not with --from"),
+    (["run", "configs/paper.toml", "--set", "vehicle.mass=1e300"], "vehicle.mass: must be at most 1e+06 kg"),
+    (["run", "configs/paper.toml", "--set", "vehicle.inertia=[[1,0,0],[0,-1,0],[0,0,1]]"], "vehicle.inertia: must be positive definite"),
+    (["run", "configs/paper.toml", "--horizon", "10001"], "at most 10000000 control periods (10000 s at dt = 0.001 s), got 10001000 (10001 s)"),
+])  # fmt: skip
+def test_refused_in_the_right_words(capsys, argv, words):
+    assert words in one_line_exit_2(capsys, argv)
+
+
+def test_num_processes_zero_names_itself(tmp_path, capsys):
+    argv = ["sweep", str(sweep_file(tmp_path)), "--out", str(tmp_path / "o"), "--coordinator", "127.0.0.1:1234", "--num-processes", "0", "--process-id", "0"]
+    assert "--num-processes: must be >= 1, got 0" in one_line_exit_2(capsys, argv)
+
+
+@pytest.mark.parametrize("body, words", [
+    ('on_invalid = "resample"\n' + SWEEP + '[axes."vehicle.mass"]\ndist = "uniform"\nlow = -2.0\nhigh = -1.0\n', "still invalid after"),
+    (SWEEP.replace("n = 6", "n = 1000000000000"), "needs about"),
+])  # fmt: skip
+def test_a_refusal_leaves_no_folder_behind(tmp_path, capsys, body, words):
+    out = tmp_path / "never"
+    err = one_line_exit_2(capsys, ["sweep", str(sweep_file(tmp_path, body)), "--out", str(out), "--quiet"])
+    assert words in err
+    assert not out.exists()
+
+
+def test_a_corrupt_manifest_says_how_to_rebuild_it(tmp_path):
+    path = sweep_file(tmp_path)
+    out = tmp_path / "o"
+    sweep.run(sampling.load(path), out, quiet=True)
+    (out / "manifest.json").write_text("{not json")
+    for call in (lambda: sweep.run(sampling.load(path), out, resume=True, quiet=True), lambda: report.build(out)):
+        with pytest.raises(ConfigError, match="delete it and run the same qjax sweep with --resume to rebuild it"):
+            call()
+    (out / "manifest.json").unlink()
+    (out / "results.parquet").unlink()
+    res = sweep.run(sampling.load(path), out, resume=True, quiet=True)
+    assert res.manifest["complete"] and res.manifest["new_rollouts"] == 0
+
+
+# ----------------------------------------------------------------------------- physics
+
+
+def _hand_momentum(m, r, inertia, v, w):
+    """Linear momentum and angular momentum about O_b (body axes) of a rigid body, by hand."""
+    return m * (v + np.cross(w, r)), inertia @ w + m * np.cross(r, v)
+
+
+@pytest.mark.parametrize("velocity", ["rest", "vehicle"])
+def test_a_pick_up_conserves_the_momentum_of_vehicle_and_payload(velocity):
+    """At attach the payload was taken as moving with the vehicle: momentum rose by m_p v."""
+    import dataclasses
+
+    from qjax.sim import rollout, scenarios
+
+    over = ["sim.dtype='float64'", "sim.trace_every=0", "sim.horizon=0.4", "payload.mode='attach'", "payload.mass=0.3",
+            "payload.position=[0.02,0.01,-0.08]", "payload.time=0.2", "initial.velocity=[1.5,0,0]", "initial.omega=[0.2,-0.1,0.3]",
+            f"payload.velocity='{velocity}'"]  # fmt: skip
+    spec = config.load("configs/paper.toml", over)
+    cfg, p = spec.sim_config(), config.to_params(spec)
+    pre = rollout.rollout_jit(p, dataclasses.replace(cfg, n_steps=200))  # the state at t = 0.2 s, before the capture
+    v, w = np.asarray(pre.velocity), np.asarray(pre.omega)
+    m, r, i_o = 1.5, np.asarray(p.vehicle.com), np.asarray(p.vehicle.inertia)
+    mp, rp = 0.3, np.array([0.02, 0.01, -0.08])
+    lin, ang = _hand_momentum(m, r, i_o, v, w)
+    if velocity == "vehicle":  # the payload's own momentum, moving with its attachment point
+        vp = v + np.cross(w, rp)
+        lin, ang = lin + mp * vp, ang + mp * np.cross(rp, vp)
+    m2, r2 = m + mp, (m * r + mp * rp) / (m + mp)
+    i2 = i_o + mp * (rp @ rp * np.eye(3) - np.outer(rp, rp))
+    # nu+ of the combined body, from its momentum (hand-built 6x6 system)
+    sk = lambda a: np.array([[0, -a[2], a[1]], [a[2], 0, -a[0]], [-a[1], a[0], 0]])  # noqa: E731
+    big = np.block([[m2 * np.eye(3), -m2 * sk(r2)], [m2 * sk(r2), i2]])
+    want = np.linalg.solve(big, np.concatenate([lin, ang]))
+    post = rollout.rollout_jit(p, dataclasses.replace(cfg, n_steps=201))
+    # one 1 ms step after the capture: within the step's own change (accelerations of a few m/s^2)
+    np.testing.assert_allclose(np.concatenate([np.asarray(post.velocity), np.asarray(post.omega)]), want, atol=2e-2)
+    if velocity == "vehicle":
+        np.testing.assert_allclose(want, np.concatenate([v, w]), rtol=1e-12, atol=1e-12)
+    else:
+        assert np.linalg.norm(want[:3] - np.concatenate([v, w])[:3]) > 0.2  # the capture slows the vehicle
+    jump = np.asarray(scenarios.attach_jump(p.vehicle, p.payload))
+    if velocity == "rest":
+        np.testing.assert_allclose(jump @ np.concatenate([v, w]), want, rtol=1e-12, atol=1e-12)
+
+
+def test_a_pick_up_from_rest_scales_the_com_velocity_by_the_mass_ratio():
+    from qjax.sim import scenarios
+
+    spec = config.load("configs/paper.toml", ["sim.dtype='float64'", "vehicle.com=[0,0,0]", "payload.mode='attach'", "payload.mass=0.5",
+                                              "payload.position=[0,0,0]"])  # fmt: skip
+    p = config.to_params(spec)
+    nu = np.array([1.5, -0.4, 0.2, 0.0, 0.0, 0.0])
+    after = np.asarray(scenarios.attach_jump(p.vehicle, p.payload)) @ nu
+    np.testing.assert_allclose(after[:3], nu[:3] * 1.5 / 2.0, rtol=1e-14)
+    np.testing.assert_allclose(after[3:], 0.0, atol=1e-15)
+
+
+def _rotorpy_se3(m, j, kx, kv, kr, kw, pos, vel, rot, w, p_d, yaw_d):
+    """RotorPy's SE3Control (Lee et al. 2010), re-derived here from its documentation in qjax's
+    force/moment-unit gains, for a constant reference (W_d = 0, a_d = 0)."""
+    f_des = -kx * (pos - p_d) - kv * vel + m * np.array([0.0, 0.0, 9.81])
+    b3 = rot[:, 2]
+    u1 = f_des @ b3
+    b3_des = f_des / np.linalg.norm(f_des)
+    c1 = np.array([np.cos(yaw_d), np.sin(yaw_d), 0.0])
+    b2_des = np.cross(b3_des, c1) / np.linalg.norm(np.cross(b3_des, c1))
+    r_des = np.stack([np.cross(b2_des, b3_des), b2_des, b3_des]).T
+    s = 0.5 * (r_des.T @ rot - rot.T @ r_des)
+    e_r = np.array([-s[1, 2], s[0, 2], -s[0, 1]])
+    return u1, -kr * e_r - kw * w + np.cross(w, j * w)
+
+
+@pytest.mark.parametrize("frame", ["lee", "heading_plane"])
+def test_the_geometric_law_with_lees_frame_is_rotorpys_se3_control(frame):
+    """qjax kept b1 in the heading's vertical plane, Lee and RotorPy project the heading normal to
+    b3: moments differed by a median 15 %. With desired_frame = "lee" they agree (200 states)."""
+    from scipy.spatial.transform import Rotation
+
+    from qjax.controllers import geometric
+    from qjax.controllers.common import Measured
+    from qjax.sim import reference
+    from qjax.sim.rotations import M3, V3, attitude
+
+    spec = config.load("configs/paper.toml", ["sim.dtype='float64'", "controller.mass_estimate=1.5", f"geometric.desired_frame='{frame}'",
+                                              "reference.yaw_deg=35.0", "reference.position=[1.0,-0.5,2.0]"])  # fmt: skip
+    p = config.to_params(spec, "geometric")
+    g = spec.geometric
+    kx, kv, kr, kw = (np.broadcast_to(np.asarray(v, float), 3) for v in (g.k_x, g.k_v, g.k_r, g.k_w))
+    j, m = np.asarray(p.controller.inertia), 1.5
+    lw, st = geometric.law(p.controller), geometric.initial_state(p.controller)
+    ref = reference.evaluate("step", p.reference, 0.0)
+    rng = np.random.default_rng(7)
+    rel = []
+    for _ in range(200):
+        pos, vel, w = rng.normal(0, 1.0, 3), rng.normal(0, 1.0, 3), rng.normal(0, 1.0, 3)
+        rot = Rotation.from_rotvec(rng.normal(0, 0.5, 3)).as_matrix()
+        rm = M3.of(jnp.asarray(rot))
+        meas = Measured(V3.of(jnp.asarray(pos)), V3.of(jnp.asarray(vel)), attitude(rm), V3.of(jnp.asarray(w)), rm)
+        cmd, _ = geometric.control(st, lw, ref, meas, 1e-3, lambda s: reference.evaluate("step", p.reference, s), 0.0)
+        u1, u2 = _rotorpy_se3(m, j, kx, kv, kr, kw, pos, vel, rot, w, np.array([1.0, -0.5, 2.0]), np.radians(35.0))
+        got = np.array([float(cmd.k), float(cmd.m), float(cmd.n)])
+        assert float(cmd.z) == pytest.approx(u1, rel=1e-12, abs=1e-12)
+        rel.append(np.linalg.norm(got - u2) / np.linalg.norm(u2))
+    if frame == "lee":
+        assert max(rel) <= 1e-9
+    else:
+        assert np.median(rel) > 0.01  # the two frames are different laws: the default is documented as such
+
+
+def test_a_measurement_delay_shifts_what_the_controller_reads():
+    """The delay existed only on the command; the controller always read the current state."""
+    from qjax.sim import scenarios
+
+    seq = [tuple(float(10 * k + j) for j in range(12)) for k in range(20)]
+    buf, out = (seq[0],) * 5, []
+    for y in seq:
+        buf, got = scenarios.delay_push(buf, y, 3)
+        out.append(got)
+    assert out[3:] == seq[:-3] and out[:3] == [seq[0]] * 3  # shifted, and the initial state until the first arrives
+
+
+def test_measurement_and_command_latency_share_the_loops_stability_boundary():
+    """One loop, e^{-s d T} C(s) P(s) either way round: the attitude loop (a pole near -400
+    rad/s) holds 3 ms of latency at either end and diverges from 4 ms at either end."""
+    from qjax.sim.rollout import rollout_jit, summarize
+
+    def status(kind, d):
+        spec = config.load("configs/paper.toml", ["sim.dtype='float64'", "sim.trace_every=0", "sim.horizon=3.0", f"{kind}.delay_steps={d}",
+                                                  "initial.euler_deg=[5,0,0]", "sim.diverge_position=5.0"])  # fmt: skip
+        cfg = spec.sim_config()
+        return str(np.asarray(["ok", "not_settled", "diverged", "non_finite"])[int(summarize(rollout_jit(config.to_params(spec), cfg), cfg)["status"])])
+
+    for kind in ("actuator", "sensors"):
+        assert [status(kind, d) for d in (3, 4)] == ["not_settled", "diverged"], kind
+    off = config.load("configs/paper.toml", ["sim.horizon=1.0", "sensors.delay_steps=0"])
+    assert off.sim_config() == config.load("configs/paper.toml", ["sim.horizon=1.0"]).sim_config()  # off: nothing compiled in
