@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import sys
+import time
 from pathlib import Path
 
 import qjax
@@ -21,11 +22,17 @@ def _run(args) -> int:
     if spec.sim.trace_every < 1:
         raise qjax.ConfigError(f"{args.config}: sim.trace_every: qjax run records traces, so it must be >= 1 (got {spec.sim.trace_every})")
     storage.check_writable(args.out)  # before the simulation, not after it
+    _note(f"simulating {len(spec.sim.controllers)} controllers over {spec.sim.horizon:g} s with traces (each law family compiles first)")
     run = simulate.simulate(spec)
     paths = simulate.write(run, args.out, figures=not args.no_figures, formats=_formats(args))
     _print_run(run)
     print(f"wrote {len(paths)} files to {args.out}")
     return 0
+
+
+def _note(msg: str) -> None:
+    """What a long phase is doing, on stderr (stdout keeps the results)."""
+    print(msg, file=sys.stderr, flush=True)
 
 
 def _formats(args) -> tuple[str, ...]:
@@ -107,7 +114,8 @@ def _sweep(args) -> int:
     out = Path(args.out)
     if args.metric is not None and args.until_half_width is None:
         raise qjax.ConfigError("--metric: only with --until-half-width (the rule then follows that metric's median)")
-    res = sweep.run(sw, out, resume=args.resume, quiet=args.quiet, shard=shard, until_half_width=args.until_half_width, until_metric=args.metric)
+    res = sweep.run(sw, out, resume=args.resume, quiet=args.quiet, shard=shard, until_half_width=args.until_half_width, until_metric=args.metric,
+                    sensitivity=not args.no_report)  # fmt: skip
     m = res.manifest
     if m.get("sequential"):
         q = m["sequential"]
@@ -133,8 +141,9 @@ def _sweep(args) -> int:
     if not args.no_report:
         from qjax.study import report
 
+        t0 = time.perf_counter()
         page = report.build(out, formats=_formats(args))
-        print(f"report: {page}")
+        print(f"report: {page} ({time.perf_counter() - t0:.1f} s)")
     print(f"results: {out / 'results.parquet'}")
     return 0
 
@@ -174,11 +183,13 @@ def _replay(args) -> int:
     dump = {"run_config": man["run_config"], "sweep_file": man["sweep_file"], "sample": args.sample}
     out = Path(args.out) if args.out else Path(args.dir) / f"replay-{args.sample}"
     storage.check_writable(out)
+    _note(f"replaying sample {args.sample}: {len(controllers)} controllers over {cfg.horizon:g} s with traces (compiling first)")
     run = simulate.simulate_params(host, controllers, cfg, dump)
     paths = simulate.write(run, out, formats=_formats(args))
     _print_run(run)
     # the traced run is another XLA program (its last bits may round differently); the table
     # row itself is recomputed exactly by the sweep's own programs
+    _note("recomputing the table row with the sweep's own programs (another compile)")
     rows = sweep.replay_row(sw, args.sample)
     for name in controllers:
         row = rows[name]
@@ -191,7 +202,7 @@ def _tune(args) -> int:
     _devices(args)
     from qjax import tune
 
-    summary = tune.run(args.config, args.out)
+    summary = tune.run(args.config, args.out, log=_note)
     i, f = summary["initial"], summary["final"]
     print(f"loss: train {i['train']:.4g} -> {f['train']:.4g}, validation {i['val']:.4g} -> {f['val']:.4g} "
           f"({summary['steps_run']} steps, {summary['skipped_steps']} skipped, {summary['wall_s']:.0f} s)")  # fmt: skip
@@ -292,7 +303,7 @@ def _bench(args) -> int:
 def _worst(args) -> int:
     from qjax.study import worst
 
-    r = worst.run(args.sweep, args.out, args.metric, args.budget, args.controller, starts=args.starts)
+    r = worst.run(args.sweep, args.out, args.metric, args.budget, args.controller, starts=args.starts, log=_note)
     mc = r["monte_carlo_same_budget"]
     if r.get("diverged"):
         d = r["diverged"]
@@ -312,7 +323,7 @@ def _stress(args) -> int:
     from qjax.study import stress
 
     low, high = args.range if args.range else (None, None)
-    r = stress.run(args.sweep, args.axis, args.out, low, high, args.levels, args.n, args.rounds, tuple(args.threshold))
+    r = stress.run(args.sweep, args.axis, args.out, low, high, args.levels, args.n, args.rounds, tuple(args.threshold), log=_note)
     for c, e in r["controllers"].items():
         parts = []
         for q, b in e["boundaries"].items():

@@ -236,6 +236,8 @@ def optimize(pb: Problem, log=print) -> dict:
 
     theta, state = pb.theta0, opt.init(pb.theta0)
     t0 = time.perf_counter()
+    log(f"tune: compiling and running the validation loss ({spec.n_val} rollouts of {spec.horizon:g} s), then value_and_grad "
+        f"({spec.n_train} rollouts; its compile is the longest wait)")  # fmt: skip
     v0, bad0 = (float(x) for x in val_eval(theta, pb.val, pb.cfg, spec.loss))
     best = {"val": v0 if bad0 == 0 else math.inf, "theta": theta, "step": 0}
     history, skipped, bad_evals, train0, good = [], 0, 0, None, None
@@ -398,6 +400,7 @@ def run(path: str | Path, out_dir: str | Path, log=print) -> dict:
     loss_curve(result, out / "loss_curve.png")
     summary = {k: v for k, v in result.items() if k != "theta"}
     if spec.holdout_n > 0:
+        log(f"tune: held-out comparison, initial and tuned gains on {spec.holdout_n} draws each")
         summary["holdout"] = compare(pb, result["gains_after"], out / "compare")
         ise = summary["holdout"]["mean_ise"]
         summary["holdout"]["ise_reduction"] = ise["initial"] / ise["tuned"]

@@ -429,3 +429,67 @@ def test_measurement_and_command_latency_share_the_loops_stability_boundary():
         assert [status(kind, d) for d in (3, 4)] == ["not_settled", "diverged"], kind
     off = config.load("configs/paper.toml", ["sim.horizon=1.0", "sensors.delay_steps=0"])
     assert off.sim_config() == config.load("configs/paper.toml", ["sim.horizon=1.0"]).sim_config()  # off: nothing compiled in
+
+
+def test_the_exact_clip_gradient_matches_central_differences_while_rotors_clip():
+    """With clipped rotors d loss / d lambda_xy was 15 % off (the straight-through clip), while
+    central differences were stable from 1e-3 to 1e-6."""
+    import dataclasses
+
+    import jax
+
+    from qjax.sim.rollout import rollout, summarize
+
+    spec = config.load("configs/paper.toml", ["sim.dtype='float64'", "sim.horizon=2.0", "sim.trace_every=0", "vehicle.max_rotor_speed_sq=5.5"])
+    p, cfg = config.to_params(spec), spec.sim_config()
+    assert 0.1 < float(summarize(rollout(p, cfg), cfg)["clipped_fraction"]) < 0.9  # the clip is active, on part of the run
+
+    def loss(lam, c):
+        q = dataclasses.replace(p, controller=dataclasses.replace(p.controller, gains=dataclasses.replace(p.controller.gains, lambda_xy=lam)))
+        return rollout(q, c).metrics.ise_position
+
+    f = jax.jit(loss, static_argnums=1)
+    fd = [float((f(1.0 + h, cfg) - f(1.0 - h, cfg)) / (2 * h)) for h in (1e-4, 1e-5)]
+    assert fd[0] == pytest.approx(fd[1], rel=1e-6)  # the differences are stable
+    grad = {mode: float(jax.jit(jax.grad(loss), static_argnums=1)(jnp.asarray(1.0), dataclasses.replace(cfg, clip_grad=mode)))
+            for mode in ("exact", "straight_through")}  # fmt: skip
+    assert grad["exact"] == pytest.approx(fd[1], rel=1e-6)
+    assert abs(grad["straight_through"] / fd[1] - 1) > 0.05  # the surrogate is another direction: the docs and tune.json say which
+
+
+def test_tune_says_which_clip_gradient_it_used_and_warns_at_the_tilt_bound():
+    from qjax import tune
+
+    spec = tune.TuneSpec(tilt_bound_deg=40.0, tilt_margin_deg=5.0)
+    near = tune.bound_margins(spec, {"max_peak_tilt_deg": {"tuned": 38.5}})
+    assert near["margin_deg"] == pytest.approx(1.5) and "sit at the bound" in near["warning"]
+    assert "warning" not in tune.bound_margins(spec, {"max_peak_tilt_deg": {"tuned": 30.0}})
+    with pytest.raises(Exception, match="clip"):
+        tune.TuneSpec(grad={"clip": "soft"})
+
+
+def test_sensitivity_ranks_the_drawn_magnitude_and_direction_in_both_tables(tmp_path):
+    """The gradient table ranked wind first, the rank correlation (on the signed x, y
+    components of a wind drawn as magnitude and direction) found it insignificant."""
+    from qjax.study import sensitivity
+
+    # the polar chain rule, against central differences of f(r cos t, r sin t)
+    f = lambda x, y: np.sin(x) * y + x**2  # noqa: E731
+    grad = lambda x, y: np.stack([np.cos(x) * y + 2 * x, np.sin(x)], 1)  # noqa: E731
+    r, t = np.array([0.7, 1.3]), np.radians(np.array([20.0, 200.0]))
+    v = np.stack([r * np.cos(t), r * np.sin(t)], 1)
+    got = sensitivity.polar_gradient(grad(v[:, 0], v[:, 1]), v, "horizontal")
+    h = 1e-6
+    d_r = (f((r + h) * np.cos(t), (r + h) * np.sin(t)) - f((r - h) * np.cos(t), (r - h) * np.sin(t))) / (2 * h)
+    hd = np.radians(h)
+    d_t = (f(r * np.cos(t + hd), r * np.sin(t + hd)) - f(r * np.cos(t - hd), r * np.sin(t - hd))) / (2 * h)
+    np.testing.assert_allclose(got, np.stack([d_r, d_t], 1), rtol=1e-6)
+    # both tables of a sweep's report name the drawn coordinates
+    body = "sensitivity_draws = 4\n" + SWEEP.replace("n = 6", "n = 24").replace("chunk_size = 2", "chunk_size = 8")
+    out = tmp_path / "sens"
+    sweep.run(sampling.load(sweep_file(tmp_path, body)), out, quiet=True)
+    tables = report.sensitivity_tables(pd.read_parquet(out / "results.parquet"), json.loads((out / "manifest.json").read_text()), out)
+    for name in ("spearman", "gradient"):
+        params = set(tables[name].parameter)
+        assert {"wind.force.magnitude", "wind.force.direction_deg", "vehicle.com.radius", "vehicle.com.direction_deg"} <= params, (name, params)
+        assert not params & {"wind.force.x", "wind.force.y", "vehicle.com.x"}, name

@@ -269,6 +269,16 @@ def sensitivity_tables(table: pd.DataFrame, manifest: dict, out: Path) -> dict:
         if pick:
             disc_cols.append(pick)
     use = table[table.status.isin(METRIC_STATUSES)]
+    try:
+        from qjax.study import sweep as sweep_mod
+
+        polar = sensitivity.polar_axes(sweep_mod.from_manifest(out)[0].axes)
+    except ConfigError:  # a folder whose manifest cannot rebuild the sweep (e.g. tune's comparison): components as stored
+        polar = {}
+    if polar:  # rank what was drawn: magnitude and direction, not the x, y components
+        use = pd.concat([use, sensitivity.drawn_coordinates(use, polar)], axis=1)
+        cont_cols = [c for c in cont_cols if not c.startswith(tuple(f"{p}." for p in polar))]
+        cont_cols += [c for p, k in polar.items() for c in sensitivity.coordinate_names(p, k)]
     out_tables = {"metric": col, "spearman": sensitivity.spearman(use, cont_cols, col), "levels": sensitivity.between_levels(use, disc_cols, col)}
     if sw_spec.get("sampling") == "saltelli":
         from qjax.study import sweep as sweep_mod
@@ -542,6 +552,21 @@ def fig_grid(table, manifest, path):
 # ----------------------------------------------------------------------------- page
 
 
+def ensure_sensitivity(out: Path, manifest: dict) -> None:
+    """The gradient sensitivity a sweep asks for (``sensitivity_draws``) but ``--no-report``
+    left out: computed now, with a line saying so (it compiles a gradient: it takes a while)."""
+    import sys
+
+    draws = manifest.get("sweep", {}).get("sensitivity_draws", 0)
+    if not draws or (out / "sensitivity_gradient.csv").is_file() or "sweep_text" not in manifest:
+        return
+    from qjax.study import sweep as sweep_mod
+
+    sw, _ = sweep_mod.from_manifest(out)
+    print(f"gradient sensitivity: jax.grad through {draws} draws per controller (compiles the gradient)", file=sys.stderr, flush=True)
+    sweep_mod.write_sensitivity(sw, out)
+
+
 def build(out_dir: str | Path, k_worst: int = 10, formats: tuple[str, ...] = ()) -> Path:
     """Write ``report.html`` (and its PNGs and CSVs) into a finished sweep folder; ``formats``
     (``"svg"``, ``"pdf"``) adds vector copies of the figures."""
@@ -551,6 +576,7 @@ def build(out_dir: str | Path, k_worst: int = 10, formats: tuple[str, ...] = ())
     _FORMATS = tuple(formats)
     out = storage.check_writable(out_dir, "report folder")
     table, manifest, traces = load(out)
+    ensure_sensitivity(out, manifest)
     tol = manifest["run_config"]["sim"]["settle_tol"]
     conv = convergence(table)
     quant = quantiles(table, seed=manifest.get("seed", 0))

@@ -145,6 +145,49 @@ def sobol_indices(axes: dict, y: np.ndarray, seed: int = 0, resamples: int = 500
     return pd.DataFrame({"parameter": names, "S1": si["S1"], "S1_ci": si["S1_conf"], "ST": si["ST"], "ST_ci": si["ST_conf"]})
 
 
+# ----------------------------------------------------------------------------- the drawn coordinates
+
+
+def polar_axes(axes: dict) -> dict[str, str]:
+    """Axes drawn in polar form: ``path -> "horizontal" | "disk" | "ball"`` (a magnitude and a
+    direction, not x and y: the metric depends on the magnitude, and x, y are not what was drawn)."""
+    from qjax.study import sampling
+
+    return {p: ("horizontal" if isinstance(d, sampling.Horizontal) else d.dist) for p, (d, _) in axes.items()
+            if isinstance(d, (sampling.Horizontal, sampling.Disk))}  # fmt: skip
+
+
+def coordinate_names(path: str, kind: str) -> list[str]:
+    mag = f"{path}.magnitude" if kind == "horizontal" else f"{path}.radius"
+    return [mag] if kind == "ball" else [mag, f"{path}.direction_deg"]
+
+
+def drawn_coordinates(table: pd.DataFrame, kinds: dict[str, str]) -> pd.DataFrame:
+    """The polar coordinates of each polar axis (``kinds``: :func:`polar_axes`), as columns
+    computed from the table's x, y (z)."""
+    cols = {}
+    for path, kind in kinds.items():
+        x, y = table[f"{path}.x"].to_numpy(float), table[f"{path}.y"].to_numpy(float)
+        names = coordinate_names(path, kind)
+        z = table[f"{path}.z"].to_numpy(float) if kind == "ball" else 0.0
+        cols[names[0]] = np.sqrt(x * x + y * y + z * z)
+        if kind != "ball":
+            cols[names[1]] = np.degrees(np.arctan2(y, x))
+    return pd.DataFrame(cols, index=table.index)
+
+
+def polar_gradient(g: np.ndarray, v: np.ndarray, kind: str) -> np.ndarray:
+    """Gradients in x, y (z) -> (d/d magnitude, d/d direction in degrees) at the points ``v``."""
+    if kind == "ball":
+        r = np.linalg.norm(v[:, :3], axis=1)
+        return (np.einsum("ni,ni->n", g[:, :3], v[:, :3]) / np.where(r > 0, r, 1.0))[:, None]
+    x, y = v[:, 0], v[:, 1]
+    r = np.hypot(x, y)
+    radial = (g[:, 0] * x + g[:, 1] * y) / np.where(r > 0, r, 1.0)
+    angular = (-g[:, 0] * y + g[:, 1] * x) * (math.pi / 180)  # per degree of direction
+    return np.stack([radial, angular], 1)
+
+
 # ----------------------------------------------------------------------------- from the table
 
 
@@ -218,11 +261,18 @@ def gradient(sw, controller: str, n: int, metric: str = "ise", checkpoint_every:
 
     g = jax.device_get(jax.jit(jax.grad(total))(xs))
     rows = []
+    polar = polar_axes(sw.axes)
     for p in cont:
         gp = np.asarray(g[p], float)[~bad].reshape(int((~bad).sum()), -1)
-        allv = sampling.draw(sw, np.arange(min(sw.n_samples, 4096)))[0][p]
-        spread = np.asarray(allv, float).reshape(allv.shape[0], -1).std(axis=0)
+        allv = np.asarray(sampling.draw(sw, np.arange(min(sw.n_samples, 4096)))[0][p], float)
+        allv = allv.reshape(allv.shape[0], -1)
         names = sampling.component_names(p, sw.axes[p][1])
+        if p in polar:  # the coordinates the sweep draws: magnitude and direction
+            gp = polar_gradient(gp, np.asarray(values[p], float).reshape(idx.size, -1)[~bad], polar[p])
+            frame = pd.DataFrame(allv[:, :3] if allv.shape[1] >= 3 else np.c_[allv, np.zeros(len(allv))], columns=[f"{p}.x", f"{p}.y", f"{p}.z"])
+            coords = drawn_coordinates(frame, {p: polar[p]})
+            names, allv = list(coords.columns), coords.to_numpy(float)
+        spread = allv.std(axis=0)
         for j, name in enumerate(names):
             if spread[j] == 0:
                 continue

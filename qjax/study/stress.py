@@ -227,6 +227,7 @@ def stress(sw: sampling.Sweep, axis: str, low: float | None = None, high: float 
             out[c] = (u, k, m, probit_fit(u, k, m))
         return out
 
+    log(f"stress: round 0, {levels} levels x {n} draws x {len(controllers)} controllers (compiling first)")
     for level in np.linspace(lo, hi, levels):
         run_level(float(level))
     for r in range(rounds):

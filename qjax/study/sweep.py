@@ -30,7 +30,7 @@ from qjax.study import constraints, sampling, stats, storage
 from qjax.config import ConfigError
 from qjax.sim.params import GRAVITY, Params
 from qjax.controllers import family_of
-from qjax.sim.rollout import STATUS_NAMES, rollout_mixed, rollout_segmented, summarize
+from qjax.sim.rollout import STATUS_NAMES, rollout_mixed, rollout_segmented, segments, summarize
 
 # device memory per rollout row of a chunk: XLA's memory_analysis() of the compiled rollout
 # gives 0.80 KB (float32) and 1.61 KB (float64) of arguments, temporaries and outputs per row,
@@ -184,12 +184,14 @@ class _Timed(dict):
         hit = key in self.cache
         if not hit:
             self._t = time.perf_counter()
+            self.progress.compiling(f"{self.family} {key[0]}")
         return hit
 
     def __setitem__(self, key, value):
         dt = time.perf_counter() - (self._t or time.perf_counter())
         self.times[(self.family, key)] = dt
         self.progress.exclude(dt)
+        self.progress.compiled(dt)
         self.cache[key] = value
 
     def __getitem__(self, key):
@@ -200,9 +202,10 @@ class _Progress:
     """tqdm on a terminal, log lines otherwise (one per chunk, and one at least every
     ``every`` seconds within a chunk). The rate and the ETA leave compile time out."""
 
-    def __init__(self, total: int, done: int, quiet: bool, every: float = 3.0):
+    def __init__(self, total: int, done: int, quiet: bool, every: float = 3.0, programs: int = 0):
         self.total, self.done, self.start, self.quiet, self.t0 = total, done, done, quiet, time.perf_counter()
         self.excluded, self.every, self.last, self.partial = 0.0, every, time.perf_counter(), 0.0
+        self.programs, self.n_compiled, self.compile_s = programs, 0, 0.0  # compiles the ETA still counts
         self.bar = None
         if not quiet and sys.stderr.isatty():
             from tqdm import tqdm
@@ -213,10 +216,22 @@ class _Progress:
         """Time that is not rollouts (compiling) and must not count in the rate."""
         self.excluded += seconds
 
+    def compiling(self, what: str) -> None:
+        """A compile starts: say so (the first of a family's programs takes the longest)."""
+        if self.bar is None and not self.quiet:
+            left = max(self.programs - self.n_compiled, 1)
+            print(f"compiling {what} ({self.n_compiled + 1} of {self.n_compiled + left} programs)", file=sys.stderr, flush=True)
+
+    def compiled(self, seconds: float) -> None:
+        self.n_compiled += 1
+        self.compile_s += seconds
+
     def _rate(self) -> tuple[float, float]:
         dt = time.perf_counter() - self.t0 - self.excluded
         rate = (self.done + self.partial - self.start) / max(dt, 1e-9)
-        return rate, ((self.total - self.done - self.partial) / rate if rate > 0 else math.inf)
+        eta = (self.total - self.done - self.partial) / rate if rate > 0 else math.inf
+        left = max(self.programs - self.n_compiled, 0)  # programs still to compile, at the mean compile time so far
+        return rate, eta + (left * self.compile_s / self.n_compiled if self.n_compiled else 0.0)
 
     def within(self, rows: float, chunk: int, n_chunks: int) -> None:
         """Progress inside a chunk: ``rows`` rollout-equivalents of it done so far."""
@@ -369,6 +384,7 @@ def run(
     shard: tuple[int, int] | None = None,
     until_half_width: float | None = None,
     until_metric: str | None = None,
+    sensitivity: bool = True,
 ) -> SweepResult:
     """Run a sweep; with ``out_dir`` every chunk is written as it finishes.
 
@@ -403,7 +419,8 @@ def run(
         return _run(sweep, None, resume, n_devices, quiet, max_chunks, until=until_half_width, until_metric=until_metric)
     fresh = not Path(out_dir).exists() or not any(Path(out_dir).iterdir())
     try:
-        return _run_in(sweep, storage.check_writable(out_dir), resume, n_devices, quiet, max_chunks, shard, until_half_width, until_metric)
+        return _run_in(sweep, storage.check_writable(out_dir), resume, n_devices, quiet, max_chunks, shard, until_half_width, until_metric,
+                       sensitivity)  # fmt: skip
     except storage.FolderBusy:
         raise
     except ConfigError:
@@ -426,7 +443,7 @@ def _remove_fresh(out: Path) -> None:
             pass
 
 
-def _run_in(sweep, out, resume, n_devices, quiet, max_chunks, shard, until_half_width, until_metric) -> SweepResult:
+def _run_in(sweep, out, resume, n_devices, quiet, max_chunks, shard, until_half_width, until_metric, sensitivity) -> SweepResult:
     if jax.process_count() > 1:
         if resume or shard is not None:
             raise ConfigError("--resume and --shard run in one process; a multi-process run starts a fresh folder (resume it with one process)")
@@ -446,7 +463,7 @@ def _run_in(sweep, out, resume, n_devices, quiet, max_chunks, shard, until_half_
             _say(f"qjax: shard {i}/{k} done; {e}", quiet)
             return res
     with storage.FolderLock(out):
-        return _run(sweep, out, resume, n_devices, quiet, max_chunks, until=until_half_width, until_metric=until_metric)
+        return _run(sweep, out, resume, n_devices, quiet, max_chunks, until=until_half_width, until_metric=until_metric, sensitivity=sensitivity)
 
 
 def merge(out_dir: str | Path, quiet: bool = True) -> SweepResult:
@@ -484,7 +501,8 @@ def describe_rule(rule: dict) -> str:
     return f"--until-half-width {rule['until_half_width']:g}{metric}"
 
 
-def _run(sweep, out, resume, n_devices, quiet, max_chunks, shard=None, merge_only=False, until=None, until_metric=None) -> SweepResult:
+def _run(sweep, out, resume, n_devices, quiet, max_chunks, shard=None, merge_only=False, until=None, until_metric=None,
+         sensitivity: bool = True) -> SweepResult:  # fmt: skip
     t_start = time.perf_counter()
     n_devices = n_devices or len(jax.devices())
     controllers = list(sweep.spec.controllers)
@@ -599,7 +617,8 @@ def _run(sweep, out, resume, n_devices, quiet, max_chunks, shard=None, merge_onl
     compile_s = 0.0
     frames: dict[int, pd.DataFrame] = {}
     done_before = sum(int(m["stop"]) - int(m["start"]) for m in metas.values()) * c
-    progress = _Progress(sweep.n_samples * c, done_before, quiet)
+    families = len(set(row_families(controllers, 1)))
+    progress = _Progress(sweep.n_samples * c, done_before, quiet, programs=families * (2 + len(set(segments(cfg)))) if todo else 0)
     run_s, new_rollouts = 0.0, 0
     try:
         for count, i in enumerate(todo):
@@ -699,13 +718,23 @@ def _run(sweep, out, resume, n_devices, quiet, max_chunks, shard=None, merge_onl
         complete = False
     if folder is not None and jax.process_index() == 0 and (shard is None or not (out / "manifest.json").exists()):
         if complete:
+            phases = {"chunks_s": manifest["wall_s"]}
+            t0 = time.perf_counter()
+            _say(f"merging {n_used} chunks into {out / 'results.parquet'}", quiet)
             counts = _merge(folder, plan, out / "results.parquet", n_used)
             manifest["chunk_sha256"] = {str(i): (storage.parquet_metadata(folder.path(i)) or {}).get("data_sha256") for i in range(n_used)}
             manifest["results_sha256"] = storage.file_sha256(out / "results.parquet")
+            phases["merge_s"], t0 = time.perf_counter() - t0, time.perf_counter()
             if sweep.spec.keep_traces > 0:
+                _say(f"traces: re-running the first {min(sweep.spec.keep_traces, sweep.n_samples)} draws with traces (one more compile)", quiet)
                 storage.write_parquet(kept_traces(sweep, controllers), out / "traces.parquet")
-            if sweep.spec.sensitivity_draws > 0:
+                phases["traces_s"], t0 = time.perf_counter() - t0, time.perf_counter()
+            if sweep.spec.sensitivity_draws > 0 and sensitivity:
+                _say(f"gradient sensitivity: jax.grad through {sweep.spec.sensitivity_draws} draws per controller (compiles the gradient)", quiet)
                 write_sensitivity(sweep, out)
+                phases["sensitivity_s"] = time.perf_counter() - t0
+            manifest["phases_s"] = phases
+            manifest["wall_s"] = manifest["wall_s"] + sum(v for k, v in phases.items() if k != "chunks_s")
         storage.write_json(manifest, out / "manifest.json")
     return SweepResult(table, manifest, out, counts)
 

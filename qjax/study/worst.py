@@ -255,6 +255,7 @@ def search(sw: sampling.Sweep, metric: str = "final_position_error", budget: int
     # 1. Monte-Carlo phase: the sweep's first draws, the worst become the starts
     starts = min(starts, budget)
     n_mc = max(starts, budget // 4)
+    log(f"worst: Monte-Carlo phase, {n_mc} draws (compiling the forward rollout first)")
     true_mc, status_mc, (sel, values, host) = _phase(sw, fwd, n_mc, keep=starts)
     diverged = divergence(sw, controller, sel, values, status_mc, "monte-carlo phase")
     if diverged is not None:  # the worst case there is: report it, no ascent needed
@@ -278,6 +279,7 @@ def search(sw: sampling.Sweep, metric: str = "final_position_error", budget: int
     vg = jax.jit(jax.value_and_grad(objective, has_aux=True))
     u = {p: jnp.asarray(x0[p] / sup[p].scale) for p in sup}
     fwd_s = jax.jit(lambda b: forward(b))
+    log(f"worst: compiling value_and_grad through the rollout ({starts} starts) and timing it against a forward pass")
     jax.block_until_ready(fwd_s(start_batch))
     jax.block_until_ready(vg(u, start_batch))
     t0 = time.perf_counter()
@@ -328,6 +330,7 @@ def search(sw: sampling.Sweep, metric: str = "final_position_error", budget: int
     used = n_mc + iterations * step_cost + starts
 
     # the same budget on plain Monte-Carlo
+    log(f"worst: plain Monte-Carlo with the same budget, {budget} draws")
     mc = monte_carlo(sw, cfg, column, budget)
     mc_best = int(np.nanargmax(true_mc)) if np.isfinite(true_mc).any() else 0
     if best_x is None or (np.isfinite(true_mc).any() and true_mc[mc_best] > best_true):
