@@ -361,7 +361,11 @@ def test_paired_rows_use_one_population_and_count_what_they_drop():
 def test_mcnemar_prints_tiny_p_values_instead_of_zero():
     lg = stats.mcnemar_log10(0, 4000)
     assert lg == pytest.approx(np.log10(2) - 4000 * np.log10(2), rel=1e-9)
-    assert stats.format_p(lg).startswith("p = 10^-1203.8") and "< 1e-300" in stats.format_p(lg)
+    assert stats.format_p(lg) == "p < 1e-300 (log10 p = -1203.8)"
+    from qjax.study.report import p_html, pvalue_html  # the page: "< 1e-300", the log10 in the title
+
+    assert str(p_html(lg)) == '<span title="log10 p = -1203.8">p &lt; 1e-300</span>'
+    assert "&lt; 1e-300" in str(pvalue_html(0.0)) and pvalue_html(0.031) == "0.031"
     assert stats.format_p(stats.mcnemar_log10(10, 2)) == f"p = {stats.mcnemar_exact(10, 2):.3g}"
 
 

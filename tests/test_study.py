@@ -145,17 +145,23 @@ spread = 0.1
     cfg = sw.sim_config()
     f = jax.jit(lambda b: jax.vmap(rollout, in_axes=(0, None))(b, cfg).metrics.ise_position)
     h = 1e-6
-    for path, j, name in (("wind.force", 0, "wind.force.x"), ("wind.force", 1, "wind.force.y"), ("vehicle.mass", None, "vehicle.mass")):
-        grads = []
-        for d in (h, -h):
-            v = np.array(values[path], float)
-            if j is None:
-                v = v + d
-            else:
-                v[:, j] += d
-            grads.append(np.asarray(f(worst._insert(batch, {path: jnp.asarray(v)}))))
+
+    def moved(v, kind, d):  # the wind drawn as magnitude and direction: move one of them
+        v = np.array(v, float)
+        if kind is None:
+            return v + d
+        r, t = np.hypot(v[:, 0], v[:, 1]), np.arctan2(v[:, 1], v[:, 0])
+        r, t = (r + d, t) if kind == "magnitude" else (r, t + np.radians(d))
+        v[:, 0], v[:, 1] = r * np.cos(t), r * np.sin(t)
+        return v
+
+    every = sampling.draw(sw, np.arange(sw.n_samples))[0]
+    for path, kind, name in (("wind.force", "magnitude", "wind.force.magnitude"), ("wind.force", "direction", "wind.force.direction_deg"),
+                             ("vehicle.mass", None, "vehicle.mass")):  # fmt: skip
+        grads = [np.asarray(f(worst._insert(batch, {path: jnp.asarray(moved(values[path], kind, d))}))) for d in (h, -h)]
         fd = (grads[0] - grads[1]) / (2 * h)
-        spread = np.asarray(sampling.draw(sw, np.arange(sw.n_samples))[0][path], float).reshape(3, -1)[:, 0 if j is None else j].std()
+        w = np.asarray(every[path], float).reshape(3, -1)
+        spread = (w[:, 0] if kind is None else np.hypot(w[:, 0], w[:, 1]) if kind == "magnitude" else np.degrees(np.arctan2(w[:, 1], w[:, 0]))).std()
         row = df[df.parameter == name].iloc[0]
         assert row.mean_abs_gradient == pytest.approx(np.mean(np.abs(fd)), rel=1e-5), name
         assert row.sensitivity == pytest.approx(np.mean(np.abs(fd)) * spread, rel=1e-5)

@@ -37,7 +37,7 @@ LAW_NOTES = {
 }
 UNITS = {
     "wind.force": "N", "wind.moment": "N m", "vehicle.com": "m", "vehicle.mass": "kg", "vehicle.inertia": "kg m^2",
-    "vehicle.arm_length": "m", "vehicle.max_rotor_speed_sq": "rad^2/s^2", "controller.max_tilt": "rad",
+    "vehicle.arm_length": "m", "vehicle.max_rotor_speed_sq": "N / b", "controller.max_tilt": "rad",
     "controller.gamma_z0": "N", "controller.gamma_xy0": "N", "controller.com0": "m", "reference.position": "m",
     "reference.yaw": "rad", "reference.duration": "s", "initial.position": "m", "initial.euler": "rad",
     "initial.velocity": "m/s", "initial.omega": "rad/s", "controller.gains.lambda_z": "1/s", "controller.gains.lambda_xy": "1/s",
@@ -54,18 +54,31 @@ METRIC_STATUSES = ("ok", "not_settled")  # rows whose metrics are measurements
 
 
 def axis_label(col: str) -> str:
-    """A column name with its unit, e.g. ``wind.force.norm [N]``."""
+    """A column name with its unit, e.g. ``wind.force.norm [N]``, ``wind.force.direction_deg [deg]``."""
+    if col.endswith("_deg"):
+        return f"{col} [deg]"
     path = next((p for p in sorted(UNITS, key=len, reverse=True) if col == p or col.startswith(p + ".")), None)
     return f"{col} [{UNITS[path]}]" if path else col
+
+
+METRIC_LABELS = {
+    "ise_position": "ISE of the position [m^2 s]",
+    "max_rotor_speed_sq": "peak rotor command u = thrust / b after the first second [N / b]",
+}
+
+
+def metric_label(col: str) -> str:
+    """A results column in words with its unit (the quantile table's labels, and a few more)."""
+    return QUANTILE_METRICS.get(col) or METRIC_LABELS.get(col) or col
 
 
 QUANTILE_METRICS = {
     "settling_time_s": "settling time [s]",
     "final_position_error_m": "final position error [m]",
     "final_yaw_error_deg": "final yaw error [deg]",
-    "rms_position_error_m": "RMS position error [m]",
+    "rms_position_error_m": "RMS position error over the whole horizon, initial step included [m]",
     "peak_tilt_deg": "peak tilt [deg]",
-    "max_rotor_speed_sq": "peak rotor command w^2 after the first second [rad^2/s^2]",
+    "max_rotor_speed_sq": "peak rotor command u = thrust / b after the first second [N / b]",
     "gamma_xy_error_N": "|gamma_xy_hat - wind_xy| [N]",
     "com_error_m": "|r_C_hat - r_C,xy| [m]",
     "gamma_z_error_N": "gamma_z_hat - (m g + wind_z) [N]",
@@ -181,7 +194,7 @@ def paired(table: pd.DataFrame, a: str, b: str, seed: int = 0) -> tuple[pd.DataF
     b_only_a, c_only_b = int((ca & ~cb).sum()), int((~ca & cb).sum())
     test = {"a": a, "b": b, "pairs": int(ca.size), "both": int((ca & cb).sum()), "neither": int((~ca & ~cb).sum()), "only_a": b_only_a,
             "only_b": c_only_b, "p_value": stats.mcnemar_exact(b_only_a, c_only_b),
-            "p_text": stats.format_p(stats.mcnemar_log10(b_only_a, c_only_b))}  # fmt: skip
+            "log10_p": stats.mcnemar_log10(b_only_a, c_only_b)}  # fmt: skip
     return pd.DataFrame(rows), test
 
 
@@ -202,7 +215,6 @@ def pairwise(table: pd.DataFrame, ctrls: list[str]) -> pd.DataFrame:
         df["p"] = 10.0 ** df.log10_p
         df["log10_p_holm"] = stats.holm_log10(df.log10_p.to_numpy())
         df["p_holm"] = 10.0 ** df.log10_p_holm
-        df["p_holm_text"] = [stats.format_p(v) for v in df.log10_p_holm]
         df["significant"] = df.log10_p_holm < math.log10(ALPHA)
     return df
 
@@ -311,8 +323,16 @@ def worst(table: pd.DataFrame, manifest: dict, out_dir: Path, k: int = 10) -> pd
     w = t.groupby("controller", sort=False).head(k)[cols]
     w = w.assign(_c=w.controller.map({c: i for i, c in enumerate(ctrls)})).sort_values("_c", kind="stable").drop(columns="_c").reset_index(drop=True)
     w.insert(1, "rank", w.groupby("controller", sort=False).cumcount() + 1)
+    same = [p for p in params if p in w and w[p].nunique(dropna=False) <= 1]  # e.g. a z component the axis never draws
+    w = w.drop(columns=same)
     w["replay"] = [f"qjax replay {shlex.quote(str(out_dir))} --sample {s} --controller {c}" for s, c in zip(w["sample"], w.controller)]
     return w
+
+
+def worst_labels(columns) -> dict[str, str]:
+    """Short headers with units for the worst-rollouts table."""
+    short = {"final_position_error_m": "final |e_p| [m]", "settling_time_s": "settling [s]"}
+    return {c: short.get(c) or axis_label(c).replace("wind.", "").replace("vehicle.", "").replace("turbulence.", "turb. ") for c in columns}
 
 
 # ----------------------------------------------------------------------------- figures
@@ -342,7 +362,7 @@ def fig_ecdf(table, path, horizon):
     ax.set(xlabel="settling time [s] (last exit from the tolerance)", ylabel="fraction of rollouts settled",
            title="ECDF of settling time (never-settled rollouts keep the curve below 1)", xlim=(0, horizon), ylim=(-0.02, 1.02))  # fmt: skip
     ax.grid(alpha=0.3)
-    ax.legend()
+    ax.legend(loc="upper left", bbox_to_anchor=(0.0, -0.16), ncol=2, fontsize=9, frameon=False)  # below the axes: it covers no curve
     return _save(fig, path)
 
 
@@ -417,10 +437,11 @@ def _varying(table, manifest):
     return cols
 
 
-def fig_heatmap(table, path, axes):
+def fig_heatmap(table, path, axes, horizon: float):
     """Per controller: convergence rate and median settling time over two swept columns (the
     same bins for every controller). A cell whose median is "never" (at least half its rollouts
-    did not settle) is drawn hatched gray and says so; the colour bar spans settled cells only."""
+    did not settle) is drawn hatched gray and says so; the colour bar spans 0 to the horizon for every controller (a
+    narrow range of medians is not stretched over the whole scale), and says the cells' range."""
     ctrls = list(dict.fromkeys(table.controller))
     table = table[table.status != "rejected"]
     fig, ax = plt.subplots(len(ctrls), 2, figsize=(11, 4 * len(ctrls)), squeeze=False)
@@ -459,8 +480,9 @@ def fig_heatmap(table, path, axes):
                 title = "median settling time [s]"
                 a.imshow(np.where(never, 1.0, np.nan), origin="lower", cmap="Greys", vmin=0, vmax=2.5, aspect="auto")
                 if np.isfinite(med).any():
-                    im = a.imshow(np.where(np.isfinite(med), med, np.nan), origin="lower", cmap="viridis", aspect="auto")
-                    fig.colorbar(im, ax=a, label="median settling time [s] (settled cells)")
+                    fin = med[np.isfinite(med)]
+                    im = a.imshow(np.where(np.isfinite(med), med, np.nan), origin="lower", cmap="viridis", aspect="auto", vmin=0.0, vmax=horizon)
+                    fig.colorbar(im, ax=a, label=f"median settling time [s]: scale 0 to {horizon:g} s (the horizon);\ncells {fin.min():.2f} to {fin.max():.2f} s")
                 else:
                     title = "median settling: never (every cell)"
                 for i, j in zip(*np.nonzero(never)):
@@ -468,10 +490,12 @@ def fig_heatmap(table, path, axes):
             for i in range(len(yl)):
                 for j in range(len(xl)):
                     if c == 0:
-                        v = "" if np.isnan(rate[i, j]) else f"\n{rate[i, j]:.2f}"
+                        k = int(round(rate[i, j] * cnt[i, j])) if cnt[i, j] else 0
+                        lo, hi = stats.wilson(k, int(cnt[i, j])) if cnt[i, j] else (math.nan, math.nan)
+                        v = "" if np.isnan(rate[i, j]) else f"\n{k}/{cnt[i, j]}\n[{lo:.2f}, {hi:.2f}]"
                     else:
                         v = "\nnever settled" if never[i, j] else "" if np.isnan(med[i, j]) else f"\n{med[i, j]:.2f} s"
-                    a.text(j, i, f"n={cnt[i, j]}{v}", ha="center", va="center", fontsize=7)
+                    a.text(j, i, v.lstrip("\n") if c == 0 else f"n={cnt[i, j]}{v}", ha="center", va="center", fontsize=7)
             a.set_xticks(range(len(xl)), xl, rotation=30, fontsize=7)
             a.set_yticks(range(len(yl)), yl, fontsize=7)
             a.set(xlabel=axis_label(xa), ylabel=axis_label(ya), title=f"{ctrl}: {title}")
@@ -523,11 +547,15 @@ def fig_estimate_convergence(table, manifest, path):
     return _save(fig, path)
 
 
-def fig_grid(table, manifest, path):
+def fig_grid(table, manifest, path, shown=()):
+    """Convergence and speed over the grid axes (one axis: curves; two or more: the heat map of
+    the first two, unless the page's heat map already shows those two)."""
     grid = manifest.get("grid_axes") or []
     if not grid:
         return None
     cols = [manifest["axes"][g][0] for g in grid]
+    if len(cols) >= 2 and set(cols[:2]) == set(shown):
+        return None
     ctrls = list(dict.fromkeys(table.controller))
     fig, ax = plt.subplots(1, 2, figsize=(11, 4))
     if len(cols) == 1:
@@ -546,7 +574,7 @@ def fig_grid(table, manifest, path):
             a.legend()
         return _save(fig, path)
     plt.close(fig)
-    return fig_heatmap(table[table.controller == ctrls[0]], path, cols[:2])
+    return fig_heatmap(table[table.controller == ctrls[0]], path, cols[:2], manifest["horizon_s"])
 
 
 # ----------------------------------------------------------------------------- page
@@ -595,9 +623,9 @@ def build(out_dir: str | Path, k_worst: int = 10, formats: tuple[str, ...] = ())
         figs["traces"] = fig_traces(traces, out / "traces_band.png", tol)
     axes = heat_axes(table, manifest)
     if len(axes) == 2:
-        figs["heatmap"] = fig_heatmap(table, out / "heatmap.png", axes)
+        figs["heatmap"] = fig_heatmap(table, out / "heatmap.png", axes, manifest["horizon_s"])
     figs["estimates"] = fig_estimates(table, out / "estimates.png")
-    figs["grid"] = fig_grid(table, manifest, out / "grid.png")
+    figs["grid"] = fig_grid(table, manifest, out / "grid.png", shown=axes if len(axes) == 2 else ())
     figs["estimate"] = fig_estimate_convergence(table, manifest, out / "estimate_convergence.png")
     figs = {k: v for k, v in figs.items() if v}
 
@@ -622,14 +650,20 @@ def build(out_dir: str | Path, k_worst: int = 10, formats: tuple[str, ...] = ())
     plan = {"half_width": worst_hw, "target": target, "n_needed": n_needed, "p": p_worst}
     env = Environment(loader=PackageLoader("qjax", "templates"), autoescape=select_autoescape(["html"]))
     env.filters["num"] = _num
+    env.filters["plog"] = p_html
+    env.filters["pval"] = pvalue_html
+    env.filters["metric"] = metric_label
+    env.filters["axis"] = axis_label
+    shown = [st for st in ("ok", "not_settled", "diverged", "non_finite") if st in ("ok", "not_settled") or int(conv[f"n_{st}"].sum()) > 0]
     html = env.get_template("report.html").render(
         manifest=manifest, conv=conv.to_dict("records"), quant=quant.to_dict("records"),
         paired=None if pair_df is None else pair_df.to_dict("records"), tests=tests, reference=ref,
         pairwise=None if pw is None else pw.to_dict("records"), ranking=None if rank_df is None else rank_df.to_dict("records"),
         alpha=ALPHA, laws=LAW_NOTES, sens={k: (v.to_dict("records") if isinstance(v, pd.DataFrame) else v) for k, v in sens.items()},
         sequential=manifest.get("sequential"), worst_case=worst_case, sens_draws=manifest.get("sweep", {}).get("sensitivity_draws", 0),
-        worst=worst_df.to_dict("records"), worst_cols=list(worst_df.columns), figs=figs, tol=tol, plan=plan,
-        n_rows=len(table), status_names=("ok", "not_settled", "diverged", "non_finite"), k_worst=k_worst,
+        worst=worst_df.to_dict("records"), worst_cols=list(worst_df.columns), worst_labels=worst_labels(worst_df.columns), figs=figs, tol=tol, plan=plan,
+        n_rows=len(table), status_names=shown, hidden_statuses=[st for st in ("diverged", "non_finite") if st not in shown], k_worst=k_worst,
+        rule_of_three=bool(conv.failure_upper_rule_of_three.notna().any()),
         baseline_note=BASELINE_NOTE if "non_adaptive" in ctrls else None, n_rejected=int((table.status == "rejected").sum()),
         n_redraws=int(table["redraws"].sum() // max(len(ctrls), 1)) if "redraws" in table else None,
         has_baseline="non_adaptive" in ctrls,
@@ -637,6 +671,24 @@ def build(out_dir: str | Path, k_worst: int = 10, formats: tuple[str, ...] = ())
     page = out / "report.html"
     storage.write_text(html, page)
     return page
+
+
+def p_html(log10_p: float):
+    """A p-value from its log10: the number, or "p < 1e-300" with the log10 in the title."""
+    from markupsafe import Markup, escape
+
+    if log10_p > -300:
+        return Markup(escape(stats.format_p(log10_p)))
+    return Markup(f'<span title="log10 p = {log10_p:.1f}">p &lt; 1e-300</span>')
+
+
+def pvalue_html(p: float):
+    """A p-value that may have underflowed to 0 (scipy's): "< 1e-300" then, not "0"."""
+    from markupsafe import Markup
+
+    if p is not None and p == p and p < 1e-300:
+        return Markup('<span title="below the smallest positive double scipy returns">&lt; 1e-300</span>')
+    return _num(p, 2)
 
 
 def _num(v, digits=3):

@@ -53,11 +53,11 @@ def mcnemar_log10(b: int, c: int) -> float:
 
 
 def format_p(log10_p: float) -> str:
-    """``p = 0.032``, ``p = 3.2e-12``, or ``p = 10^-412.3`` where a float64 would print 0."""
+    """``p = 0.032``, ``p = 3.2e-12``, or ``p < 1e-300 (log10 p = -412.3)`` where a float64 would print 0."""
     if log10_p > -300:
         p = 10.0**log10_p
         return f"p = {p:.3g}" if p >= 1e-3 else f"p = {p:.2e}"
-    return f"p = 10^{log10_p:.1f} (< 1e-300)"
+    return f"p < 1e-300 (log10 p = {log10_p:.1f})"
 
 
 def bootstrap_ci(x, stat=np.median, n_boot: int = 2000, level: float = 0.95, seed: int = 0) -> tuple[float, float]:
