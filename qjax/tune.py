@@ -8,14 +8,18 @@ with ``P`` the time-integrated position error (squared or absolute, optionally t
 ISE, IAE, ITSE, ITAE) and ``TiltExcess = int max(0, cos(bound) - cos(tilt))^2 dt``. Over a batch
 of perturbations drawn with the sweep sampler it is aggregated as the mean or as CVaR_alpha
 (the mean of the worst ``1 - alpha`` fraction: tail risk). Gains are optimised in log space
-(they stay positive) with optax (Adam, global-norm clipping); a step whose gradient is not
-finite is skipped and counted; training stops early when the loss on a validation batch drawn
-with another seed has not improved for ``patience`` evaluations, and the best validation gains
-are kept. Rotor and tilt clips are straight-through (:func:`qjax.rotations.clip_st`) by default,
-so a saturated step does not silently zero the gradient; ``[grad] clip = "exact"`` gives the
-rotor clip its true derivative instead (tune.json says which was used). A step with a non-finite loss or
-gradient is undone (back to the last finite point, learning rate halved) and counted; gains
-whose validation batch has any diverged, non-finite or over-tilted rollout are never kept. Long horizons are checkpointed
+(they stay positive) with optax (Adam, global-norm clipping); training stops early when the
+loss on a validation batch drawn with another seed has not improved for ``patience``
+evaluations, and the best validation gains are kept. Rotor and tilt clips are straight-through
+(:func:`qjax.rotations.clip_st`) by default, so a saturated step does not silently zero the
+gradient; ``[grad] clip = "exact"`` gives the rotor clip its true derivative instead (tune.json
+says which was used). A step with a non-finite loss or gradient (counted as skipped), or an
+evaluation whose validation batch has a bad rollout or a loss 1.5x the best, sends the
+optimiser back to the best validated gains with a fresh state and half the learning rate
+(``restarts``, marked on the loss curve): a descent that walks into the region where rollouts
+diverge or cross the tilt bound, whose penalty then dominates, would otherwise stay there.
+Gains whose validation batch has any diverged, non-finite or over-tilted rollout are never
+kept. Long horizons are checkpointed
 (``jax.checkpoint`` over chunks of ``checkpoint_every`` steps): reverse-mode memory grows as
 ``n / chunk + chunk`` steps instead of ``n``.
 """
@@ -67,6 +71,9 @@ class LossSpec(BaseModel):
     diverged_penalty: Positive = 1e6  # loss of a rollout that diverged or went non-finite
 
 
+RESTART_RISE = 1.5  # a validation loss this many times the best sends the optimiser back to the best gains
+
+
 class GradSpec(BaseModel):
     model_config = ConfigDict(extra="forbid", frozen=True)
     # the rotor clip's derivative: "straight_through" (identity: a saturated step still passes a
@@ -92,7 +99,9 @@ class TuneSpec(BaseModel):
     patience: Count = 4
     checkpoint_every: Annotated[int, Field(strict=True, ge=0)] = 25
     tilt_bound_deg: Annotated[float, Field(strict=True, gt=0, lt=90)] = 30.0
-    tilt_margin_deg: Annotated[float, Field(strict=True, ge=0, lt=90)] = 5.0  # held-out peak tilt closer to the bound than this: warned
+    # gains whose validation rollouts tilt past tilt_bound_deg - tilt_margin_deg are not kept; a held-out peak tilt closer
+    # to the bound than the margin is warned in the summary and tune.json
+    tilt_margin_deg: Annotated[float, Field(strict=True, ge=0, lt=90)] = 5.0
     grad: GradSpec = GradSpec()
     loss: LossSpec = LossSpec()
     holdout_n: Annotated[int, Field(strict=True, ge=0)] = 512  # before/after comparison draws
@@ -215,18 +224,21 @@ def problem(spec: TuneSpec, dtype: str | None = None) -> Problem:
 # ----------------------------------------------------------------------------- optimisation
 
 
-def evaluate(theta: dict, batch: Params, cfg: SimConfig, loss: LossSpec):
+def evaluate(theta: dict, batch: Params, cfg: SimConfig, loss: LossSpec, accept_tilt=None):
     """Aggregate loss and the number of unacceptable rollouts (diverged, non-finite, or tilted
-    beyond ``cfg.tilt_bound``): gains with any are never selected as the best."""
+    beyond ``accept_tilt``, rad; default ``cfg.tilt_bound``): gains with any are never selected
+    as the best. The optimiser accepts at the bound less ``tilt_margin_deg``, so the gains it
+    keeps stay that far inside the bound on the validation draws."""
     res = jax.vmap(rollout, in_axes=(0, None))(with_gains(batch, theta, cfg.controller), cfg)
     m = res.metrics
-    bad = m.diverged | m.non_finite | (m.min_cos_tilt < jnp.cos(cfg.tilt_bound)) | ~jnp.isfinite(res.final_position_error)
+    accept = cfg.tilt_bound if accept_tilt is None else accept_tilt
+    bad = m.diverged | m.non_finite | (m.min_cos_tilt < jnp.cos(accept)) | ~jnp.isfinite(res.final_position_error)
     return aggregate(sample_loss(m, loss, cfg.horizon), loss), jnp.sum(bad)
 
 
 def optimize(pb: Problem, log=print) -> dict:
-    """Adam on log-gains with global-norm clipping. A step whose loss or gradient is not finite
-    is undone: the gains go back to the last finite point and the learning rate is halved."""
+    """Adam on log-gains with global-norm clipping, restarted from the best validated gains with
+    half the learning rate when a step is not finite or the validation gets worse (module doc)."""
     import optax
 
     spec = pb.spec
@@ -238,34 +250,47 @@ def optimize(pb: Problem, log=print) -> dict:
     t0 = time.perf_counter()
     log(f"tune: compiling and running the validation loss ({spec.n_val} rollouts of {spec.horizon:g} s), then value_and_grad "
         f"({spec.n_train} rollouts; its compile is the longest wait)")  # fmt: skip
-    v0, bad0 = (float(x) for x in val_eval(theta, pb.val, pb.cfg, spec.loss))
+    accept = jnp.asarray(math.radians(max(spec.tilt_bound_deg - spec.tilt_margin_deg, 1e-3)))
+    v0, bad0 = (float(x) for x in val_eval(theta, pb.val, pb.cfg, spec.loss, accept))
     best = {"val": v0 if bad0 == 0 else math.inf, "theta": theta, "step": 0}
-    history, skipped, bad_evals, train0, good = [], 0, 0, None, None
+    history, restarts, bad_evals, train0 = [], [], 0, None
+
+    def restart(step: int, why: str):
+        """Back to the best validated gains with a fresh optimiser and half the learning rate."""
+        lr = float(state[1].hyperparams["learning_rate"]) * 0.5
+        fresh = opt.init(best["theta"])
+        fresh[1].hyperparams["learning_rate"] = jnp.asarray(lr, fresh[1].hyperparams["learning_rate"].dtype)
+        restarts.append({"step": step, "why": why, "learning_rate": lr})
+        log(f"step {step:>4}: {why}: back to the best gains (step {best['step']}), learning rate halved to {lr:.3g}")
+        return best["theta"], fresh
+
     for step in range(1, spec.steps + 1):
         value, grad = value_and_grad(theta, pb.train, pb.cfg, spec.loss)
         flat = jnp.concatenate([jnp.ravel(g) for g in jax.tree.leaves(grad)])
         finite = bool(jnp.all(jnp.isfinite(flat))) and math.isfinite(float(value))
         train0 = float(value) if train0 is None else train0
         entry = {"step": step, "train": float(value), "grad_norm": float(jnp.linalg.norm(flat)), "skipped": not finite}
-        if finite:
-            good = (theta, state, grad)
-        elif good is not None:
-            skipped += 1
-            theta, state, grad = good
-            state[1].hyperparams["learning_rate"] = state[1].hyperparams["learning_rate"] * 0.5
-            entry["learning_rate"] = float(state[1].hyperparams["learning_rate"])
-        else:
+        if not finite and step == 1:
             raise ConfigError("tune: the loss or its gradient is not finite at the initial gains; shorten the horizon or soften the perturbations")
-        updates, state = opt.update(grad, state, theta)
-        theta = optax.apply_updates(theta, updates)
+        if finite:
+            updates, state = opt.update(grad, state, theta)
+            theta = optax.apply_updates(theta, updates)
+        else:
+            theta, state = restart(step, "the training loss or its gradient is not finite")
         if step % spec.eval_every == 0 or step == spec.steps:
-            v, n_bad = (float(x) for x in val_eval(theta, pb.val, pb.cfg, spec.loss))
+            v, n_bad = (float(x) for x in val_eval(theta, pb.val, pb.cfg, spec.loss, accept))
             entry["val"], entry["val_bad"] = v, int(n_bad)
             if n_bad == 0 and math.isfinite(v) and v < best["val"]:
                 best, bad_evals = {"val": v, "theta": theta, "step": step}, 0
             else:
                 bad_evals += 1
             log(f"step {step:>4}: train {entry['train']:.4g}, val {v:.4g} ({int(n_bad)} bad; best {best['val']:.4g} at {best['step']})")
+            if n_bad > 0 or not math.isfinite(v) or v > RESTART_RISE * best["val"]:
+                # the descent left the region where the loss is a good guide (rollouts diverge or cross the tilt bound,
+                # whose penalty then dominates): without a way back it would stay there
+                why = (f"{int(n_bad)} validation rollouts diverged or came within tilt_margin_deg of the tilt bound" if n_bad > 0
+                       else f"validation loss rose to {v:.4g}")  # fmt: skip
+                theta, state = restart(step, why)
             if bad_evals >= spec.patience:
                 history.append(entry)
                 log(f"early stop: no validation improvement in {spec.patience} evaluations")
@@ -273,13 +298,14 @@ def optimize(pb: Problem, log=print) -> dict:
         history.append(entry)
     if not math.isfinite(best["val"]):
         best["val"] = v0
-    final_train = float(val_eval(best["theta"], pb.train, pb.cfg, spec.loss)[0])
+    final_train = float(val_eval(best["theta"], pb.train, pb.cfg, spec.loss, accept)[0])
     return {
         "initial": {"train": train0, "val": v0},
         "final": {"train": final_train, "val": best["val"]},
         "best_step": best["step"],
         "steps_run": len(history),
-        "skipped_steps": skipped,
+        "skipped_steps": sum(e["skipped"] for e in history),
+        "restarts": restarts,
         "wall_s": time.perf_counter() - t0,
         "gains_before": gains_dict(pb.theta0),
         "gains_after": gains_dict(best["theta"]),
@@ -335,7 +361,12 @@ def loss_curve(result: dict, path: Path) -> None:
     ax.plot([e["step"] for e in h], [e["train"] for e in h], label="train batch")
     ev = [e for e in h if "val" in e]
     ax.plot([0] + [e["step"] for e in ev], [result["initial"]["val"]] + [e["val"] for e in ev], "o-", label="validation batch")
+    bad = [e for e in ev if e.get("val_bad")]
+    if bad:
+        ax.plot([e["step"] for e in bad], [e["val"] for e in bad], "x", color="#D55E00", ms=9, label="validation with bad rollouts (not kept)")
     ax.axvline(result["best_step"], color="gray", ls=":", label=f"best validation (step {result['best_step']})")
+    for i, r in enumerate(result.get("restarts", [])):  # where the optimiser went back to the best gains
+        ax.axvline(r["step"], color="#D55E00", lw=0.8, ls="--", label="back to the best gains, learning rate halved" if i == 0 else None)
     ax.set_yscale("log")
     ax.set(xlabel="optimiser step", ylabel="loss", title="Gain tuning: loss per step (log scale)")
     ax.grid(alpha=0.3)
@@ -367,7 +398,7 @@ def compare(pb: Problem, gains_after: dict, out: Path) -> dict:
             for section, table in gains_tables(gains, family_of(spec.controller)).items():
                 raw[section] = {**raw[section], **table}
             sw = sampling.Sweep(sw.spec, config.validate(raw), sw.source, sw.text)
-        res = sweep.run(sw, out / name, quiet=True)
+        res = sweep.run(sw, out / name, quiet=True, sensitivity=False)
         tables.append(res.table.assign(controller=name))
         manifest = manifest or res.manifest
     out.mkdir(parents=True, exist_ok=True)
@@ -377,7 +408,8 @@ def compare(pb: Problem, gains_after: dict, out: Path) -> dict:
     if traces:
         pd.concat(traces, ignore_index=True).to_parquet(out / "traces.parquet", index=False)
     manifest = {**manifest, "controllers": ["tuned", "initial"], "sweep_file": f"{manifest['sweep_file']} (held out: tuned vs initial {spec.controller} gains)",
-                "results_sha256": storage.file_sha256(out / "results.parquet"), "chunk_sha256": None}  # fmt: skip
+                "results_sha256": storage.file_sha256(out / "results.parquet"), "chunk_sha256": None,
+                "sweep": {**manifest["sweep"], "sensitivity_draws": 0}}  # fmt: skip  (no gradient sensitivity of the comparison)
     (out / "manifest.json").write_text(json.dumps(manifest, indent=2, default=str))
     report.build(out)
     g = table.groupby("controller")
@@ -385,7 +417,8 @@ def compare(pb: Problem, gains_after: dict, out: Path) -> dict:
         "mean_ise": g.ise_position.mean().to_dict(),
         "diverged": g.status.apply(lambda s: int((s == "diverged").sum() + (s == "non_finite").sum())).to_dict(),
         "max_peak_tilt_deg": g.peak_tilt_deg.max().to_dict(),
-        "convergence_rate": g.status.apply(lambda s: float((s == "ok").mean())).to_dict(),
+        "convergence_rate": g.converged.apply(lambda c: float(c.astype(bool).mean())).to_dict(),  # by the sweep's criterion, as the report
+        "criterion": str(manifest["sweep"].get("criterion", "settled")),
     }
 
 
@@ -393,9 +426,10 @@ def run(path: str | Path, out_dir: str | Path, log=print) -> dict:
     from qjax.study import storage
 
     spec = load(path)
-    out = storage.check_writable(out_dir)
-    pb = problem(spec)
-    result = optimize(pb, log=log)
+    with storage.nothing_left_on_refusal(out_dir):
+        out = storage.check_writable(out_dir)
+        pb = problem(spec)
+        result = optimize(pb, log=log)
     write_gains_toml(result["gains_after"], out / "tuned_gains.toml", family_of(spec.controller))
     loss_curve(result, out / "loss_curve.png")
     summary = {k: v for k, v in result.items() if k != "theta"}

@@ -493,3 +493,48 @@ def test_sensitivity_ranks_the_drawn_magnitude_and_direction_in_both_tables(tmp_
         params = set(tables[name].parameter)
         assert {"wind.force.magnitude", "wind.force.direction_deg", "vehicle.com.radius", "vehicle.com.direction_deg"} <= params, (name, params)
         assert not params & {"wind.force.x", "wind.force.y", "vehicle.com.x"}, name
+
+
+def test_worst_stress_and_tune_refusals_leave_no_folder(tmp_path, capsys):
+    path = str(sweep_file(tmp_path, "n = 2\nhorizon = 0.2\nkeep_traces = 0\n[axes.\"wind.gust.peak\"]\ndist = \"grid\"\nvalues = [0.0, 4.0]\n"))
+    assert "no continuous axis to search" in one_line_exit_2(capsys, ["worst", path, "--out", str(tmp_path / "w")])
+    assert "--axis" in one_line_exit_2(capsys, ["stress", path, "--axis", "vehicle.mass", "--out", str(tmp_path / "s")])
+    assert not (tmp_path / "w").exists() and not (tmp_path / "s").exists()
+
+
+def test_help_pages_print_percent_signs_once(capsys):
+    from qjax.cli import build_parser
+
+    for cmd in ("plan", "sweep"):
+        with pytest.raises(SystemExit):
+            build_parser().parse_args([cmd, "--help"])
+        text = capsys.readouterr().out
+        assert "95 %" in text and "%%" not in text, cmd
+
+
+def test_the_eta_counts_the_compiles_still_to_come():
+    """An ETA said 2 s while a compile took 50 s more."""
+    p = sweep._Progress(total=100, done=0, quiet=True, programs=4)
+    p.compiled(10.0)  # one of four programs compiled, in 10 s
+    p.done, p.t0, p.excluded = 50, time.perf_counter() - 10.0 - 10.0, 10.0  # 50 rollouts in 10 s of running
+    rate, eta = p._rate()
+    assert rate == pytest.approx(5.0, rel=0.05) and eta == pytest.approx(10.0 + 3 * 10.0, rel=0.05)
+
+
+def test_no_report_skips_the_gradient_sensitivity_and_the_manifest_times_every_phase(tmp_path, capsys):
+    """--no-report still ran the gradient sensitivity (143 s for 16.7 s of rollouts), and the
+    report's wall time left that phase out."""
+    from qjax.cli import main
+
+    path = sweep_file(tmp_path, "sensitivity_draws = 2\n" + SWEEP.replace("keep_traces = 0", "keep_traces = 2"))
+    out = tmp_path / "o"
+    assert main(["sweep", str(path), "--out", str(out), "--no-report"]) == 0
+    err = capsys.readouterr().err
+    assert not (out / "sensitivity_gradient.csv").exists() and "gradient sensitivity" not in err
+    assert "compiling adaptive start" in err and "merging 3 chunks" in err and "traces: re-running" in err
+    man = json.loads((out / "manifest.json").read_text())
+    phases = man["phases_s"]
+    assert {"chunks_s", "merge_s", "traces_s"} <= set(phases) and man["wall_s"] == pytest.approx(sum(phases.values()), rel=1e-9)
+    assert main(["report", str(out)]) == 0
+    assert "gradient sensitivity: jax.grad through 2 draws" in capsys.readouterr().err
+    assert (out / "sensitivity_gradient.csv").is_file()

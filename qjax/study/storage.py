@@ -179,6 +179,34 @@ def file_sha256(path: Path) -> str:
     return h.hexdigest()
 
 
+class nothing_left_on_refusal:
+    """``with nothing_left_on_refusal(out):`` a :class:`ConfigError` raised inside removes what
+    was made in ``out`` when it was missing or empty before: its lock files, ``manifest.json``,
+    an empty ``chunks/`` and the folder itself (a folder with finished chunks is kept, to resume;
+    another process's lock, :class:`FolderBusy`, is never touched)."""
+
+    def __init__(self, out: str | Path):
+        self.out = Path(out)
+        self.fresh = not self.out.exists() or (self.out.is_dir() and not any(self.out.iterdir()))
+
+    def __enter__(self) -> Path:
+        return self.out
+
+    def __exit__(self, kind, err, tb) -> None:
+        if not self.fresh or kind is None or not issubclass(kind, ConfigError) or issubclass(kind, FolderBusy):
+            return
+        chunks = self.out / "chunks"
+        if chunks.is_dir() and any(chunks.glob("chunk-*.parquet")):
+            return
+        for p in [*self.out.glob(".lock*"), self.out / "manifest.json"]:
+            p.unlink(missing_ok=True)
+        for d in (chunks, self.out):
+            try:
+                d.rmdir()
+            except OSError:
+                pass
+
+
 class FolderLock:
     """A lock on an output folder for the life of a ``with`` block (or the process): exclusive
     by default; ``shared=True`` for the shards of one sweep, which may run side by side but

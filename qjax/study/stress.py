@@ -318,9 +318,10 @@ def run(sweep_path: str, axis: str, out_dir: str, low=None, high=None, levels: i
 
     from qjax.study import storage
 
-    out = storage.check_writable(out_dir)
     sw = sampling.load(sweep_path)
-    result = stress(sw, axis, low, high, levels, n, rounds, thresholds, log=log)
+    with storage.nothing_left_on_refusal(out_dir):
+        out = storage.check_writable(out_dir)
+        result = stress(sw, axis, low, high, levels, n, rounds, thresholds, log=log)
     result["figure"] = figure(result, out / "stress.png")
     storage.write_json(result, out / "stress.json")
     flat = [{"controller": c, **{k: v for k, v in lv.items() if k != "wilson"}, "wilson_low": lv["wilson"][0], "wilson_high": lv["wilson"][1]}

@@ -417,30 +417,9 @@ def run(
         raise ConfigError("--until-half-width: cannot be combined with --shard (the stopping rule needs the chunks in order)")
     if out_dir is None:
         return _run(sweep, None, resume, n_devices, quiet, max_chunks, until=until_half_width, until_metric=until_metric)
-    fresh = not Path(out_dir).exists() or not any(Path(out_dir).iterdir())
-    try:
+    with storage.nothing_left_on_refusal(out_dir):  # a refusal leaves nothing behind
         return _run_in(sweep, storage.check_writable(out_dir), resume, n_devices, quiet, max_chunks, shard, until_half_width, until_metric,
                        sensitivity)  # fmt: skip
-    except storage.FolderBusy:
-        raise
-    except ConfigError:
-        if fresh:  # a refusal leaves nothing behind (a folder with finished chunks stays, to resume)
-            _remove_fresh(Path(out_dir))
-        raise
-
-
-def _remove_fresh(out: Path) -> None:
-    """Undo what a refused sweep made in a folder that was empty before it, unless chunks exist."""
-    chunks = out / "chunks"
-    if chunks.is_dir() and any(chunks.glob("chunk-*.parquet")):
-        return
-    for p in [*out.glob(".lock*"), out / "manifest.json"]:
-        p.unlink(missing_ok=True)
-    for d in (chunks, out):
-        try:
-            d.rmdir()
-        except OSError:
-            pass
 
 
 def _run_in(sweep, out, resume, n_devices, quiet, max_chunks, shard, until_half_width, until_metric, sensitivity) -> SweepResult:

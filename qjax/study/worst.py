@@ -453,9 +453,10 @@ def run(sweep_path: str, out_dir: str, metric: str = "final_position_error", bud
 
     check_metric(metric)
     check_budget(budget, starts)
-    out = storage.check_writable(out_dir)
     sw = sampling.load(sweep_path)
-    result = search(sw, metric, budget, controller, starts=starts, log=log)
+    with storage.nothing_left_on_refusal(out_dir):
+        out = storage.check_writable(out_dir)
+        result = search(sw, metric, budget, controller, starts=starts, log=log)
     result["figure"] = figure(result, out / "worst.png")
     storage.write_json(result, out / "worst.json")
     if (out / "results.parquet").is_file() and (out / "manifest.json").is_file():
