@@ -1,40 +1,31 @@
 """qjax: batched, differentiable robustness studies of adaptive quadrotor controllers.
 
-Layout (the folders are the architecture):
+Layout (the folders are the architecture; each module imports only from below it):
 
-* ``qjax.sim``: the simulator as pure JAX functions: rotations, params pytrees, plant,
-  allocation, references, the closed-loop rollout, steady-state analysis;
-* ``qjax.controllers``: one module per control law;
-* ``qjax.study``: what is done with many rollouts: sampling and constraints, sweeps and their
-  storage, statistics, reports, ``qjax run`` figures;
-* ``qjax.config`` (TOML -> params), ``qjax.tune``, ``qjax.bench``, ``qjax.cli`` at the top.
+* ``qjax.errors`` at the bottom: the one error hierarchy;
+* ``qjax.sim``: the simulator's floor as pure JAX functions: rotations, params pytrees, plant,
+  scenarios, allocation, references, steady-state analysis;
+* ``qjax.controllers``: one module per control law, on ``qjax.sim``;
+* ``qjax.rollout``: the plant and a law composed (above both), ``qjax.xla`` its per-program
+  options;
+* ``qjax.config``: TOML -> validated spec -> params pytree and static ``SimConfig``;
+* ``qjax.study``: what is done with many rollouts (draws, sweeps, analyses, reports);
+* ``qjax.tune``, ``qjax.bench``, ``qjax.cli`` at the top.
 
-The public names are imported lazily (PEP 562), so ``import qjax.cli`` can still choose the
-number of CPU devices before JAX starts its backend. The flat module names of qjax 0.1
-(``qjax.sweep``, ``qjax.rollout``, ...) still import, as aliases of the modules' new homes.
+Importing qjax changes neither ``os.environ`` nor JAX's configuration. The public names are
+imported lazily (PEP 562), so ``import qjax.cli`` can still choose the number of CPU devices
+before JAX starts its backend.
 """
 
+
 import importlib
-import importlib.abc
-import importlib.util
-import os
-import sys
 
-__version__ = "0.1.0"
-
-# XLA's CPU copy insertion, by default, copies every loop-carried buffer it cannot prove is
-# read before it is overwritten; its region analysis proves more of them. On the all-on
-# scenario's loop it halved the copies (462 -> 247) and ran 1.19x faster (interleaved in one
-# process); it only moves data, so results are bit for bit the same (the paper-case golden
-# test holds). XLA reads XLA_FLAGS when its backend starts, so this must come first; a flag
-# already in XLA_FLAGS is left as it is.
-_XLA_FLAG = "--xla_cpu_copy_insertion_use_region_analysis=true"
-if _XLA_FLAG.split("=")[0] not in os.environ.get("XLA_FLAGS", ""):
-    os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") + " " + _XLA_FLAG).strip()
+from qjax.version import __version__  # noqa: F401
 
 _EXPORTS = {
     "steady_state": "qjax.sim.analysis",
-    "ConfigError": "qjax.config",
+    "ConfigError": "qjax.errors",
+    "QjaxError": "qjax.errors",
     "load": "qjax.config",
     "stack": "qjax.config",
     "to_params": "qjax.config",
@@ -47,47 +38,18 @@ _EXPORTS = {
     "Vehicle": "qjax.sim.params",
     "Wind": "qjax.sim.params",
     "PlantState": "qjax.sim.plant",
-    "STATUS_NAMES": "qjax.sim.rollout",
-    "Result": "qjax.sim.rollout",
-    "SimConfig": "qjax.sim.rollout",
-    "rollout": "qjax.sim.rollout",
-    "rollout_batch": "qjax.sim.rollout",
-    "rollout_jit": "qjax.sim.rollout",
-    "summarize": "qjax.sim.rollout",
+    "STATUS_NAMES": "qjax.rollout",
+    "Result": "qjax.rollout",
+    "SimConfig": "qjax.rollout",
+    "rollout": "qjax.rollout",
+    "rollout_batch": "qjax.rollout",
+    "rollout_jit": "qjax.rollout",
+    "summarize": "qjax.rollout",
     "load_sweep": ("qjax.study.sampling", "load"),
     "run_sweep": ("qjax.study.sweep", "run"),
 }
 
 __all__ = sorted(_EXPORTS)
-
-# qjax 0.1's flat modules -> their homes (old import paths keep working)
-_MOVED = {
-    **{m: f"qjax.sim.{m}" for m in ("_pytree", "rotations", "params", "plant", "allocation", "reference", "rollout", "analysis")},
-    "controller": "qjax.controllers.adaptive",
-    **{m: f"qjax.study.{m}" for m in ("sampling", "constraints", "sweep", "storage", "stats", "report", "simulate", "figures")},
-}
-
-
-class _MovedModules(importlib.abc.MetaPathFinder, importlib.abc.Loader):
-    """``import qjax.sweep`` returns the module ``qjax.study.sweep`` itself (one module object,
-    so monkeypatching either name patches both)."""
-
-    def find_spec(self, fullname, path=None, target=None):
-        short = fullname.removeprefix("qjax.")
-        if fullname.startswith("qjax.") and short in _MOVED:
-            return importlib.util.spec_from_loader(fullname, self)
-        return None
-
-    def create_module(self, spec):
-        return importlib.import_module(_MOVED[spec.name.removeprefix("qjax.")])
-
-    def exec_module(self, module):
-        pass
-
-
-if not any(isinstance(f, _MovedModules) for f in sys.meta_path):
-    sys.meta_path.append(_MovedModules())
-
 
 def __getattr__(name):
     try:
@@ -96,6 +58,14 @@ def __getattr__(name):
         raise AttributeError(f"module 'qjax' has no attribute {name!r}") from None
     module, attr = target if isinstance(target, tuple) else (target, name)
     return getattr(importlib.import_module(module), attr)
+
+
+def enable_x64() -> None:
+    """Turn on JAX's 64-bit mode for this process (needed by float64 configs). qjax never does
+    this as a side effect of building params; the CLI calls it when a config asks for float64."""
+    import jax
+
+    jax.config.update("jax_enable_x64", True)
 
 
 def use_cpu_devices(n: int | None = None) -> None:
@@ -130,7 +100,7 @@ def use_distributed(coordinator: str | None = None, num_processes: int | None = 
 
     import jax
 
-    from qjax.config import ConfigError
+    from qjax.errors import ConfigError
 
     flags = (coordinator, num_processes, process_id)
     if all(f is None for f in flags):
@@ -156,7 +126,7 @@ def check_distributed(coordinator: str | None, num_processes: int | None, proces
     [1, 65535], a host name that resolves, and 0 <= process id < number of processes."""
     import socket
 
-    from qjax.config import ConfigError
+    from qjax.errors import ConfigError
 
     flags = (coordinator, num_processes, process_id)
     if all(f is None for f in flags):

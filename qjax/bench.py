@@ -19,11 +19,11 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from qjax import config
 from qjax.controllers import CONTROLLERS, family_of
-from qjax.study import sampling, sweep
 from qjax.numpy_twin import Twin
-from qjax.sim.rollout import rollout_batch, summarize
+from qjax.rollout import rollout_batch, summarize
+from qjax.study import batch as batching
+from qjax.study import sampling, sweep
 
 # (sizes, horizon s, NumPy twin horizon s) of `qjax bench`, `--quick` and `--full`
 MODES = {
@@ -51,7 +51,6 @@ def scenarios(names=("all-off", "turbulence", "all-on"), n: int = 4096, horizon:
     """env-steps/s of each scenario at N float32 on all devices, and each one's ratio to
     all-off, measured in one run (the same draws of sweeps/wind_com.toml): every scenario is
     compiled first, then timed over ``rounds`` interleaved rounds in rotated order (median)."""
-    config.set_precision("float32")
     nd = len(jax.devices())
     names = ["all-off", *[x for x in dict.fromkeys(names) if x != "all-off"]]
     preps = {name: prepare(_sweep("float32", horizon).with_config(SCENARIOS[name]), n, nd) for name in names}
@@ -89,7 +88,6 @@ def controllers(names=tuple(CONTROLLERS), n: int = 4096, horizon: float = 2.0, r
     ``rounds`` rounds, each in a rotated order (so that a drift of the machine, or a
     position in the round, hits all of them alike) and the median
     pass counts."""
-    config.set_precision("float32")
     nd = len(jax.devices())
     names = ["adaptive", *[x for x in dict.fromkeys(names) if x != "adaptive"]]
     preps = {name: prepare(_sweep("float32", horizon, name), n, nd) for name in names}
@@ -100,15 +98,14 @@ def segment_overhead(n: int = 4096, horizon: float = 10.0, rounds: int = 5, log=
     """The cost of the progress segments: the same N-rollout batch as one compiled call and as
     the host loop over scan segments of ``qjax sweep`` (both AOT-compiled first), timed in
     ``rounds`` interleaved rounds; medians and their ratio, measured in one run."""
-    from qjax.sim.rollout import rollout_segmented, segments
+    from qjax.rollout import rollout_segmented, segments
 
-    config.set_precision("float32")
     nd = len(jax.devices())
     sw = _sweep("float32", horizon)
     prep = prepare(sw, min(n, sweep.MAX_ROWS_PER_DEVICE * nd), nd)
     batch, cfg = prep["batches"][0], prep["cfg"]
     cache: dict = {}
-    sharding = sweep._sharding(nd)
+    sharding = batching.sharding(nd)
     jax.block_until_ready(rollout_segmented(batch, cfg, compiled=cache, sharding=sharding).status)  # compile + warm
     whole, seg = [], []
     for r in range(rounds):
@@ -135,12 +132,9 @@ def _sweep(dtype: str, horizon: float, controller: str = "adaptive") -> sampling
     return sampling.load(path, over).with_sim(dtype=dtype, trace_every=0)
 
 
-def _batch(sw, n, offset, n_devices):
-    idx = np.arange(n) + offset
-    rows = -(-n // n_devices) * n_devices
-    values, _ = sampling.draw(sw, idx)
-    host = sweep.params_for(sw, values, idx, pad_to=rows)
-    return jax.device_put(host, sweep._sharding(n_devices)), host
+def _bench_batch(sw, n, offset, n_devices):
+    batch, host, _ = batching.on_devices(sw, np.arange(n) + offset, n_devices)
+    return batch, host
 
 
 def prepare(sw, n: int, n_devices: int) -> dict:
@@ -150,13 +144,13 @@ def prepare(sw, n: int, n_devices: int) -> dict:
     cfg = dataclasses.replace(sw.sim_config(), controller=family_of(sw.spec.controllers[0]))
     per_call = min(n, sweep.MAX_ROWS_PER_DEVICE * n_devices) if jax.devices()[0].platform == "cpu" else n
     calls = -(-n // per_call)
-    batch, _ = _batch(sw, per_call, 0, n_devices)
+    batch, _ = _bench_batch(sw, per_call, 0, n_devices)
     t0 = time.perf_counter()
     compiled = rollout_batch.lower(batch, cfg).compile()
     compile_s = time.perf_counter() - t0
     if n * cfg.n_steps <= 20_000_000:  # warm-up for short cases, where first-call costs would show
         jax.block_until_ready(compiled(batch))
-    batches = [_batch(sw, per_call, n + i * per_call, n_devices)[0] for i in range(calls)]  # fresh draws
+    batches = [_bench_batch(sw, per_call, n + i * per_call, n_devices)[0] for i in range(calls)]  # fresh draws
     return {"compiled": compiled, "batches": batches, "cfg": cfg, "per_call": per_call, "calls": calls, "compile_s": compile_s,
             "n": n, "dtype": sw.run.sim.dtype, "devices": n_devices}  # fmt: skip
 
@@ -188,7 +182,7 @@ def measure_numpy(sw, n: int, horizon: float) -> dict:
     values, _ = sampling.draw(sw, np.arange(n))
     cfg = sw.sim_config()
     cfg = type(cfg)(**{**cfg.__dict__, "n_steps": int(round(horizon / cfg.dt))})
-    host = sweep.params_for(sw, values, np.arange(n))
+    host = batching.params_for(sw, values, np.arange(n))
     t0 = time.perf_counter()
     twin = Twin(host, cfg).run()
     run_s = time.perf_counter() - t0
@@ -213,14 +207,15 @@ def run(sizes=(1, 1024, 4096, 16384), horizon: float = 10.0, numpy_horizon: floa
     counts = sorted({1, all_dev})
     results = []
     for dtype in dtypes:
-        config.set_precision(dtype)
+        if dtype == "float64":  # explicitly, at the top layer: the bench measures float64 after float32
+            jax.config.update("jax_enable_x64", True)
         sw = _sweep(dtype, horizon)
         for n in sizes:
             for nd in counts:
                 r = measure(sw, n, nd)
                 results.append(r)
                 log(f"N={n:>6} {dtype} devices={nd}: {r['env_steps_per_s'] / 1e6:7.2f} M env-steps/s (compile {r['compile_s']:.1f} s, run {r['run_s']:.2f} s)")
-    config.set_precision("float64")
+    jax.config.update("jax_enable_x64", True)  # the NumPy twin's comparison runs in float64
     ref = 4096 if 4096 in sizes else max(sizes)
     np_res = measure_numpy(_sweep("float64", horizon), ref, numpy_horizon)
     log(f"NumPy twin N={ref} float64: {np_res['env_steps_per_s'] / 1e6:.2f} M env-steps/s, metrics max rel diff vs JAX {np_res['max_rel_diff_vs_jax']:.1e}")

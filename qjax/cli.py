@@ -9,6 +9,7 @@ from pathlib import Path
 
 import qjax
 import qjax.controllers
+from qjax.errors import ConfigError, PrecisionError, QjaxError
 
 
 def _run(args) -> int:
@@ -20,7 +21,7 @@ def _run(args) -> int:
         overrides.append(f"sim.horizon={args.horizon}")
     spec = config.load(args.config, overrides, args.override or [])
     if spec.sim.trace_every < 1:
-        raise qjax.ConfigError(f"{args.config}: sim.trace_every: qjax run records traces, so it must be >= 1 (got {spec.sim.trace_every})")
+        raise ConfigError(f"{args.config}: sim.trace_every: qjax run records traces, so it must be >= 1 (got {spec.sim.trace_every})")
     storage.check_writable(args.out)  # before the simulation, not after it
     _note(f"simulating {len(spec.sim.controllers)} controllers over {spec.sim.horizon:g} s with traces (each law family compiles first)")
     run = simulate.simulate(spec)
@@ -45,7 +46,7 @@ def _devices(args) -> None:
 
     cores = len(os.sched_getaffinity(0))
     if not 0 <= args.devices <= cores:
-        raise qjax.ConfigError(f"--devices: must be in [0, {cores}] (0: one device per core; this machine has {cores} cores), got {args.devices}")
+        raise ConfigError(f"--devices: must be in [0, {cores}] (0: one device per core; this machine has {cores} cores), got {args.devices}")
     if args.devices != 1:
         qjax.use_cpu_devices(args.devices or None)
 
@@ -93,7 +94,7 @@ def _sweep(args) -> int:
         return _supervise(sys.argv[1:] if args.argv is None else args.argv, args.out, args.sweep)
     cores = len(os.sched_getaffinity(0))
     if not 0 <= args.devices <= cores:
-        raise qjax.ConfigError(f"--devices: must be in [0, {cores}] (0: one device per core; this machine has {cores} cores), got {args.devices}")
+        raise ConfigError(f"--devices: must be in [0, {cores}] (0: one device per core; this machine has {cores} cores), got {args.devices}")
     distributed = qjax.use_distributed(args.coordinator, args.num_processes, args.process_id)
     if not distributed:
         _devices(args)
@@ -101,11 +102,11 @@ def _sweep(args) -> int:
 
     shard = sweep.parse_shard(args.shard) if args.shard is not None else None
     if args.until_half_width is not None and not 0 < args.until_half_width < 0.5:
-        raise qjax.ConfigError(f"--until-half-width: must be in (0, 0.5), got {args.until_half_width}")
+        raise ConfigError(f"--until-half-width: must be in (0, 0.5), got {args.until_half_width}")
     if args.max_n is not None and args.until_half_width is None:
-        raise qjax.ConfigError("--max-n: only with --until-half-width (otherwise use --n)")
+        raise ConfigError("--max-n: only with --until-half-width (otherwise use --n)")
     if args.max_n is not None and args.max_n < 1:
-        raise qjax.ConfigError(f"--max-n: must be >= 1, got {args.max_n}")
+        raise ConfigError(f"--max-n: must be >= 1, got {args.max_n}")
     n = args.max_n if args.max_n is not None else args.n
     over = {"n": n, "seed": args.seed, "horizon": args.horizon}
     if args.chunk_size is not None:
@@ -113,9 +114,8 @@ def _sweep(args) -> int:
     sw = sampling.load(args.sweep, over, args.override or [])
     out = Path(args.out)
     if args.metric is not None and args.until_half_width is None:
-        raise qjax.ConfigError("--metric: only with --until-half-width (the rule then follows that metric's median)")
-    res = sweep.run(sw, out, resume=args.resume, quiet=args.quiet, shard=shard, until_half_width=args.until_half_width, until_metric=args.metric,
-                    sensitivity=not args.no_report)  # fmt: skip
+        raise ConfigError("--metric: only with --until-half-width (the rule then follows that metric's median)")
+    res = sweep.run(sw, out, resume=args.resume, quiet=args.quiet, shard=shard, until_half_width=args.until_half_width, until_metric=args.metric)
     m = res.manifest
     if m.get("sequential"):
         q = m["sequential"]
@@ -165,15 +165,16 @@ def _print_convergence(res, sw) -> None:
 
 
 def _replay(args) -> int:
-    from qjax.sim.rollout import STATUS_NAMES
+    from qjax.rollout import STATUS_NAMES
+    from qjax.study import batch as batching
     from qjax.study import simulate, storage, sweep
 
     sw, man = sweep.from_manifest(args.dir)
     controllers = list(sw.spec.controllers)
-    host = sweep.replay_params(sw, args.sample)
+    host = batching.replay_params(sw, args.sample)
     if args.controller:
         if args.controller not in controllers:
-            raise qjax.ConfigError(f"--controller: {args.controller!r} is not in this sweep; allowed: {', '.join(controllers)}")
+            raise ConfigError(f"--controller: {args.controller!r} is not in this sweep; allowed: {', '.join(controllers)}")
         i = controllers.index(args.controller)
         import jax
 
@@ -221,7 +222,7 @@ def _report(args) -> int:
     from qjax.study import report
 
     if args.worst < 0:
-        raise qjax.ConfigError(f"--worst: must be >= 0 (rollouts listed per controller), got {args.worst}")
+        raise ConfigError(f"--worst: must be >= 0 (rollouts listed per controller), got {args.worst}")
     d = Path(args.dir)
     if not (d / "results.parquet").is_file() and (d / "manifest.json").is_file() and (d / "chunks").is_dir():
         from qjax.study import sweep
@@ -239,10 +240,10 @@ def _plan(args) -> int:
         try:
             return stats.n_for_half_width(args.half_width, p)
         except ValueError as e:
-            raise qjax.ConfigError(str(e)) from None
+            raise ConfigError(str(e)) from None
 
     if args.from_dir and args.p is not None:
-        raise qjax.ConfigError("--p: not with --from (the rates then come from the sweep folder); give one of them")
+        raise ConfigError("--p: not with --from (the rates then come from the sweep folder); give one of them")
     if args.from_dir:
         from qjax.study import report
 
@@ -269,10 +270,10 @@ def _bench(args) -> int:
     sizes, horizon, np_horizon = bench.MODES[mode]
     sizes = tuple(args.sizes) if args.sizes else sizes
     if any(n < 1 for n in sizes):
-        raise qjax.ConfigError(f"--sizes: every batch size must be >= 1, got {list(sizes)}")
+        raise ConfigError(f"--sizes: every batch size must be >= 1, got {list(sizes)}")
     horizon = horizon if args.horizon is None else args.horizon
     if not 0 < horizon <= 600:
-        raise qjax.ConfigError(f"--horizon: must be in (0, 600] s, got {horizon}")
+        raise ConfigError(f"--horizon: must be in (0, 600] s, got {horizon}")
     if args.json:
         from qjax.study import storage
 
@@ -304,6 +305,11 @@ def _worst(args) -> int:
     from qjax.study import worst
 
     r = worst.run(args.sweep, args.out, args.metric, args.budget, args.controller, starts=args.starts, log=_note)
+    out = Path(args.out)
+    if (out / "results.parquet").is_file() and (out / "manifest.json").is_file():  # a sweep folder: its report gets the section
+        from qjax.study import report
+
+        report.build(out)
     mc = r["monte_carlo_same_budget"]
     if r.get("diverged"):
         d = r["diverged"]
@@ -328,7 +334,8 @@ def _stress(args) -> int:
         parts = []
         for q, b in e["boundaries"].items():
             lev = b.get("level")
-            parts.append(f"{float(q):.0%}: {b['note']}" if lev is None or not b.get("inside_range", True) else f"{float(q):.0%} at {lev:.4g} [{b['ci_low']:.4g}, {b['ci_high']:.4g}]")
+            located = lev is not None and b.get("inside_range", True)
+            parts.append(f"{float(q):.0%} at {lev:.4g} [{b['ci_low']:.4g}, {b['ci_high']:.4g}]" if located else f"{float(q):.0%}: {b['note']}")
         print(f"{c:>18}: " + "; ".join(parts))
     print(f"{r['draws']} draws per controller along {r['axis']}; wrote {Path(args.out) / 'stress.json'}")
     return 0
@@ -345,11 +352,7 @@ def _format_option(p) -> None:
                    help="figures: 200 dpi PNGs (default); svg or pdf adds vector copies beside them")  # fmt: skip
 
 
-def build_parser() -> argparse.ArgumentParser:
-    ap = argparse.ArgumentParser(prog="qjax", description="Robustness studies of adaptive quadrotor controllers in JAX.")
-    ap.add_argument("--version", action="version", version=f"qjax {qjax.__version__}")
-    sub = ap.add_subparsers(dest="command", required=True)
-
+def _parser_run(sub) -> None:
     r = _command(sub, "run", "simulate one config with every controller, write figures and summary.json",
                  "Simulate one vehicle with every controller of the config side by side: the paper's Figs. 4-7, "
                  "summary.json (with the predicted steady state) and traces.csv.", _run)  # fmt: skip
@@ -361,6 +364,8 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--no-figures", action="store_true", help="skip the figures")
     _format_option(r)
 
+
+def _parser_sweep(sub) -> None:
     s = _command(sub, "sweep", "Monte-Carlo / grid sweep: results.parquet, manifest.json and the report",
                  "Run a sweep file: every draw with every controller (paired), chunked, sharded over the CPU "
                  "devices, resumable; then the statistical report.", _sweep)  # fmt: skip
@@ -385,6 +390,8 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--quiet", action="store_true", help="no progress output")
     _format_option(s)
 
+
+def _parser_replay(sub) -> None:
     p = _command(sub, "replay", "re-run one rollout of a sweep with full traces and figures",
                  "Re-run draw SAMPLE of a sweep folder exactly (same params, same code) with full traces and "
                  "the run figure set.", _replay)  # fmt: skip
@@ -394,6 +401,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", help="output folder (default: DIR/replay-SAMPLE)")
     _format_option(p)
 
+
+def _parser_tune(sub) -> None:
     t = _command(sub, "tune", "tune the gains with gradients through whole rollouts",
                  "Tune controller gains by gradient descent through whole rollouts (optax), with validation-gated "
                  "early stopping and a held-out before/after report.", _tune)  # fmt: skip
@@ -401,12 +410,16 @@ def build_parser() -> argparse.ArgumentParser:
     t.add_argument("--out", required=True, help="output folder")
     t.add_argument("--devices", type=int, default=0, help="CPU devices to shard the batches over (default: all cores)")
 
+
+def _parser_report(sub) -> None:
     rp = _command(sub, "report", "rebuild DIR/report.html from DIR/results.parquet and DIR/manifest.json",
                   "Rebuild the statistical report of a finished sweep folder (figures, CSV tables, report.html).", _report)  # fmt: skip
     rp.add_argument("dir", help="sweep output folder")
     rp.add_argument("--worst", type=int, default=10, help="worst rollouts listed per controller (default 10)")
     _format_option(rp)
 
+
+def _parser_plan(sub) -> None:
     pl = _command(sub, "plan", "draws needed for a convergence-rate interval of a given half-width",
                   "How many draws per controller give a 95 % interval of a given half-width on a convergence rate.", _plan)  # fmt: skip
     pl.add_argument("--half-width", type=float, required=True, help="95 %% half-width, in [1e-6, 0.5], e.g. 0.01 for +-1 point")
@@ -414,6 +427,8 @@ def build_parser() -> argparse.ArgumentParser:
     pl.add_argument("--sequential", action="store_true", help="also: the median draws at which --until-half-width stops (simulated, checks every 64 draws)")
     pl.add_argument("--from", dest="from_dir", metavar="DIR", help="instead of --p: each controller's rate in a sweep folder, by the sweep's criterion")
 
+
+def _parser_worst(sub) -> None:
     w = _command(sub, "worst", "the worst case inside a sweep's supports, by projected gradient ascent",
                  "Search the draw that maximises a metric within the sweep's supports: Monte-Carlo starts, then projected "
                  "gradient ascent (optax) through whole rollouts; the same budget on plain Monte-Carlo is reported beside it.", _worst)  # fmt: skip
@@ -424,6 +439,8 @@ def build_parser() -> argparse.ArgumentParser:
     w.add_argument("--controller", help="controller of the sweep to attack (default: its first)")
     w.add_argument("--starts", type=int, default=4, help="gradient ascents from the worst Monte-Carlo draws (default 4)")
 
+
+def _parser_stress(sub) -> None:
     st = _command(sub, "stress", "each controller's failure boundary along one axis, with a CI",
                   "Raise one axis of a sweep (the other axes drawn as the sweep draws them) and find, per controller, the "
                   "level where the convergence rate crosses each threshold: probit fit, adaptive levels, delta-method CI.", _stress)  # fmt: skip
@@ -436,6 +453,8 @@ def build_parser() -> argparse.ArgumentParser:
     st.add_argument("--rounds", type=int, default=2, help="rounds that add levels at the boundaries (default 2)")
     st.add_argument("--threshold", type=float, nargs="+", default=[0.5, 0.95], help="convergence rates to locate (default 0.5 0.95)")
 
+
+def _parser_bench(sub) -> None:
     b = _command(sub, "bench", "closed-loop env-steps/s vs N, dtype and devices, and vs the NumPy twin",
                  "Closed-loop throughput (env-steps/s) by batch size, dtype and device count, and the ratios to "
                  "the NumPy twin, all measured in one run. The default finishes in about a minute.", _bench)  # fmt: skip
@@ -451,17 +470,47 @@ def build_parser() -> argparse.ArgumentParser:
     b.add_argument("--segments", action="store_true", help="instead: the cost of qjax sweep's progress segments vs one call (N = 4096, 10 s)")
     b.add_argument("--scenario", nargs="+", choices=("all-off", "turbulence", "all-on"),
                    help="instead: throughput of these scenarios at N = 4096 float32, each against all-off, in one run")  # fmt: skip
+
+
+def build_parser() -> argparse.ArgumentParser:
+    ap = argparse.ArgumentParser(prog="qjax", description="Robustness studies of adaptive quadrotor controllers in JAX.")
+    ap.add_argument("--version", action="version", version=f"qjax {qjax.__version__}")
+    sub = ap.add_subparsers(dest="command", required=True)
+    for add in (_parser_run, _parser_sweep, _parser_replay, _parser_tune, _parser_report, _parser_plan, _parser_worst, _parser_stress, _parser_bench):
+        add(sub)
     return ap
+
+
+def use_compilation_cache() -> None:
+    """JAX's persistent compilation cache for the CLI, under the user's cache folder
+    (``$XDG_CACHE_HOME/qjax/jax``, default ``~/.cache/qjax/jax``): a second run of the same
+    sweep reuses its compiles. ``QJAX_NO_CACHE=1`` turns it off; ``JAX_COMPILATION_CACHE_DIR``
+    already set is left as it is."""
+    import os
+
+    import jax
+
+    if os.environ.get("QJAX_NO_CACHE") == "1" or os.environ.get("JAX_COMPILATION_CACHE_DIR"):
+        return
+    root = os.environ.get("XDG_CACHE_HOME") or os.path.join(os.path.expanduser("~"), ".cache")
+    jax.config.update("jax_compilation_cache_dir", os.path.join(root, "qjax", "jax"))
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", 1.0)
 
 
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     args.argv = argv
+    if argv is None:  # the command line itself (a test or a notebook calling main() keeps its own JAX settings)
+        use_compilation_cache()
     try:
-        return args.func(args)
-    except qjax.ConfigError as e:
+        try:
+            return args.func(args)
+        except PrecisionError:  # a float64 config: 64-bit mode, explicitly, then the command again (nothing ran yet)
+            qjax.enable_x64()
+            return args.func(args)
+    except QjaxError as e:  # every user-facing error: one line, its type's exit code
         print(f"qjax: error: {e}", file=sys.stderr)
-        return 2
+        return e.exit_code
     except KeyboardInterrupt:
         print("qjax: interrupted; finished chunks are kept (use --resume)", file=sys.stderr)
         return 130

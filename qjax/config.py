@@ -8,8 +8,11 @@ validation, so they are checked by the same rules.
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import tomllib
+import types
+import typing
 from pathlib import Path
 from typing import Annotated, Any, Literal
 
@@ -19,13 +22,27 @@ import numpy as np
 from pydantic import AfterValidator, BaseModel, ConfigDict, Field, ValidationError, model_validator
 
 from qjax import controllers
-from qjax.sim.params import (GRAVITY, Actuator, Controller, FullGains, Gains, GeometricGains, Gust, Initial, Noise, Params, Payload, PidGains,
-                             Reference, Sensors, Turbulence, Vehicle, Wind)  # fmt: skip
-from qjax.sim.rollout import SimConfig, n_steps_for
-
-
-class ConfigError(ValueError):
-    """A bad config, sweep or tune file: the message names the key and the allowed values."""
+from qjax.errors import ConfigError, PrecisionError  # noqa: F401  (re-exported: qjax.config.ConfigError)
+from qjax.rollout import SimConfig, n_steps_for
+from qjax.sim.params import (
+    GRAVITY,
+    Actuator,
+    Controller,
+    FullGains,
+    Gains,
+    GeometricGains,
+    Gust,
+    Initial,
+    Noise,
+    Params,
+    Payload,
+    PidGains,
+    Reference,  # fmt: skip
+    Sensors,
+    Turbulence,
+    Vehicle,
+    Wind,
+)
 
 
 def _not_nan(x: float) -> float:
@@ -424,6 +441,55 @@ class RunSpec(_Section):
         )
 
 
+# ----------------------------------------------------------------------------- bounds of swept values
+
+# the spec section behind each params section whose leaves map by name (see to_params)
+SPEC_OF = {
+    "vehicle": VehicleSpec, "wind": WindSpec, "wind.turbulence": TurbulenceSpec, "wind.gust": GustSpec, "controller": ControllerSpec,
+    "controller.gains": GainsSpec, "controller.adaptive_full": FullGainsSpec, "controller.pid": PidSpec, "controller.geometric": GeometricSpec,
+    "reference": ReferenceSpec, "initial": InitialSpec, "payload": PayloadSpec, "sensors": SensorSpec, "actuator": ActuatorSpec,
+}  # fmt: skip
+
+
+def _annotation_bounds(annotation) -> dict:
+    """``{"gt"|"ge"|"lt"|"le": value}`` that every number of an annotation must meet (the bounds
+    shared by all its members: ``Positive | PosVec3`` gives gt 0)."""
+    found = []
+
+    def walk(a, acc):
+        if typing.get_origin(a) is Annotated:
+            acc = dict(acc)
+            for m in a.__metadata__:
+                for meta in getattr(m, "metadata", [m]):
+                    for k in ("gt", "ge", "lt", "le"):
+                        if getattr(meta, k, None) is not None:
+                            acc[k] = getattr(meta, k)
+            walk(typing.get_args(a)[0], acc)
+        elif typing.get_origin(a) in (typing.Union, types.UnionType, tuple, list):
+            for x in typing.get_args(a):
+                if x is not type(None) and x is not Ellipsis:
+                    walk(x, acc)
+        elif a in (float, int):
+            found.append(acc)
+
+    walk(annotation, {})
+    if not found:
+        return {}
+    return {k: v for k, v in found[0].items() if all(f.get(k) == v for f in found)}
+
+
+def swept_bounds(path: str) -> dict:
+    """The bounds a drawn value of params leaf ``path`` must meet, from its spec field's own
+    annotation (the one place they are stated); ``{}`` where the leaf maps to no spec field."""
+    section, _, name = path.rpartition(".")
+    spec = SPEC_OF.get(section)
+    if spec is None or name not in spec.model_fields:
+        return {}
+    info = spec.model_fields[name]
+    top = {k: getattr(m, k) for m in info.metadata for k in ("gt", "ge", "lt", "le") if getattr(m, k, None) is not None}
+    return {**_annotation_bounds(info.annotation), **top}  # pydantic keeps a top-level Annotated's bounds in .metadata
+
+
 # ----------------------------------------------------------------------------- errors
 
 
@@ -558,106 +624,71 @@ def load(path: str | Path, overrides: list[str] | tuple[str, ...] = (), files: l
 # ----------------------------------------------------------------------------- to pytrees
 
 
-def set_precision(dtype: str) -> None:
-    """float64 needs JAX's x64 mode, a process-wide switch; turn it on when asked for."""
+def check_precision(dtype: str) -> None:
+    """float64 needs JAX's x64 mode, a process-wide switch: refused (one line saying how to turn
+    it on) rather than flipped here, so building params never changes the process's JAX."""
     if dtype == "float64" and not jax.config.jax_enable_x64:
-        jax.config.update("jax_enable_x64", True)
+        raise PrecisionError('sim.dtype: "float64" needs JAX\'s 64-bit mode, which is process-wide: call qjax.enable_x64() first '
+                             "(qjax's CLI does when a config asks for float64)")
+
+
+def _vector_fields(section) -> set[str]:
+    """Fields whose spec allows a scalar or one value per axis: broadcast to 3 (from the annotations)."""
+    out = set()
+    for name, info in type(section).model_fields.items():
+        args = [a for a in typing.get_args(info.annotation)]
+        if any(typing.get_origin(a) is tuple for a in args) and any(a in (float, int) or typing.get_origin(a) is Annotated for a in args):
+            out.add(name)
+    return out
+
+
+def _leaves(cls, section, cast, **explicit):
+    """A params dataclass from the same-named fields of a spec section (scalars given per axis
+    broadcast to 3); ``explicit`` holds the fields that are real conversions or derived."""
+    vec = _vector_fields(section) if section is not None else set()
+    values = {}
+    for f in dataclasses.fields(cls):
+        if f.name in explicit:
+            x = explicit[f.name]
+            values[f.name] = x if dataclasses.is_dataclass(x) else cast(x)
+            continue
+        v = getattr(section, f.name)
+        values[f.name] = cast(np.broadcast_to(np.asarray(v, float), (3,)) if f.name in vec else v)
+    return cls(**values)
 
 
 def to_params(spec: RunSpec, controller: str = "adaptive") -> Params:
-    """Params pytree of one rollout (dtype from ``spec.sim.dtype``)."""
-    set_precision(spec.sim.dtype)
+    """Params pytree of one rollout (dtype from ``spec.sim.dtype``). Fields map by name from
+    their spec section; the explicit ones below are conversions (degrees, defaults taken from
+    the vehicle) or derived values."""
+    check_precision(spec.sim.dtype)
     dt = jnp.dtype(spec.sim.dtype)
     a = lambda x: jnp.asarray(np.asarray(x, dtype=np.float64), dtype=dt)  # noqa: E731
-    vec3 = lambda x: a(np.broadcast_to(np.asarray(x, float), (3,)))  # noqa: E731
-    v, w, g, c, r, i = spec.vehicle, spec.wind, spec.gains, spec.controller, spec.reference, spec.initial
-    sig, length = w.turbulence.resolved()
-    noise_std, bias, walk = spec.sensors.arrays()
+    v, w, c, r = spec.vehicle, spec.wind, spec.controller, spec.reference
     try:
         az, axy, acom = CONTROLLERS[controller]
     except KeyError:
         raise ConfigError(f"controller: unknown {controller!r}; allowed: {', '.join(CONTROLLERS)}") from None
+    sig, length = w.turbulence.resolved()
+    noise_std, bias, walk = spec.sensors.arrays()
     return Params(
-        vehicle=Vehicle(
-            mass=a(v.mass),
-            inertia=a(v.inertia_matrix()),
-            arm_length=a(v.arm_length),
-            thrust_coeff=a(v.thrust_coeff),
-            drag_coeff=a(v.drag_coeff),
-            com=a(v.com),
-            max_rotor_speed_sq=a(v.max_rotor_speed_sq),
-            min_rotor_speed_sq=a(v.min_rotor_speed_sq),
+        vehicle=_leaves(Vehicle, v, a, inertia=v.inertia_matrix()),
+        wind=_leaves(Wind, w, a, turbulence=_leaves(Turbulence, w.turbulence, a, sigma=sig, length=length), gust=_leaves(Gust, w.gust, a)),
+        controller=_leaves(
+            Controller, c, a, gains=_leaves(Gains, spec.gains, a), adapt_z=az, adapt_xy=axy, adapt_com=acom,
+            gamma_z0=c.mass_estimate * GRAVITY, max_tilt=math.radians(c.max_tilt_deg),
+            thrust_coeff=c.assumed_thrust_coeff or v.thrust_coeff, drag_coeff=c.assumed_drag_coeff or v.drag_coeff,
+            arm_length=c.assumed_arm_length or v.arm_length, inertia=c.inertia_estimate or np.diag(v.inertia_matrix()),
+            adaptive_full=_leaves(FullGains, spec.adaptive_full, a), pid=_leaves(PidGains, spec.pid, a),
+            geometric=_leaves(GeometricGains, spec.geometric, a, lee_frame=float(spec.geometric.desired_frame == "lee")),
         ),
-        wind=Wind(
-            force=a(w.force),
-            moment=a(w.moment),
-            air_velocity=a(w.air_velocity),
-            drag_linear=a(w.drag_linear),
-            drag_quadratic=a(w.drag_quadratic),
-            step_time=a(w.step_time),
-            step_velocity=a(w.step_velocity),
-            step_ramp=a(w.step_ramp),
-            turbulence=Turbulence(sigma=a(sig), length=a(length), intensity=a(w.turbulence.intensity), speed_floor=a(w.turbulence.speed_floor)),
-            gust=Gust(onset=a(w.gust.onset), length=a(w.gust.length), peak=a(w.gust.peak), direction=a(w.gust.direction)),
-        ),
-        controller=Controller(
-            gains=Gains(
-                lambda_z=a(g.lambda_z),
-                k_pz=a(g.k_pz),
-                k_gamma_z=a(g.k_gamma_z),
-                lambda_xy=a(g.lambda_xy),
-                k_pxy=a(g.k_pxy),
-                k_gamma_xy=a(g.k_gamma_xy),
-                k_p_att=vec3(g.k_p_att),
-                k_v_att=vec3(g.k_v_att),
-                k_rc=a(g.k_rc),
-            ),
-            adapt_z=a(az),
-            adapt_xy=a(axy),
-            adapt_com=a(acom),
-            gamma_z0=a(c.mass_estimate * GRAVITY),
-            gamma_xy0=a(c.gamma_xy0),
-            com0=a(c.com0),
-            max_tilt=a(math.radians(c.max_tilt_deg)),
-            thrust_coeff=a(c.assumed_thrust_coeff or v.thrust_coeff),
-            drag_coeff=a(c.assumed_drag_coeff or v.drag_coeff),
-            arm_length=a(c.assumed_arm_length or v.arm_length),
-            inertia=a(c.inertia_estimate or np.diag(v.inertia_matrix())),
-            adaptive_full=FullGains(k_mass_z=a(spec.adaptive_full.k_mass_z), k_mass_xy=a(spec.adaptive_full.k_mass_xy)),
-            pid=PidGains(k_p=vec3(spec.pid.k_p), k_d=vec3(spec.pid.k_d), k_i=vec3(spec.pid.k_i), i_max=vec3(spec.pid.i_max)),
-            geometric=GeometricGains(**{k: vec3(getattr(spec.geometric, k)) for k in ("k_x", "k_v", "k_i", "i_max", "k_r", "k_w")},
-                                     lee_frame=a(float(spec.geometric.desired_frame == "lee"))),  # fmt: skip
-        ),
-        reference=Reference(
-            position=a(r.position),
-            yaw=a(math.radians(r.yaw_deg)),
-            start_position=a(r.start_position),
-            start_yaw=a(math.radians(r.start_yaw_deg)),
-            duration=a(r.duration),
-            centre=a(r.centre),
-            radius=a(r.radius),
-            period=a(r.period),
-            climb_rate=a(r.climb_rate),
-            shape=a(r.shape),
-            waypoints=a(r.waypoints),
-            segment_time=a(r.segment_time),
-        ),
-        initial=Initial(
-            position=a(i.position),
-            euler=a(np.radians(i.euler_deg)),
-            velocity=a(i.velocity),
-            omega=a(i.omega),
-        ),
-        payload=Payload(mass=a(spec.payload.mass), position=a(spec.payload.position), time=a(spec.payload.time)),
-        sensors=Sensors(noise_std=a(noise_std), bias=a(bias), bias_walk=a(walk), delay_steps=a(spec.sensors.delay_steps)),
-        actuator=Actuator(
-            tau_m=a(spec.actuator.tau_m or 0.02),
-            effectiveness=a(spec.actuator.effectiveness),
-            fault_time=a(spec.actuator.fault_time),
-            delay_steps=a(spec.actuator.delay_steps),
-        ),
+        reference=_leaves(Reference, r, a, yaw=math.radians(r.yaw_deg), start_yaw=math.radians(r.start_yaw_deg)),
+        initial=_leaves(Initial, spec.initial, a, euler=np.radians(spec.initial.euler_deg)),
+        payload=_leaves(Payload, spec.payload, a),
+        sensors=_leaves(Sensors, spec.sensors, a, noise_std=noise_std, bias=bias, bias_walk=walk),
+        actuator=_leaves(Actuator, spec.actuator, a, tau_m=spec.actuator.tau_m or 0.02),
         noise=Noise(seed=jnp.asarray(spec.sim.seed, jnp.uint32), sample=jnp.asarray(spec.sim.noise_sample, jnp.uint32)),
-    )
+    )  # fmt: skip
 
 
 def stack(params: list[Params]) -> Params:

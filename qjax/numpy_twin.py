@@ -11,8 +11,8 @@ from __future__ import annotations
 
 import numpy as np
 
+from qjax.rollout import SimConfig
 from qjax.sim.params import GRAVITY, Params
-from qjax.sim.rollout import SimConfig
 
 
 def _quat_to_rot(q):

@@ -38,12 +38,14 @@ import jax.numpy as jnp
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, ValidationError
 
-from qjax import config
-from qjax.study import constraints, sampling, storage, sweep
-from qjax.config import ConfigError, NonNegative, Positive, format_validation_error
-from qjax.sim.params import Params
+from qjax import config, xla
+from qjax.config import NonNegative, Positive, format_validation_error
 from qjax.controllers import family_of
-from qjax.sim.rollout import SimConfig, rollout
+from qjax.errors import ConfigError
+from qjax.rollout import SimConfig, rollout
+from qjax.sim.params import Params
+from qjax.study import batch as batching
+from qjax.study import constraints, sampling, storage, sweep
 
 GAINS = ("lambda_z", "k_pz", "k_gamma_z", "lambda_xy", "k_pxy", "k_gamma_xy", "k_p_att", "k_v_att", "k_rc")
 # the tunable gains of each controller and the Params section (of `controller`) holding them
@@ -181,10 +183,10 @@ def _draw_batch(sw: sampling.Sweep, n: int, seed: int) -> Params:
     s = sampling.Sweep(sw.spec.model_copy(update={"n": n, "seed": seed}), sw.run, sw.source, sw.text)
     idx = np.arange(s.n_samples)
     values, _ = sampling.draw(s, idx)
-    host = sweep.params_for(s, values, idx, rejected=constraints.invalid(s, values, idx.size)[0])
+    host = batching.params_for(s, values, idx, rejected=constraints.invalid(s, values, idx.size)[0])
     n_dev = len(jax.devices())
     if n_dev > 1 and n % n_dev == 0:
-        return jax.device_put(host, sweep._sharding(n_dev))
+        return jax.device_put(host, batching.sharding(n_dev))
     return jax.tree.map(jnp.asarray, host)
 
 
@@ -243,8 +245,8 @@ def optimize(pb: Problem, log=print) -> dict:
 
     spec = pb.spec
     opt = optax.chain(optax.clip_by_global_norm(spec.clip_norm), optax.inject_hyperparams(optax.adam)(learning_rate=spec.learning_rate))
-    value_and_grad = jax.jit(jax.value_and_grad(batch_loss), static_argnums=(2, 3))
-    val_eval = jax.jit(evaluate, static_argnums=(2, 3))
+    value_and_grad = xla.jit(jax.value_and_grad(batch_loss), static_argnums=(2, 3))
+    val_eval = xla.jit(evaluate, static_argnums=(2, 3))
 
     theta, state = pb.theta0, opt.init(pb.theta0)
     t0 = time.perf_counter()
@@ -344,7 +346,7 @@ def write_gains_toml(gains: dict, path: Path, family: str = "adaptive") -> None:
 
 def loss_of_gains(pb: Problem, gains: dict, batch: Params) -> float:
     theta = {k: jnp.log(jnp.asarray(v, batch.controller.gamma_z0.dtype)) for k, v in gains.items()}
-    return float(jax.jit(batch_loss, static_argnums=(2, 3))(theta, batch, pb.cfg, pb.spec.loss))
+    return float(xla.jit(batch_loss, static_argnums=(2, 3))(theta, batch, pb.cfg, pb.spec.loss))
 
 
 # ----------------------------------------------------------------------------- CLI job
@@ -398,7 +400,7 @@ def compare(pb: Problem, gains_after: dict, out: Path) -> dict:
             for section, table in gains_tables(gains, family_of(spec.controller)).items():
                 raw[section] = {**raw[section], **table}
             sw = sampling.Sweep(sw.spec, config.validate(raw), sw.source, sw.text)
-        res = sweep.run(sw, out / name, quiet=True, sensitivity=False)
+        res = sweep.run(sw, out / name, quiet=True)
         tables.append(res.table.assign(controller=name))
         manifest = manifest or res.manifest
     out.mkdir(parents=True, exist_ok=True)
@@ -466,8 +468,8 @@ def bench_grad(n: int = 256, horizon: float = 20.0, checkpoint_every: int = 25, 
     spec = TuneSpec(sweep=base, horizon=horizon, n_train=n, n_val=1, checkpoint_every=checkpoint_every)
     pb = problem(spec, dtype="float32")
     args = (pb.theta0, pb.train)
-    fwd = jax.jit(batch_loss, static_argnums=(2, 3)).lower(*args, pb.cfg, spec.loss).compile()
-    vg = jax.jit(jax.value_and_grad(batch_loss), static_argnums=(2, 3)).lower(*args, pb.cfg, spec.loss).compile()
+    fwd = xla.jit(batch_loss, static_argnums=(2, 3)).lower(*args, pb.cfg, spec.loss).compile()
+    vg = xla.jit(jax.value_and_grad(batch_loss), static_argnums=(2, 3)).lower(*args, pb.cfg, spec.loss).compile()
     out = {"n": n, "horizon_s": horizon, "checkpoint_every": checkpoint_every}
     for name, f in (("forward", fwd), ("value_and_grad", vg)):
         jax.block_until_ready(f(*args))
@@ -479,7 +481,7 @@ def bench_grad(n: int = 256, horizon: float = 20.0, checkpoint_every: int = 25, 
     out["grad_over_forward"] = out["value_and_grad_s"] / out["forward_s"]
     # the same gradient without checkpointing: compiled (not run) for XLA's memory estimate
     plain_cfg = dataclasses.replace(pb.cfg, checkpoint_every=0)
-    plain = jax.jit(jax.value_and_grad(batch_loss), static_argnums=(2, 3)).lower(*args, plain_cfg, spec.loss).compile()
+    plain = xla.jit(jax.value_and_grad(batch_loss), static_argnums=(2, 3)).lower(*args, plain_cfg, spec.loss).compile()
     mem = plain.memory_analysis()
     out["value_and_grad_unchecked_temp_mb"] = getattr(mem, "temp_size_in_bytes", 0) / 2**20 if mem is not None else None
     log(f"grad N={n}, {horizon:g} s: forward {out['forward_s']:.2f} s, value_and_grad {out['value_and_grad_s']:.2f} s "

@@ -1,10 +1,24 @@
-"""Tests run with JAX's x64 mode on, so float64 reference runs are possible; float32 runs are
-built explicitly (config sim.dtype) and must stay float32 end to end."""
+"""The suite's set-up, explicit and in one place:
+
+* JAX's x64 mode is on in this process, so float64 reference runs are possible; float32 runs
+  are built explicitly (config sim.dtype) and must stay float32 end to end. The production
+  default (float32 with x64 off) runs in subprocesses (tests/test_house.py, tests/test_paper.py).
+* JAX's persistent compilation cache is on, in a folder shared by this process and the
+  subprocesses it starts, so re-runs and subprocess tests reuse compiles.
+* Tests marked ``slow`` (long horizons, subprocesses, the browser, large budgets) form the
+  second tier: ``python3 -m pytest`` runs the fast tier, ``python3 -m pytest -m slow`` the rest.
+"""
+
+import os
+import tempfile
 
 import jax
 import pytest
 
+CACHE = os.environ.setdefault("JAX_COMPILATION_CACHE_DIR", os.path.join(tempfile.gettempdir(), "qjax-test-jax-cache"))
 jax.config.update("jax_enable_x64", True)
+jax.config.update("jax_compilation_cache_dir", CACHE)
+jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.5)
 
 from qjax import config  # noqa: E402
 
@@ -18,3 +32,32 @@ def paper_spec():
 
 def spec_with(*overrides, path=PAPER):
     return config.load(path, list(overrides))
+
+
+# The second tier, by test function (every parametrization of it): each takes more than about
+# 5 s here (measured with --durations), or starts subprocesses, or opens the browser.
+SLOW = {
+    "test_worst_finds_the_baseline_offsets_analytic_maximum_with_less_budget_than_monte_carlo", "test_two_processes_equal_one_and_a_killed_peer_loses_no_chunk",
+    "test_batch_gradient_is_mean_of_sample_gradients", "test_any_controller_tunes_its_own_gains_and_they_round_trip",
+    "test_three_concurrent_shards_then_merge_equal_an_unsharded_run", "test_tuning_lowers_validation_loss_and_gains_round_trip",
+    "test_every_controller_tracks_the_circle_as_its_linearised_loop_predicts", "test_checkpointed_and_plain_gradients_agree",
+    "test_gradients_flow_through_a_stochastic_rollout_with_the_key_fixed", "test_qjax_run_end_to_end",
+    "test_stochastic_sweeps_do_not_depend_on_chunks_and_replay_exactly", "test_static_dispatch_keeps_rows_in_order_and_families_apart",
+    "test_adaptive_full_learns_the_mass_on_a_tracking_trajectory_not_in_a_hover", "test_report_has_every_figure_and_table",
+    "test_pid_removes_a_constant_wind_offset_and_leaves_an_attitude_error_for_a_com_offset", "test_run_inputs",
+    "test_final_window_metrics_equal_those_of_the_full_trace", "test_bench_runs_and_its_twin_agrees", "test_gradient_matches_central_finite_differences",
+    "test_two_devices_equal_one", "test_a_sensor_period_holds_each_measurement_for_its_periods", "test_zero_terms_are_skipped_and_change_nothing",
+    "test_at_zero_error_the_feedforward_wrench_is_commanded_exactly", "test_worst_reports_a_diverged_rollout_first",
+    "test_until_half_width_stops_early_and_says_so", "test_payload_changes_mass_and_com_at_its_step_and_keeps_momentum",
+    "test_gradient_sensitivity_agrees_with_central_finite_differences", "test_batch_equals_single_rollouts",
+    "test_measurement_and_command_latency_share_the_loops_stability_boundary", "test_the_exact_clip_gradient_matches_central_differences_while_rotors_clip",
+    "test_the_geometric_law_with_lees_frame_is_rotorpys_se3_control", "test_importing_qjax_changes_neither_the_environment_nor_jax",
+    "test_the_production_default_matches_the_golden_values_and_the_suites_sweep", "test_the_docs_python_examples_run",
+    "test_no_report_skips_the_gradient_sensitivity_and_the_manifest_times_every_phase", "test_a_second_process_on_the_same_folder_gets_the_holders_pid",
+}  # fmt: skip
+
+
+def pytest_collection_modifyitems(config, items):
+    for item in items:
+        if item.originalname in SLOW or item.name in SLOW:
+            item.add_marker(pytest.mark.slow)

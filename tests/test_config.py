@@ -1,11 +1,10 @@
 """Bad configs fail with one line that names the key and the allowed range."""
 
 import pytest
+from conftest import PAPER
 
 from qjax import config
 from qjax.config import ConfigError
-
-from conftest import PAPER
 
 
 @pytest.mark.parametrize(

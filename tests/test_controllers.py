@@ -7,16 +7,15 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from conftest import PAPER
 
 from qjax import config, controllers
 from qjax.config import ConfigError
 from qjax.controllers.common import Measured
+from qjax.rollout import rollout_mixed, summarize
 from qjax.sim import analysis, reference
 from qjax.sim.params import GRAVITY
-from qjax.sim.rollout import rollout_mixed, summarize
 from qjax.sim.rotations import M3, V3, attitude
-
-from conftest import PAPER
 
 NAMES = list(controllers.CONTROLLERS)
 NOMINAL = ["sim.dtype='float64'", "wind.force=[0,0,0]", "vehicle.com=[0,0,0]", "controller.mass_estimate=1.5", "sim.trace_every=0"]

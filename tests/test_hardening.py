@@ -15,9 +15,9 @@ import numpy as np
 import pandas as pd
 import pytest
 
-from qjax import report, sampling, stats, storage, sweep
 from qjax.cli import main
 from qjax.config import ConfigError
+from qjax.study import report, sampling, stats, storage, sweep
 
 BASE = os.path.abspath("configs/paper.toml")
 SWEEP = """
@@ -153,7 +153,7 @@ def test_a_second_process_on_the_same_folder_gets_the_holders_pid(done, tmp_path
     out = tmp_path / "locked"
     out.mkdir()
     with storage.FolderLock(out):
-        with pytest.raises(ConfigError, match=rf"in use by another qjax process \(PID {os.getpid()}\)"):
+        with pytest.raises(storage.FolderBusy, match=rf"in use by another qjax process \(PID {os.getpid()}\)"):
             sweep.run(sampling.load(path), out, quiet=True)
         proc = subprocess.run([sys.executable, "-m", "qjax.cli", "sweep", str(path), "--out", str(out)], capture_output=True, text=True, timeout=120)
         assert proc.returncode == 2 and f"PID {os.getpid()}" in proc.stderr and "Traceback" not in proc.stderr

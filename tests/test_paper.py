@@ -3,12 +3,12 @@
 import jax
 import numpy as np
 import pytest
-
-from qjax import analysis, config
-from qjax.params import GRAVITY
-from qjax.rollout import OK, NOT_SETTLED, rollout_batch, summarize
-
 from conftest import spec_with
+
+from qjax import config
+from qjax.rollout import NOT_SETTLED, OK, rollout_batch, summarize
+from qjax.sim import analysis
+from qjax.sim.params import GRAVITY
 
 
 @pytest.mark.parametrize("dtype", ["float32", "float64"])

@@ -4,15 +4,14 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from conftest import spec_with
 from scipy.integrate import solve_ivp
 
-from qjax import allocation, config, plant, rotations
-from qjax.sim import exact
-from qjax.params import GRAVITY
-from qjax.plant import PlantState
-from qjax.rotations import V3
-
-from conftest import spec_with
+from qjax import config
+from qjax.sim import allocation, exact, plant, rotations
+from qjax.sim.params import GRAVITY
+from qjax.sim.plant import PlantState
+from qjax.sim.rotations import V3
 
 
 def body_and_wind(com=(0.05, -0.02, 0.01), wind=(0.5, 0.6, -0.2), inertia=None):
@@ -48,8 +47,19 @@ def test_allocation_inverse_is_exact(kind):
         np.testing.assert_allclose(inv @ bv, np.eye(4), atol=1e-12)
 
 
-def test_paper_printed_inverse_is_not_the_inverse():
-    # eq. (7)'s printed B_v^-1 with eq. (6)'s printed B_v: the product is not I for r_C != 0
+def test_the_allocations_invert_their_matrices_where_the_printed_inverse_does_not():
+    """qjax's closed-form allocations (``exact`` and ``paper``) are the inverses of their B_v(r):
+    against numpy's solve on random offsets, gains and wrenches. Eq. (7)'s printed B_v^-1 is not
+    the inverse of eq. (6)'s printed B_v for r_C != 0 (the erratum the closed forms replace)."""
+    rng = np.random.default_rng(3)
+    for kind in ("exact", "paper"):
+        for _ in range(20):
+            rx, ry = rng.uniform(-0.08, 0.08, 2)
+            b, d, l = rng.uniform(0.5, 2.0), rng.uniform(0.05, 1.5), rng.uniform(0.1, 0.4)
+            w = rng.normal(0, 3, 4) + np.array([15.0, 0, 0, 0])
+            got = np.asarray(allocation.allocate(kind, *w, rx, ry, b, d, l), float)
+            want = np.linalg.solve(np.asarray(allocation.matrix(kind, rx, ry, b, d, l), float), w)
+            np.testing.assert_allclose(got, want, rtol=1e-10, atol=1e-10)
     b = d = 1.0
     l, rx, ry = 0.3, 0.05, 0.02
     bv = np.array([[b, b, b, b], [0, b * (l + ry), 0, -b * (l - ry)], [b * (l + rx), 0, -b * (l - rx), 0], [-d, d, -d, d]])

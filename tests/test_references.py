@@ -6,13 +6,12 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from conftest import PAPER
 
 from qjax import config
 from qjax.config import ConfigError
 from qjax.sim import reference
 from qjax.sim.params import GRAVITY
-
-from conftest import PAPER
 
 SETS = ["sim.dtype='float64'", "reference.centre=[0.5, -0.2, 1.0]", "reference.radius=1.3", "reference.period=4.0",
         "reference.climb_rate=0.2", "reference.waypoints=[[0,0,0],[1,0,1],[1,2,1],[0,1,2]]", "reference.segment_time=2.0"]  # fmt: skip
@@ -50,20 +49,25 @@ def test_shapes_and_the_tangent_yaw():
 
 
 @pytest.mark.parametrize("kind", ["circle", "figure8", "waypoints"])
-def test_flatness_thrust_and_attitude_reproduce_the_acceleration(kind):
-    """From (p, dp, ddp, psi): thrust f = m (ddp + g e_z), body z = f / |f|, R from z and psi;
-    then R e_z |f| / m - g e_z must give back ddp."""
+def test_the_laws_desired_frames_reproduce_the_acceleration_and_the_yaw(kind):
+    """At zero error the laws command the reference force f = m (p'' + g e_z) along the desired
+    frame's b3: qjax's frames (``yaw_frame``, the default; ``lee_frame``) give back p'' from
+    R e_z |f| / m - g e_z, and the default's ZYX yaw is exactly psi_d (Lee's only to O(tilt^2))."""
+    from qjax.controllers.common import lee_frame, yaw_frame
+    from qjax.sim.rotations import V3, attitude
+
     p = config.to_params(config.load(PAPER, SETS)).reference
     m = 1.5
     for t in (0.5, 2.5):
         r = reference.evaluate(kind, p, jnp.asarray(t), yaw_mode="tangent")
         acc = np.asarray(r.acceleration.array())
         f = m * (acc + np.array([0, 0, GRAVITY]))
-        zb = f / np.linalg.norm(f)
-        xc = np.array([np.cos(float(r.yaw)), np.sin(float(r.yaw)), 0.0])
-        yb = np.cross(zb, xc) / np.linalg.norm(np.cross(zb, xc))
-        rot = np.stack([np.cross(yb, zb), yb, zb], axis=1)
-        np.testing.assert_allclose(rot @ np.array([0, 0, np.linalg.norm(f)]) / m - np.array([0, 0, GRAVITY]), acc, atol=1e-12)
+        for frame in (yaw_frame, lee_frame):
+            rot = frame(V3.of(jnp.asarray(f)), r.yaw)
+            rz = np.array([float(rot.r0.z), float(rot.r1.z), float(rot.r2.z)])
+            np.testing.assert_allclose(rz * np.linalg.norm(f) / m - np.array([0, 0, GRAVITY]), acc, atol=1e-12)
+        yaw = float(attitude(yaw_frame(V3.of(jnp.asarray(f)), r.yaw)).psi)
+        assert abs(np.angle(np.exp(1j * (yaw - float(r.yaw))))) < 1e-12
 
 
 @pytest.mark.parametrize(

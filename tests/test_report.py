@@ -10,8 +10,8 @@ import subprocess
 import numpy as np
 import pytest
 
-from qjax import report, stats
 from qjax.cli import main
+from qjax.study import report, stats
 
 
 def test_wilson_matches_published_values():

@@ -5,11 +5,10 @@ import dataclasses
 import jax
 import jax.numpy as jnp
 import numpy as np
+from conftest import spec_with
 
 from qjax import config
 from qjax.rollout import DIVERGED, NON_FINITE, NOT_SETTLED, initial_carry, model, rollout, rollout_batch, step
-
-from conftest import spec_with
 
 
 def _batch(spec, n=4, seed=0):

@@ -65,17 +65,23 @@ def test_the_sequential_rule_covers_at_its_stop():
     runs, batch, h, max_n = 2000, 64, 0.03, 20_000
     floor = 0.95 - 3 * np.sqrt(0.95 * 0.05 / runs)
     for p in (0.5, 0.9, 0.98):
-        k = np.zeros(runs)
-        n = np.zeros(runs)
-        active = np.ones(runs, bool)
-        while active.any():
-            k[active] += rng.binomial(batch, p, active.sum())
-            n[active] += batch
-            done = (stats.cs_half_width(k, n) <= h) | (n >= max_n)
-            active &= ~done
+        k, n = stats.sequential_runs(h, p, batch, runs, max_n, rng)  # the rule qjax plan --sequential simulates
         lo, hi = stats.confidence_sequence(k, n)
         assert np.mean((lo <= p) & (p <= hi)) >= floor, p
         assert np.all(n < max_n)  # every run stopped by the rule
+
+
+def test_sequential_stop_n_is_the_rules_stopping_point():
+    """At p = 1 (and 0) every run sees k = n: the rule stops at the first multiple of the batch
+    where the confidence sequence's half-width is <= H, found here by a direct search; at p = 1/2
+    (the widest band) the median stop comes later, and a narrower H stops later still."""
+    for h in (0.05, 0.02):
+        first = next(m * 64 for m in range(1, 10_000) if stats.cs_half_width(m * 64, m * 64) <= h)
+        assert stats.sequential_stop_n(h, 1.0, runs=50) == first
+        assert stats.sequential_stop_n(h, 0.0, runs=50) == next(m * 64 for m in range(1, 10_000) if stats.cs_half_width(0, m * 64) <= h)
+        half = stats.sequential_stop_n(h, 0.5, runs=200)
+        assert half > first and half % 64 == 0
+    assert stats.sequential_stop_n(0.02, 0.5, runs=200) > stats.sequential_stop_n(0.05, 0.5, runs=200)
 
 
 def test_until_half_width_stops_early_and_says_so(tmp_path):
@@ -90,7 +96,7 @@ def test_until_half_width_stops_early_and_says_so(tmp_path):
 
 def test_progress_moves_within_one_chunk(tmp_path, monkeypatch):
     calls = []
-    monkeypatch.setattr(sweep._Progress, "within", lambda self, rows, chunk, n: calls.append((rows, chunk)))
+    monkeypatch.setattr(sweep.Progress, "within", lambda self, rows, chunk, n: calls.append((rows, chunk)))
     text = SWEEP.replace("chunk_size = 2", "chunk_size = 12").replace("horizon = 1.0", "horizon = 4.0")
     text = text.replace('controllers = ["adaptive", "pid"]', 'controllers = ["adaptive"]').replace("keep_traces = 2", "keep_traces = 0")
     sweep.run(sampling.load(_file(tmp_path, text)), tmp_path / "p", quiet=True)

@@ -9,15 +9,15 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from conftest import PAPER
 
 from qjax import config
 from qjax.config import ConfigError
+from qjax.rollout import rollout_batch, rollout_jit
 from qjax.sim import exact, plant, scenarios
-from qjax.sim.rollout import rollout_batch, rollout_jit
 from qjax.sim.rotations import V3
+from qjax.study import batch as batching
 from qjax.study import sampling, sweep
-
-from conftest import PAPER
 
 HERE = os.path.dirname(__file__)
 
@@ -295,7 +295,7 @@ def test_payload_changes_mass_and_com_at_its_step_and_keeps_momentum():
 
 
 def test_sensor_noise_has_the_asked_statistics_and_independent_keys():
-    from qjax.sim import rollout as ro
+    from qjax import rollout as ro
 
     spec = config.load(PAPER, ["sim.dtype='float64'", "sensors.noise_std=[0.01, [0.02, 0.03, 0.04], 0.5, 1.0]", "sensors.bias=[0.1, 0, 0, 0]"])
     cfg = spec.sim_config()
@@ -322,7 +322,7 @@ def test_sensor_noise_has_the_asked_statistics_and_independent_keys():
 def test_a_sensor_period_holds_each_measurement_for_its_periods():
     """sensors.period = 3: the controller sees sample k at steps k, k + 1, k + 2 (zero-order
     hold); with period 1 nothing is held and no measurement is carried."""
-    from qjax.sim import rollout as ro
+    from qjax import rollout as ro
 
     spec = config.load(PAPER, ["sim.dtype='float64'", "sensors.noise_std=[0.01, 0.01, 0.1, 0.1]", "sensors.period=3"])
     cfg, p = spec.sim_config(), config.to_params(spec)
@@ -399,7 +399,7 @@ def test_stochastic_sweeps_do_not_depend_on_chunks_and_replay_exactly(tmp_path):
             assert row["final_position_error_m"] == table.loc[c, "final_position_error_m"], (s, c)
             assert row["ise_position"] == table.loc[c, "ise_position"], (s, c)
     # a plain rollout_batch of the replayed params (another program) agrees to rounding
-    host = sweep.replay_params(sw, 2)
+    host = batching.replay_params(sw, 2)
     res = jax.device_get(rollout_batch(jax.tree.map(jnp.asarray, host), sw.sim_config()))
     row = a[a["sample"] == 2]
     np.testing.assert_allclose(np.asarray(res.final_position_error, float), row.final_position_error_m.to_numpy(), rtol=1e-5)
@@ -408,7 +408,8 @@ def test_stochastic_sweeps_do_not_depend_on_chunks_and_replay_exactly(tmp_path):
 def test_gradients_flow_through_a_stochastic_rollout_with_the_key_fixed():
     import dataclasses
 
-    spec = config.load(PAPER, ["sim.dtype='float64'", "sim.trace_every=0", "sim.horizon=0.5", "reference.kind='min_jerk'", "wind.turbulence.level='severe'", "sensors.noise_std=[0.002, 0.01, 0.1, 0.2]"])
+    spec = config.load(PAPER, ["sim.dtype='float64'", "sim.trace_every=0", "sim.horizon=0.5", "reference.kind='min_jerk'", "wind.turbulence.level='severe'",
+                               "sensors.noise_std=[0.002, 0.01, 0.1, 0.2]"])  # fmt: skip
     cfg = spec.sim_config()
     p = config.to_params(spec)
 
@@ -457,7 +458,7 @@ def test_bad_scenario_values_name_the_key(override, needle):
 
 def test_final_window_metrics_equal_those_of_the_full_trace():
     sets = ["sim.dtype='float64'", "sim.horizon=0.5", "sim.final_window=0.2", "wind.turbulence.level='light'"]
-    from qjax.sim.rollout import summarize
+    from qjax.rollout import summarize
 
     spec = config.load(PAPER, sets + ["sim.trace_every=1"])
     cfg = spec.sim_config()

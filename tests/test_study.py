@@ -136,12 +136,12 @@ spread = 0.1
 """
     sw = sampling.load(_sweep(tmp_path, body))
     df = sensitivity.gradient(sw, "adaptive", 3, "ise", checkpoint_every=0)
-    from qjax.sim.rollout import rollout
-    from qjax.study import sweep as sweep_mod
+    from qjax.rollout import rollout
+    from qjax.study import batch as batching
 
     idx = np.arange(3)
     values, _ = sampling.draw(sw, idx)
-    batch = jax.tree.map(jnp.asarray, sweep_mod.params_for(sw, values, idx))
+    batch = jax.tree.map(jnp.asarray, batching.params_for(sw, values, idx))
     cfg = sw.sim_config()
     f = jax.jit(lambda b: jax.vmap(rollout, in_axes=(0, None))(b, cfg).metrics.ise_position)
     h = 1e-6
@@ -158,7 +158,7 @@ spread = 0.1
     every = sampling.draw(sw, np.arange(sw.n_samples))[0]
     for path, kind, name in (("wind.force", "magnitude", "wind.force.magnitude"), ("wind.force", "direction", "wind.force.direction_deg"),
                              ("vehicle.mass", None, "vehicle.mass")):  # fmt: skip
-        grads = [np.asarray(f(worst._insert(batch, {path: jnp.asarray(moved(values[path], kind, d))}))) for d in (h, -h)]
+        grads = [np.asarray(f(batching.insert(batch, {path: jnp.asarray(moved(values[path], kind, d))}))) for d in (h, -h)]
         fd = (grads[0] - grads[1]) / (2 * h)
         w = np.asarray(every[path], float).reshape(3, -1)
         spread = (w[:, 0] if kind is None else np.hypot(w[:, 0], w[:, 1]) if kind == "magnitude" else np.degrees(np.arctan2(w[:, 1], w[:, 0]))).std()

@@ -12,10 +12,12 @@ import numpy as np
 import pandas as pd
 import pytest
 
-from qjax import config, sampling, sweep
+from qjax import config
 from qjax.config import ConfigError
 from qjax.numpy_twin import Twin
 from qjax.rollout import rollout_batch, rollout_jit, summarize
+from qjax.study import batch as batching
+from qjax.study import sampling, sweep
 
 BASE = os.path.abspath("configs/paper.toml")
 
@@ -131,7 +133,7 @@ def test_sweep_rows_equal_single_rollouts_and_chunking_does_not_matter(tmp_path)
     # rows equal the same rollouts run one by one
     values, _ = sampling.draw(sw, np.array([3]))
     cfg = sw.sim_config()
-    host = sweep.params_for(sw, values, np.array([3]))
+    host = batching.params_for(sw, values, np.array([3]))
     for i, ctrl in enumerate(("adaptive", "non_adaptive")):
         one = jax.device_get(summarize(rollout_jit(jax.tree.map(lambda x: jnp.asarray(x[i]), host), cfg), cfg))
         row = a[(a["sample"] == 3) & (a.controller == ctrl)].iloc[0]
@@ -190,7 +192,8 @@ def test_interrupt_and_resume_lose_and_duplicate_nothing(tmp_path):
 def test_two_devices_equal_one(tmp_path):
     path = write_sweep(tmp_path, tiny("chunk_size = 3"))
     one = sweep.run(sampling.load(path), quiet=True).table
-    code = f"import qjax; qjax.use_cpu_devices(2); import jax; assert len(jax.devices()) == 2; from qjax import sampling, sweep; sweep.run(sampling.load({str(path)!r}), {str(tmp_path / 'two')!r}, quiet=True)"
+    code = (f"import qjax; qjax.use_cpu_devices(2); import jax; assert len(jax.devices()) == 2; from qjax.study import sampling, sweep; "
+            f"sweep.run(sampling.load({str(path)!r}), {str(tmp_path / 'two')!r}, quiet=True)")
     subprocess.run([sys.executable, "-c", code], check=True, timeout=300, env={**os.environ, "JAX_PLATFORMS": "cpu"})
     two = pd.read_parquet(tmp_path / "two" / "results.parquet")
     assert json.loads((tmp_path / "two" / "manifest.json").read_text())["devices"] == ["cpu:0", "cpu:1"]
@@ -199,7 +202,8 @@ def test_two_devices_equal_one(tmp_path):
 
 @pytest.mark.parametrize("plant_model, alloc", [("physical", "exact"), ("paper", "paper")])
 def test_numpy_twin_matches_jax(plant_model, alloc):
-    spec = config.load(BASE, ["sim.horizon=1.5", "sim.trace_every=0", "sim.dtype='float64'", f"sim.plant='{plant_model}'", f"sim.allocation='{alloc}'", "vehicle.com=[0.03, -0.02, 0.01]"])
+    spec = config.load(BASE, ["sim.horizon=1.5", "sim.trace_every=0", "sim.dtype='float64'", f"sim.plant='{plant_model}'", f"sim.allocation='{alloc}'",
+                              "vehicle.com=[0.03, -0.02, 0.01]"])  # fmt: skip
     cfg = spec.sim_config()
     batch = config.stack([config.to_params(spec, c) for c in ("adaptive", "non_adaptive")])
     jx = jax.device_get(summarize(rollout_batch(batch, cfg), cfg))

@@ -14,7 +14,7 @@ import pytest
 from qjax import config
 from qjax.config import ConfigError
 from qjax.study import report, sampling, storage, stress, sweep, worst
-from tests.test_hardening import BASE, SWEEP, one_line_exit_2, sweep_file
+from tests.test_hardening import SWEEP, one_line_exit_2, sweep_file
 
 
 def _load(tmp_path, body, name="s.toml"):
@@ -305,7 +305,8 @@ def test_a_pick_up_conserves_the_momentum_of_vehicle_and_payload(velocity):
     """At attach the payload was taken as moving with the vehicle: momentum rose by m_p v."""
     import dataclasses
 
-    from qjax.sim import rollout, scenarios
+    from qjax import rollout
+    from qjax.sim import scenarios
 
     over = ["sim.dtype='float64'", "sim.trace_every=0", "sim.horizon=0.4", "payload.mode='attach'", "payload.mass=0.3",
             "payload.position=[0.02,0.01,-0.08]", "payload.time=0.2", "initial.velocity=[1.5,0,0]", "initial.omega=[0.2,-0.1,0.3]",
@@ -417,7 +418,7 @@ def test_a_measurement_delay_shifts_what_the_controller_reads():
 def test_measurement_and_command_latency_share_the_loops_stability_boundary():
     """One loop, e^{-s d T} C(s) P(s) either way round: the attitude loop (a pole near -400
     rad/s) holds 3 ms of latency at either end and diverges from 4 ms at either end."""
-    from qjax.sim.rollout import rollout_jit, summarize
+    from qjax.rollout import rollout_jit, summarize
 
     def status(kind, d):
         spec = config.load("configs/paper.toml", ["sim.dtype='float64'", "sim.trace_every=0", "sim.horizon=3.0", f"{kind}.delay_steps={d}",
@@ -438,7 +439,7 @@ def test_the_exact_clip_gradient_matches_central_differences_while_rotors_clip()
 
     import jax
 
-    from qjax.sim.rollout import rollout, summarize
+    from qjax.rollout import rollout, summarize
 
     spec = config.load("configs/paper.toml", ["sim.dtype='float64'", "sim.horizon=2.0", "sim.trace_every=0", "vehicle.max_rotor_speed_sq=5.5"])
     p, cfg = config.to_params(spec), spec.sim_config()
@@ -514,7 +515,7 @@ def test_help_pages_print_percent_signs_once(capsys):
 
 def test_the_eta_counts_the_compiles_still_to_come():
     """An ETA said 2 s while a compile took 50 s more."""
-    p = sweep._Progress(total=100, done=0, quiet=True, programs=4)
+    p = sweep.Progress(total=100, done=0, quiet=True, programs=4)
     p.compiled(10.0)  # one of four programs compiled, in 10 s
     p.done, p.t0, p.excluded = 50, time.perf_counter() - 10.0 - 10.0, 10.0  # 50 rollouts in 10 s of running
     rate, eta = p._rate()
@@ -538,3 +539,26 @@ def test_no_report_skips_the_gradient_sensitivity_and_the_manifest_times_every_p
     assert main(["report", str(out)]) == 0
     assert "gradient sensitivity: jax.grad through 2 draws" in capsys.readouterr().err
     assert (out / "sensitivity_gradient.csv").is_file()
+
+
+def test_drawn_values_obey_the_bounds_the_spec_states(tmp_path):
+    """The drawn-value constraints were a hand-copied list: a PID or geometric gain drawn
+    negative, or a gust onset before 0, was accepted. They come from the spec's annotations now."""
+    import jax
+
+    from qjax.study import constraints
+
+    p = config.to_params(config.load("configs/paper.toml"))
+    for keypath, _ in jax.tree_util.tree_flatten_with_path(p)[0]:
+        path = ".".join(k.name for k in keypath)
+        section, _, name = path.rpartition(".")
+        spec = config.SPEC_OF.get(section)
+        if spec is not None and name in spec.model_fields:
+            assert constraints.bounds_of(path) == config.swept_bounds(path), path
+    assert constraints.bounds_of("controller.pid.k_p") == {"gt": 0} and constraints.bounds_of("controller.pid.k_i") == {"ge": 0}
+    assert constraints.bounds_of("actuator.effectiveness") == {"ge": 0, "le": 1}
+    head = 'n = 2\nhorizon = 0.2\nkeep_traces = 0\ncontrollers = ["pid"]\n'
+    with pytest.raises(ConfigError, match=r"axes.controller.pid.k_p: the distribution reaches -1, but controller.pid.k_p must be > 0"):
+        _load(tmp_path, head + '[axes."pid.k_p"]\ndist = "uniform"\nlow = -1.0\nhigh = 2.0\n')
+    with pytest.raises(ConfigError, match=r"wind.gust.onset must be >= 0"):
+        _load(tmp_path, head + '[set]\n"wind.gust.peak" = 2.0\n"wind.gust.onset" = 0.1\n[axes."wind.gust.onset"]\ndist = "uniform"\nlow = -1.0\nhigh = 0.1\n')

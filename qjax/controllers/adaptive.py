@@ -30,9 +30,9 @@ from typing import Any, NamedTuple
 
 import jax.numpy as jnp
 
+from qjax.controllers.common import Command, Estimates, Measured, attitude_pd, force_command, integrate
 from qjax.sim.params import Controller
 from qjax.sim.reference import RefPoint
-from qjax.controllers.common import Command, Estimates, Measured, attitude_pd, force_command, integrate
 from qjax.sim.rotations import V3
 
 

@@ -34,8 +34,18 @@ import jax
 import jax.numpy as jnp
 
 from qjax.controllers import adaptive
-from qjax.controllers.common import (Command, Estimates, Measured, attitude_pd, force_command, integrate,
-                                     reference_force, rigid_moment, time_derivatives, yaw_frame)  # fmt: skip
+from qjax.controllers.common import (
+    Command,
+    Estimates,
+    Measured,
+    attitude_pd,
+    force_command,
+    integrate,
+    reference_force,  # fmt: skip
+    rigid_moment,
+    time_derivatives,
+    yaw_frame,
+)
 from qjax.sim.params import GRAVITY, Controller
 from qjax.sim.reference import RefPoint
 from qjax.sim.rotations import V3, attitude, attitude_of

@@ -27,12 +27,21 @@ from __future__ import annotations
 
 from typing import Any, NamedTuple
 
+import jax
 import jax.numpy as jnp
 
-import jax
-
-from qjax.controllers.common import (Command, Estimates, Measured, flat_rates, lee_frame, mat_tmul, reference_force,
-                                     time_derivatives, vee_skew, yaw_frame)  # fmt: skip
+from qjax.controllers.common import (
+    Command,
+    Estimates,
+    Measured,
+    flat_rates,
+    lee_frame,
+    mat_tmul,
+    reference_force,
+    time_derivatives,  # fmt: skip
+    vee_skew,
+    yaw_frame,
+)
 from qjax.controllers.pid import clamped_integrate
 from qjax.sim.params import GRAVITY, Controller
 from qjax.sim.reference import RefPoint

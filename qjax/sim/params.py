@@ -8,7 +8,7 @@ from __future__ import annotations
 
 import jax.numpy as jnp
 
-from qjax.sim._pytree import pytree
+from qjax.sim.pytrees import pytree
 
 
 @pytree

@@ -36,8 +36,8 @@ import jax
 import jax.numpy as jnp
 
 from qjax.sim.params import GRAVITY, Vehicle, Wind
-from qjax.sim.scenarios import drag_force
 from qjax.sim.rotations import M3, V3, Quat, quat_derivative, quat_normalize, quat_to_rot
+from qjax.sim.scenarios import drag_force
 
 MODELS = ("physical", "paper")
 

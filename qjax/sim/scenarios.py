@@ -1,6 +1,6 @@
 """Perturbations outside the paper's assumptions, as pure functions of the params and a key.
 
-Each one is switched on by a static field of :class:`qjax.sim.rollout.SimConfig`; switched off
+Each one is switched on by a static field of :class:`qjax.rollout.SimConfig`; switched off
 it is not traced at all, so it costs nothing and changes nothing.
 
 **Air and drag.** The air moves with an inertial velocity ``v_air(t) = mean + step + gust +
@@ -82,8 +82,8 @@ from typing import Any, NamedTuple
 import jax
 import jax.numpy as jnp
 
-from qjax.sim.params import Params
 from qjax.sim import exact
+from qjax.sim.params import Params
 from qjax.sim.rotations import V3
 
 KNOT = 0.514444  # m/s

@@ -18,27 +18,48 @@ import math
 
 import numpy as np
 
-from qjax.config import ConfigError
+from qjax import config
+from qjax.errors import ConfigError
+from qjax.study import distributions as s
+from qjax.study.distributions import get_path, redraw_value
 
-POSITIVE = {
-    "vehicle.mass", "vehicle.arm_length", "vehicle.thrust_coeff", "vehicle.drag_coeff", "vehicle.max_rotor_speed_sq",
-    "controller.gamma_z0", "reference.duration", "reference.radius", "reference.period", "reference.segment_time",
-    "controller.thrust_coeff", "controller.drag_coeff",
-    "controller.arm_length", "wind.turbulence.length", "wind.turbulence.speed_floor", "wind.gust.length", "actuator.tau_m",
+# the bounds of a drawn value come from its spec field's annotation (config.swept_bounds: stated
+# once, in the spec); these leaves are derived from other fields, so their bounds are stated here
+DERIVED = {
+    "controller.gamma_z0": {"gt": 0},  # mass_estimate * g
+    "controller.thrust_coeff": {"gt": 0}, "controller.drag_coeff": {"gt": 0}, "controller.arm_length": {"gt": 0},  # assumed_* or the vehicle's
+    "controller.inertia": {"gt": 0},  # inertia_estimate or the vehicle's diagonal
+    "controller.max_tilt": {"gt": 0.0, "lt": math.pi / 2},  # rad, from max_tilt_deg
 }  # fmt: skip
-NON_NEGATIVE = {
-    "wind.turbulence.sigma", "wind.turbulence.intensity", "wind.drag_linear", "wind.drag_quadratic", "wind.step_ramp",
-    "payload.mass", "sensors.noise_std", "sensors.bias_walk", "actuator.delay_steps", "sensors.delay_steps", "vehicle.min_rotor_speed_sq",
-}  # fmt: skip
-POSITIVE_PREFIX = "controller.gains."
-OPEN_RANGE = {"controller.max_tilt": (0.0, math.pi / 2)}  # rad
-CLOSED_RANGE = {"actuator.effectiveness": (0.0, 1.0)}
 BODY = ("vehicle.mass", "vehicle.inertia", "vehicle.com")
 MAX_ATTEMPTS = 100
 
 
-def _positive(path: str) -> bool:
-    return path in POSITIVE or path.startswith(POSITIVE_PREFIX)
+def bounds_of(path: str) -> dict:
+    """``{"gt"|"ge"|"lt"|"le": value}`` a drawn value of ``path`` must meet."""
+    return DERIVED.get(path) or config.swept_bounds(path)
+
+
+def _rule(b: dict) -> str:
+    lo = f"> {b['gt']:g}" if "gt" in b else f">= {b['ge']:g}" if "ge" in b else None
+    hi = f"< {b['lt']:.4g}" if "lt" in b else f"<= {b['le']:g}" if "le" in b else None
+    if lo and hi:
+        return f"lie in {'(' if 'gt' in b else '['}{b.get('gt', b.get('ge')):g}, {b.get('lt', b.get('le')):.4g}{')' if 'lt' in b else ']'}"
+    return f"be {lo or hi}"
+
+
+def _violates(b: dict, lo, hi) -> bool:
+    """Can values in [lo, hi] break bounds ``b``?"""
+    return bool(("gt" in b and np.min(lo) <= b["gt"]) or ("ge" in b and np.min(lo) < b["ge"])
+                or ("lt" in b and np.max(hi) >= b["lt"]) or ("le" in b and np.max(hi) > b["le"]))  # fmt: skip
+
+
+def _meets(b: dict, flat: np.ndarray) -> np.ndarray:
+    ok = np.ones(flat.shape[0], bool)
+    for k, op in (("gt", np.greater), ("ge", np.greater_equal), ("lt", np.less), ("le", np.less_equal)):
+        if k in b:
+            ok &= np.all(op(flat, b[k]), axis=1)
+    return ok
 
 
 # ----------------------------------------------------------------------------- supports
@@ -46,8 +67,6 @@ def _positive(path: str) -> bool:
 
 def support(dist, shape: tuple[int, ...], base) -> tuple[np.ndarray, np.ndarray]:
     """Per-component lower and upper bounds of a distribution's support (may be infinite)."""
-    from qjax.study import sampling as s
-
     base = np.broadcast_to(np.asarray(base, float), shape)
     b = lambda v: np.broadcast_to(np.asarray(v, float), shape)  # noqa: E731
     if isinstance(dist, s.Fixed):
@@ -84,27 +103,15 @@ def check_supports(sweep) -> None:
     hint = 'narrow it, or set on_invalid = "resample" or "reject"'
     bounds = {}
     for path, (dist, shape) in sweep.axes.items():
-        from qjax.study.sampling import get_path
-
         lo, hi = support(dist, shape, get_path(sweep.base_params, path))
         bounds[path] = (lo, hi)
         where = f"{sweep.source}: axes.{path}"
-        if _positive(path) and np.min(lo) <= 0:
-            raise ConfigError(f"{where}: the distribution reaches {np.min(lo):.3g}, but {path} must be > 0; {hint}")
-        if path in NON_NEGATIVE and np.min(lo) < 0:
-            raise ConfigError(f"{where}: the distribution reaches {np.min(lo):.3g}, but {path} must be >= 0; {hint}")
-        if path in CLOSED_RANGE:
-            a, c = CLOSED_RANGE[path]
-            if np.min(lo) < a or np.max(hi) > c:
-                raise ConfigError(f"{where}: the distribution reaches [{np.min(lo):.3g}, {np.max(hi):.3g}], but {path} must lie in [{a:g}, {c:g}]; {hint}")
-        if path in OPEN_RANGE:
-            a, c = OPEN_RANGE[path]
-            if np.min(lo) <= a or np.max(hi) >= c:
-                raise ConfigError(f"{where}: the distribution reaches [{np.min(lo):.3g}, {np.max(hi):.3g}], but {path} must lie in ({a:g}, {c:.4g}); {hint}")
+        b = bounds_of(path)
+        if b and _violates(b, lo, hi):
+            reach = f"{np.min(lo):.3g}" if not ({"lt", "le"} & set(b)) else f"[{np.min(lo):.3g}, {np.max(hi):.3g}]"
+            raise ConfigError(f"{where}: the distribution reaches {reach}, but {path} must {_rule(b)}; {hint}")
     if not any(p in bounds for p in BODY):
         return
-    from qjax.study.sampling import get_path
-
     base = {p: np.asarray(get_path(sweep.base_params, p), float) for p in BODY}
     m_hi = float(np.max(bounds["vehicle.mass"][1])) if "vehicle.mass" in bounds else float(base["vehicle.mass"])
     c_lo, c_hi = bounds.get("vehicle.com", (base["vehicle.com"], base["vehicle.com"]))
@@ -127,8 +134,6 @@ def check_supports(sweep) -> None:
 
 def invalid(sweep, values: dict[str, np.ndarray], n: int) -> tuple[np.ndarray, list[str]]:
     """Exact check of ``n`` drawn rows: a mask of the invalid ones and a reason for each row."""
-    from qjax.study.sampling import get_path
-
     bad = np.zeros(n, bool)
     why = [""] * n
 
@@ -144,16 +149,9 @@ def invalid(sweep, values: dict[str, np.ndarray], n: int) -> tuple[np.ndarray, l
         flat = arr.reshape(n, -1)
         with np.errstate(over="ignore"):
             flag(~np.all(np.isfinite(flat.astype(dtype)), axis=1), f"{path} must be finite in {dtype} (|value| <= {np.finfo(dtype).max:.3g})")
-        if _positive(path):
-            flag(~np.all(flat > 0, axis=1), f"{path} must be > 0")
-        if path in NON_NEGATIVE:
-            flag(~np.all(flat >= 0, axis=1), f"{path} must be >= 0")
-        if path in CLOSED_RANGE:
-            a, c = CLOSED_RANGE[path]
-            flag(~np.all((flat >= a) & (flat <= c), axis=1), f"{path} must lie in [{a:g}, {c:g}]")
-        if path in OPEN_RANGE:
-            a, c = OPEN_RANGE[path]
-            flag(~np.all((flat > a) & (flat < c), axis=1), f"{path} must lie in ({a:g}, {c:.4g})")
+        b = bounds_of(path)
+        if b:
+            flag(~_meets(b, flat), f"{path} must {_rule(b)}")
     if any(p in values for p in BODY):
         get = lambda p: values[p] if p in values else np.broadcast_to(np.asarray(get_path(sweep.base_params, p), float), (n,) + np.shape(get_path(sweep.base_params, p)))  # noqa: E731
         m, i_o, r = get("vehicle.mass"), get("vehicle.inertia"), get("vehicle.com")
@@ -169,8 +167,6 @@ def invalid(sweep, values: dict[str, np.ndarray], n: int) -> tuple[np.ndarray, l
 def resample(sweep, values: dict[str, np.ndarray], idx: np.ndarray) -> dict[str, np.ndarray]:
     """Redraw the random axes of invalid samples until they are valid (``on_invalid =
     "resample"``); ``values["__redraws__"]`` counts the redraws of each sample."""
-    from qjax.study.sampling import redraw
-
     n = idx.size
     redraws = np.zeros(n, np.int64)
     random_axes = [p for p in sweep.axes if p not in sweep.grid_axes]
@@ -180,7 +176,8 @@ def resample(sweep, values: dict[str, np.ndarray], idx: np.ndarray) -> dict[str,
             break
         for j in np.flatnonzero(bad):
             for path in random_axes:
-                values[path][j] = redraw(sweep, path, int(idx[j]), attempt)
+                dist, shape = sweep.axes[path]
+                values[path][j] = redraw_value(sweep.spec.seed, path, dist, shape, get_path(sweep.base_params, path), int(idx[j]), attempt)
             redraws[j] += 1
         bad, why = invalid(sweep, values, n)
     if bad.any():

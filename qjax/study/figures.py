@@ -49,13 +49,7 @@ def save(fig, path: Path, formats=()) -> Path:
     return path
 
 
-def run_figures(traces, summary: dict, out_dir: Path, first_seconds: float = 5.0, formats=()) -> list[Path]:
-    _save = lambda fig, path: save(fig, path, formats)  # noqa: E731
-    out_dir = Path(out_dir)
-    groups = {name: df for name, df in traces.groupby("controller", sort=False)}
-    truth = summary["truth"]
-    paths = []
-
+def _fig4(groups, truth, first_seconds):
     fig, ax = plt.subplots(2, 1, figsize=(8, 6), sharex=True)
     for name, df in groups.items():
         ax[0].plot(df.t, df.position_error, **_style(name))
@@ -67,8 +61,10 @@ def run_figures(traces, summary: dict, out_dir: Path, first_seconds: float = 5.0
     for a in ax:
         a.grid(True, alpha=0.3)
         a.legend()
-    paths.append(_save(fig, out_dir / "fig4_errors.png"))
+    return fig, "fig4_errors.png"
 
+
+def _fig5(groups, truth, first_seconds):
     fig, ax = plt.subplots(len(groups), 1, figsize=(8, 3 * len(groups)), sharex=True, sharey=True, squeeze=False)
     for a, (name, df) in zip(ax[:, 0], groups.items()):
         for col, lab, c in (("phi", "roll", "tab:blue"), ("theta", "pitch", "tab:orange")):
@@ -78,8 +74,10 @@ def run_figures(traces, summary: dict, out_dir: Path, first_seconds: float = 5.0
         a.grid(True, alpha=0.3)
         a.legend(ncol=2, fontsize=8)
     ax[-1, 0].set_xlabel("time [s]")
-    paths.append(_save(fig, out_dir / "fig5_attitude.png"))
+    return fig, "fig5_attitude.png"
 
+
+def _fig6(groups, truth, first_seconds):
     fig, ax = plt.subplots(2, 1, figsize=(8, 6), sharex=True)
     for name, df in groups.items():
         d = df[df.t <= first_seconds]
@@ -92,8 +90,10 @@ def run_figures(traces, summary: dict, out_dir: Path, first_seconds: float = 5.0
     for a in ax:
         a.grid(True, alpha=0.3)
         a.legend(fontsize=8, ncol=2)
-    paths.append(_save(fig, out_dir / "fig6_effort.png"))
+    return fig, "fig6_effort.png"
 
+
+def _fig7(groups, truth, first_seconds):
     fig, ax = plt.subplots(3, 1, figsize=(8, 8), sharex=True)
     for name, df in groups.items():
         st = _style(name)
@@ -113,8 +113,10 @@ def run_figures(traces, summary: dict, out_dir: Path, first_seconds: float = 5.0
     for a in ax:
         a.grid(True, alpha=0.3)
         a.legend(fontsize=8, ncol=3)
-    paths.append(_save(fig, out_dir / "fig7_estimates.png"))
+    return fig, "fig7_estimates.png"
 
+
+def _fig_position(groups, truth, first_seconds):
     fig, ax = plt.subplots(3, 1, figsize=(8, 7), sharex=True)
     first = next(iter(groups.values()))
     for a, col in zip(ax, "xyz"):
@@ -129,5 +131,15 @@ def run_figures(traces, summary: dict, out_dir: Path, first_seconds: float = 5.0
         a.legend(fontsize=8)
     ax[0].set_title("Position of O_b (gray: the reference)")
     ax[-1].set_xlabel("time [s]")
-    paths.append(_save(fig, out_dir / "position.png"))
+    return fig, "position.png"
+
+
+def run_figures(traces, summary: dict, out_dir: Path, first_seconds: float = 5.0, formats=()) -> list[Path]:
+    """``qjax run``'s figures: the paper's Figs. 4-7 and the position, one file each."""
+    out_dir = Path(out_dir)
+    groups = {name: df for name, df in traces.groupby("controller", sort=False)}
+    paths = []
+    for make in (_fig4, _fig5, _fig6, _fig7, _fig_position):
+        fig, name = make(groups, summary["truth"], first_seconds)
+        paths.append(save(fig, out_dir / name, formats))
     return paths

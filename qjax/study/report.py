@@ -20,10 +20,11 @@ import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 import pandas as pd  # noqa: E402
 
+from qjax.errors import ConfigError  # noqa: E402
 from qjax.study import stats, storage  # noqa: E402
 from qjax.study.figures import color_of, linestyle_of
 from qjax.study.figures import save as _save_fig  # noqa: E402
-from qjax.config import ConfigError  # noqa: E402
+from qjax.study.labels import UNITS, axis_label  # noqa: E402,F401
 
 BASELINE_NOTE = ("non_adaptive is the same law with the horizontal wind estimate (14) and the CoM estimate (15) "
                  "switched off; it still adapts gamma_z, the altitude loop's m g estimate (12).")  # fmt: skip
@@ -35,30 +36,7 @@ LAW_NOTES = {
     "geometric": "Lee et al. (2010) SE(3) tracking with feedforward; no integral, no CoM estimate",
     "geometric_integral": "the geometric law with a clamped integral of the position error",
 }
-UNITS = {
-    "wind.force": "N", "wind.moment": "N m", "vehicle.com": "m", "vehicle.mass": "kg", "vehicle.inertia": "kg m^2",
-    "vehicle.arm_length": "m", "vehicle.max_rotor_speed_sq": "N / b", "controller.max_tilt": "rad",
-    "controller.gamma_z0": "N", "controller.gamma_xy0": "N", "controller.com0": "m", "reference.position": "m",
-    "reference.yaw": "rad", "reference.duration": "s", "initial.position": "m", "initial.euler": "rad",
-    "initial.velocity": "m/s", "initial.omega": "rad/s", "controller.gains.lambda_z": "1/s", "controller.gains.lambda_xy": "1/s",
-    "controller.gains.k_pz": "N s/m", "controller.gains.k_pxy": "N s/m", "controller.gains.k_p_att": "N m/rad",
-    "controller.gains.k_v_att": "N m s/rad", "controller.gains.k_rc": "m/(rad s)",
-    "wind.air_velocity": "m/s", "wind.step_velocity": "m/s", "wind.step_time": "s", "wind.turbulence.sigma": "m/s",
-    "wind.turbulence.length": "m", "wind.turbulence.intensity": "x sigma", "wind.gust.peak": "m/s", "wind.gust.onset": "s",
-    "wind.gust.length": "s", "payload.mass": "kg", "payload.time": "s", "payload.position": "m",
-    "actuator.delay_steps": "control periods", "actuator.tau_m": "s", "actuator.fault_time": "s",
-    "sensors.noise_std.position": "m", "sensors.noise_std.velocity": "m/s", "sensors.noise_std.attitude": "rad",
-    "sensors.noise_std.rates": "rad/s",
-}  # fmt: skip
 METRIC_STATUSES = ("ok", "not_settled")  # rows whose metrics are measurements
-
-
-def axis_label(col: str) -> str:
-    """A column name with its unit, e.g. ``wind.force.norm [N]``, ``wind.force.direction_deg [deg]``."""
-    if col.endswith("_deg"):
-        return f"{col} [deg]"
-    path = next((p for p in sorted(UNITS, key=len, reverse=True) if col == p or col.startswith(p + ".")), None)
-    return f"{col} [{UNITS[path]}]" if path else col
 
 
 METRIC_LABELS = {
@@ -264,7 +242,7 @@ def sensitivity_tables(table: pd.DataFrame, manifest: dict, out: Path) -> dict:
     correlation always, between-level tests for discrete axes, Sobol' indices for a Saltelli
     design, and the gradient sensitivity that ``qjax sweep`` wrote when asked."""
     from qjax.study import sensitivity
-    from qjax.study.worst import METRICS
+    from qjax.study.objectives import METRICS
 
     sw_spec = manifest.get("sweep", {})
     metric = sw_spec.get("sensitivity_metric", "ise")
@@ -588,11 +566,15 @@ def ensure_sensitivity(out: Path, manifest: dict) -> None:
     draws = manifest.get("sweep", {}).get("sensitivity_draws", 0)
     if not draws or (out / "sensitivity_gradient.csv").is_file() or "sweep_text" not in manifest:
         return
+    from qjax.study import sensitivity
     from qjax.study import sweep as sweep_mod
 
     sw, _ = sweep_mod.from_manifest(out)
     print(f"gradient sensitivity: jax.grad through {draws} draws per controller (compiles the gradient)", file=sys.stderr, flush=True)
-    sweep_mod.write_sensitivity(sw, out)
+    seconds = sensitivity.write(sw, out)
+    manifest["phases_s"] = {**manifest.get("phases_s", {}), "sensitivity_s": seconds}
+    manifest["wall_s"] = float(manifest.get("wall_s") or 0.0) + seconds
+    storage.write_json(manifest, out / "manifest.json")
 
 
 def build(out_dir: str | Path, k_worst: int = 10, formats: tuple[str, ...] = ()) -> Path:

@@ -38,21 +38,37 @@ import difflib
 import hashlib
 import json
 import math
-import zlib
 from pathlib import Path
-from typing import Annotated, Literal, Union
+from typing import Annotated, Literal
 
 import jax
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
 
 from qjax import config
-from qjax.study import constraints
-from qjax.config import ConfigError, Finite, NonNegative, Positive, format_validation_error
+from qjax.config import Positive, format_validation_error
+from qjax.errors import ConfigError
 from qjax.sim.params import Params
+from qjax.study import constraints, design
+from qjax.study.distributions import (  # noqa: F401
+    BLOCK,
+    Choice,
+    Disk,
+    Dist,
+    Fixed,
+    Grid,
+    Horizontal,
+    Magnitude,
+    Normal,
+    Number,
+    Relative,
+    Uniform,  # fmt: skip
+    Value,
+    draw_axis,
+    get_path,
+    redraw_value,
+)
 
-Number = Finite
-Value = Union[Finite, list[Finite], list[list[Finite]]]
 ALIASES = {"gains.": "controller.gains.", "pid.": "controller.pid.", "geometric.": "controller.geometric.",
            "adaptive_full.": "controller.adaptive_full."}  # fmt: skip
 FROZEN = {"controller.adapt_z", "controller.adapt_xy", "controller.adapt_com", "noise.seed", "noise.sample",
@@ -63,111 +79,6 @@ FEATURE_OF = {
     "wind.gust.": "gust", "sensors.": "sensors", "actuator.tau_m": "motor_lag", "actuator.effectiveness": "rotor_fault",
     "actuator.fault_time": "rotor_fault", "actuator.delay_steps": "max_delay", "sensors.delay_steps": "max_measurement_delay",
 }  # fmt: skip
-
-
-class _Dist(BaseModel):
-    model_config = ConfigDict(extra="forbid", frozen=True)
-
-
-class Fixed(_Dist):
-    dist: Literal["fixed"]
-    value: Value
-
-
-class Uniform(_Dist):
-    dist: Literal["uniform"]
-    low: Value
-    high: Value
-
-    @model_validator(mode="after")
-    def _order(self):
-        if np.any(np.asarray(self.low, float) > np.asarray(self.high, float)):
-            raise ValueError("high: must be >= low")
-        return self
-
-
-class Normal(_Dist):
-    dist: Literal["normal"]
-    mean: Value
-    std: Value
-    low: Value | None = None
-    high: Value | None = None
-
-    @model_validator(mode="after")
-    def _std(self):
-        if np.any(np.asarray(self.std, float) < 0):
-            raise ValueError("std: must be >= 0")
-        if self.low is not None and self.high is not None:
-            try:
-                crossed = np.any(np.asarray(self.low, float) >= np.asarray(self.high, float))
-            except ValueError:
-                raise ValueError("high: low and high must have the same shape") from None
-            if crossed:
-                raise ValueError("high: the truncation needs low < high")
-        return self
-
-
-Magnitude = Annotated[Union[Fixed, Uniform, Normal], Field(discriminator="dist")]
-
-
-class Horizontal(_Dist):
-    dist: Literal["horizontal"]
-    magnitude: Magnitude
-
-
-class Disk(_Dist):
-    dist: Literal["disk", "ball"]
-    radius: Positive
-
-
-class Relative(_Dist):
-    dist: Literal["relative"]
-    spread: NonNegative | None = None  # uniform +- spread
-    std: NonNegative | None = None  # or normal
-
-    @model_validator(mode="after")
-    def _one(self):
-        if (self.spread is None) == (self.std is None):
-            raise ValueError("spread: give exactly one of spread (uniform) or std (normal)")
-        return self
-
-
-class Grid(_Dist):
-    dist: Literal["grid", "list"]
-    values: list[Value] | None = None
-    linspace: tuple[Finite, Finite, Annotated[int, Field(strict=True, ge=1)]] | None = None
-
-    @model_validator(mode="after")
-    def _one(self):
-        if (self.values is None) == (self.linspace is None):
-            raise ValueError("values: give exactly one of values or linspace = [start, stop, num]")
-        if self.values is not None and not self.values:
-            raise ValueError("values: must not be empty")
-        return self
-
-    def points(self) -> list:
-        if self.values is not None:
-            return list(self.values)
-        a, b, num = self.linspace
-        return list(np.linspace(a, b, num))
-
-
-class Choice(_Dist):
-    dist: Literal["choice"]
-    values: list[Value] = Field(min_length=1)
-    weights: list[NonNegative] | None = None
-
-    @model_validator(mode="after")
-    def _weights(self):
-        if self.weights is not None:
-            if len(self.weights) != len(self.values):
-                raise ValueError(f"weights: needs one weight per value ({len(self.values)}), got {len(self.weights)}")
-            if sum(self.weights) <= 0:
-                raise ValueError("weights: at least one weight must be > 0")
-        return self
-
-
-Dist = Annotated[Union[Fixed, Uniform, Normal, Horizontal, Disk, Relative, Grid, Choice], Field(discriminator="dist")]
 
 
 class SweepSpec(BaseModel):
@@ -222,13 +133,6 @@ def leaf_paths(p: Params) -> dict[str, tuple[int, ...]]:
     return out
 
 
-def get_path(p: Params, path: str):
-    node = p
-    for part in path.split("."):
-        node = getattr(node, part)
-    return node
-
-
 ROW_NAMES = {p: ("position", "velocity", "attitude", "rates") for p in ("sensors.noise_std", "sensors.bias", "sensors.bias_walk")}
 
 
@@ -275,16 +179,14 @@ class Sweep:
         self.n_cells = math.prod(self.grid_sizes)
         self.n_samples = spec.n * self.n_cells
         if spec.sampling == "saltelli":
-            from qjax.study import sensitivity
-
             if self.grid_axes:
                 raise ConfigError(f'{source}: sampling: "saltelli" draws every axis from its distribution; grid axes ({", ".join(self.grid_axes)}) are not allowed')
             if spec.on_invalid == "resample":
                 raise ConfigError(f'{source}: on_invalid: "resample" would break the Saltelli design; use "error" or "reject"')
-            sensitivity.problem(self.axes)  # every axis has a unit-cube form
+            design.problem(self.axes)  # every axis has a unit-cube form
             if spec.n & (spec.n - 1):
                 raise ConfigError(f"{source}: n: sampling = \"saltelli\" needs a power of two, got {spec.n}")
-            self.n_samples = sensitivity.saltelli_rows(spec.n, len(self.axes))
+            self.n_samples = design.saltelli_rows(spec.n, len(self.axes))
         self.heatmap_columns = self._heatmap_columns()
         _check_effect(self)
         n_steps = run.sim_config().n_steps
@@ -510,95 +412,10 @@ def load(path: str | Path, overrides: dict | None = None, files: list | tuple = 
 # ----------------------------------------------------------------------------- drawing
 
 
-BLOCK = 1024  # samples per random stream (a constant: changing it changes every draw)
-
-
-def _rng(seed: int, path: str, *counter: int) -> np.random.Generator:
-    return np.random.default_rng([seed, zlib.crc32(path.encode()), *counter])
-
-
-def _normal(rng, mean, std, low, high, size):
-    mean, std = np.asarray(mean, float), np.asarray(std, float)
-    if low is None and high is None:
-        return mean + std * rng.standard_normal(size)
-    from scipy.special import log_ndtr, ndtri_exp  # noqa: PLC0415  (scipy only for truncated normals)
-
-    s = np.where(std > 0, std, 1)
-    lo = np.broadcast_to(-np.inf if low is None else (np.asarray(low, float) - mean) / s, size)
-    hi = np.broadcast_to(np.inf if high is None else (np.asarray(high, float) - mean) / s, size)
-    # inverse CDF in log space, on the lower tail (an interval above the mean is mirrored), so an
-    # interval far out in a tail (150 sigma) still draws inside it instead of at +-inf
-    flip = lo > 0
-    a, b = np.where(flip, -hi, lo), np.where(flip, -lo, hi)
-    la, lb = log_ndtr(a), log_ndtr(b)
-    u = rng.uniform(0.0, 1.0, size)
-    log_p = lb + np.log1p(-(1 - u) * -np.expm1(la - lb))  # log(Phi(a) + u (Phi(b) - Phi(a)))
-    z = np.clip(ndtri_exp(log_p), a, b)
-    return mean + std * np.where(flip, -z, z)
-
-
-def _scalar(rng, d, size):
-    if isinstance(d, Fixed):
-        return np.full(size, float(d.value))
-    if isinstance(d, Uniform):
-        return rng.uniform(float(d.low), float(d.high), size)
-    return _normal(rng, d.mean, d.std, d.low, d.high, size)
-
-
-def _draw(rng, dist, shape: tuple[int, ...], base, total: int) -> np.ndarray:
-    """``total`` draws of one random axis from one stream."""
-    size = (total,) + shape
-    base = np.asarray(base, float)
-    if isinstance(dist, Fixed):
-        return np.broadcast_to(np.asarray(dist.value, float), size).copy()
-    if isinstance(dist, Uniform):
-        return rng.uniform(np.broadcast_to(np.asarray(dist.low, float), shape), np.broadcast_to(np.asarray(dist.high, float), shape), size)
-    if isinstance(dist, Normal):
-        return _normal(rng, dist.mean, dist.std, dist.low, dist.high, size)
-    if isinstance(dist, Relative):
-        noise = rng.uniform(-dist.spread, dist.spread, size) if dist.spread is not None else dist.std * rng.standard_normal(size)
-        return base * (1.0 + noise)
-    if isinstance(dist, Horizontal):
-        theta = rng.uniform(0.0, 2 * math.pi, total)
-        mag = _scalar(rng, dist.magnitude, total)
-        out = np.broadcast_to(base, size).copy()
-        out[:, 0], out[:, 1] = mag * np.cos(theta), mag * np.sin(theta)
-        return out
-    if isinstance(dist, Disk):
-        out = np.broadcast_to(base, size).copy()
-        if dist.dist == "disk":
-            r = dist.radius * np.sqrt(rng.uniform(0.0, 1.0, total))
-            theta = rng.uniform(0.0, 2 * math.pi, total)
-            out[:, 0], out[:, 1] = r * np.cos(theta), r * np.sin(theta)
-        else:
-            v = rng.standard_normal((total, 3))
-            v /= np.linalg.norm(v, axis=1, keepdims=True)
-            out[:, :3] = v * (dist.radius * np.cbrt(rng.uniform(0.0, 1.0, total)))[:, None]
-        return out
-    if isinstance(dist, Choice):
-        vals = np.stack([np.broadcast_to(np.asarray(v, float), shape) for v in dist.values])
-        w = None if dist.weights is None else np.asarray(dist.weights, float) / np.sum(dist.weights)
-        return vals[rng.choice(len(vals), size=total, p=w)]
-    raise TypeError(f"not a random axis: {dist!r}")
-
-
-def draw_axis(path: str, dist, shape: tuple[int, ...], base, total: int, seed: int, start: int = 0) -> np.ndarray:
-    """Draws ``start .. start + total - 1`` (``(total, *shape)``) of one random axis, assembled
-    from the per-block streams (the same values whatever ``start`` and ``total`` cut out)."""
-    if total <= 0:
-        return np.zeros((0,) + shape)
-    first, last = start // BLOCK, (start + total - 1) // BLOCK
-    blocks = [_draw(_rng(seed, path, b), dist, shape, base, BLOCK) for b in range(first, last + 1)]
-    out = np.concatenate(blocks) if len(blocks) > 1 else blocks[0]
-    return out[start - first * BLOCK : start - first * BLOCK + total]
-
-
 def redraw(sweep: Sweep, path: str, sample: int, attempt: int) -> np.ndarray:
-    """Draw ``attempt`` (1, 2, ...) of one sample of a random axis (``on_invalid = "resample"``),
-    from a stream of its own: independent of the first draws and of every other sample."""
+    """Draw ``attempt`` of one sample of a random axis (``on_invalid = "resample"``)."""
     dist, shape = sweep.axes[path]
-    rng = _rng(sweep.spec.seed, path, 2**32 - 1, sample, attempt)
-    return _draw(rng, dist, shape, get_path(sweep.base_params, path), 1)[0]
+    return redraw_value(sweep.spec.seed, path, dist, shape, get_path(sweep.base_params, path), sample, attempt)
 
 
 def grid_values(sweep: Sweep, path: str, cell: np.ndarray) -> np.ndarray:
@@ -622,9 +439,7 @@ def draw(sweep: Sweep, idx: np.ndarray | None = None) -> tuple[dict[str, np.ndar
     cell = (idx // sweep.spec.n) % sweep.n_cells  # past the last cell (stress draws more), the cells repeat
     values: dict[str, np.ndarray] = {}
     if sweep.spec.sampling == "saltelli":
-        from qjax.study import sensitivity
-
-        return sensitivity.saltelli_values(sweep.axes, lambda p: get_path(sweep.base_params, p), sweep.spec.n, sweep.spec.seed, idx), np.zeros(idx.size, np.int64)
+        return design.saltelli_values(sweep.axes, lambda p: get_path(sweep.base_params, p), sweep.spec.n, sweep.spec.seed, idx), np.zeros(idx.size, np.int64)
     for path, (dist, shape) in sweep.axes.items():
         if path in sweep.grid_axes:
             values[path] = grid_values(sweep, path, cell)

@@ -7,8 +7,7 @@ and between-level comparisons for discrete axes.
   keys of stochastic scenarios held fixed); ``sd_j`` is the spread (standard deviation) of the
   component's draws. It is a local measure averaged over the draws, in the metric's units.
 * **Sobol' indices** (``sampling = "saltelli"``): the sweep's draws are then Saltelli's design
-  (SALib's Sobol'-sequence sampler over the unit cube, one group of dimensions per axis, mapped
-  through each axis's distribution), ``n (G + 2)`` draws for ``G`` axes; the report computes
+  (:mod:`qjax.study.design`), ``n (G + 2)`` draws for ``G`` axes; the report computes
   first-order and total indices per axis with SALib, with bootstrap 95 % CIs. Variance-based,
   global, model-free.
 * **Spearman's rank correlation** of every swept column with the metric, from the Monte-Carlo
@@ -24,113 +23,12 @@ import math
 
 import numpy as np
 import pandas as pd
-from scipy.special import ndtr, ndtri
 
-from qjax.config import ConfigError
+from qjax import xla
+from qjax.study import batch as batching
+from qjax.study import design, objectives
 
 # ----------------------------------------------------------------------------- Saltelli design
-
-TWO_PI = 2 * math.pi
-
-
-def _dims(dist, shape) -> int:
-    from qjax.study import sampling as s
-
-    size = int(np.prod(shape)) if shape else 1
-    if isinstance(dist, s.Fixed):
-        return 0
-    if isinstance(dist, (s.Uniform, s.Normal, s.Relative)):
-        return size
-    if isinstance(dist, s.Horizontal):
-        return 1 + (0 if isinstance(dist.magnitude, s.Fixed) else 1)
-    if isinstance(dist, s.Disk):
-        return 2 if dist.dist == "disk" else 3
-    if isinstance(dist, s.Choice):
-        return 1
-    raise ConfigError(f'sampling = "saltelli": a {dist.dist} axis has no continuous distribution; use uniform, normal, relative, horizontal, disk, ball or choice')
-
-
-def _scalar_ppf(dist, u, size_shape):
-    """Inverse CDF of a scalar-or-componentwise distribution at ``u`` (same shape)."""
-    from qjax.study import sampling as s
-
-    if isinstance(dist, s.Uniform):
-        lo, hi = (np.broadcast_to(np.asarray(v, float), size_shape) for v in (dist.low, dist.high))
-        return lo + u * (hi - lo)
-    mean, std = (np.broadcast_to(np.asarray(v, float), size_shape) for v in (dist.mean, dist.std))
-    a = ndtr((np.broadcast_to(np.asarray(dist.low, float), size_shape) - mean) / np.where(std > 0, std, 1)) if dist.low is not None else 0.0
-    b = ndtr((np.broadcast_to(np.asarray(dist.high, float), size_shape) - mean) / np.where(std > 0, std, 1)) if dist.high is not None else 1.0
-    return mean + std * ndtri(np.clip(a + u * (b - a), 1e-16, 1 - 1e-16))
-
-
-def axis_from_unit(dist, shape, base, u: np.ndarray) -> np.ndarray:
-    """Values of one axis from its columns ``u`` (``(rows, dims)``) of the unit cube."""
-    from qjax.study import sampling as s
-
-    rows = u.shape[0]
-    base = np.asarray(base, float)
-    if isinstance(dist, s.Fixed):
-        return np.broadcast_to(np.asarray(dist.value, float), (rows,) + shape).copy()
-    if isinstance(dist, (s.Uniform, s.Normal)):
-        return _scalar_ppf(dist, u.reshape((rows,) + shape), (rows,) + shape)
-    if isinstance(dist, s.Relative):
-        x = u.reshape((rows,) + shape)
-        noise = dist.spread * (2 * x - 1) if dist.spread is not None else dist.std * ndtri(np.clip(x, 1e-16, 1 - 1e-16))
-        return base * (1.0 + noise)
-    if isinstance(dist, s.Horizontal):
-        mag = np.full(rows, float(np.asarray(dist.magnitude.value, float))) if isinstance(dist.magnitude, s.Fixed) else _scalar_ppf(dist.magnitude, u[:, 1], (rows,))
-        out = np.broadcast_to(base, (rows,) + shape).copy()
-        out[:, 0], out[:, 1] = mag * np.cos(TWO_PI * u[:, 0]), mag * np.sin(TWO_PI * u[:, 0])
-        return out
-    if isinstance(dist, s.Disk):
-        out = np.broadcast_to(base, (rows,) + shape).copy()
-        if dist.dist == "disk":
-            r = dist.radius * np.sqrt(u[:, 0])
-            out[:, 0], out[:, 1] = r * np.cos(TWO_PI * u[:, 1]), r * np.sin(TWO_PI * u[:, 1])
-        else:
-            r, z, phi = dist.radius * np.cbrt(u[:, 0]), 1 - 2 * u[:, 1], TWO_PI * u[:, 2]
-            rho = np.sqrt(np.clip(1 - z * z, 0, None))
-            out[:, 0], out[:, 1], out[:, 2] = r * rho * np.cos(phi), r * rho * np.sin(phi), r * z
-        return out
-    vals = np.stack([np.broadcast_to(np.asarray(v, float), shape) for v in dist.values])
-    k = np.minimum((u[:, 0] * len(vals)).astype(int), len(vals) - 1)
-    return vals[k]
-
-
-def problem(axes: dict) -> dict:
-    """SALib's problem for a sweep's axes: one group of unit-cube dimensions per axis."""
-    names, groups = [], []
-    for path, (dist, shape) in axes.items():
-        for j in range(_dims(dist, shape)):
-            names.append(f"{path}[{j}]")
-            groups.append(path)
-    if not names:
-        raise ConfigError('sampling = "saltelli": the sweep has no random axis')
-    return {"num_vars": len(names), "names": names, "bounds": [[0.0, 1.0]] * len(names), "groups": groups}
-
-
-def saltelli_rows(n: int, n_groups: int) -> int:
-    return n * (n_groups + 2)
-
-
-def saltelli_unit(axes: dict, n: int, seed: int) -> np.ndarray:
-    """The whole Saltelli design on the unit cube (first-order and total indices only)."""
-    from SALib.sample import sobol
-
-    if n & (n - 1):
-        raise ConfigError(f'n: sampling = "saltelli" needs a power of two (Sobol\' sequence balance), got {n}')
-    return sobol.sample(problem(axes), n, calc_second_order=False, seed=seed)
-
-
-def saltelli_values(axes: dict, base_of, n: int, seed: int, idx: np.ndarray) -> dict:
-    """Draws ``idx`` of the Saltelli design, mapped through each axis's distribution."""
-    u = saltelli_unit(axes, n, seed)[idx]
-    out, col = {}, 0
-    for path, (dist, shape) in axes.items():
-        d = _dims(dist, shape)
-        out[path] = axis_from_unit(dist, shape, base_of(path), u[:, col : col + d])
-        col += d
-    return out
 
 
 def sobol_indices(axes: dict, y: np.ndarray, seed: int = 0, resamples: int = 500) -> pd.DataFrame:
@@ -138,7 +36,7 @@ def sobol_indices(axes: dict, y: np.ndarray, seed: int = 0, resamples: int = 500
     in the order of the Saltelli design."""
     from SALib.analyze import sobol
 
-    prob = problem(axes)
+    prob = design.problem(axes)
     y = np.asarray(y, float)
     si = sobol.analyze(prob, y, calc_second_order=False, num_resamples=resamples, conf_level=0.95, seed=seed)
     names = list(dict.fromkeys(prob["groups"]))
@@ -237,29 +135,28 @@ def gradient(sw, controller: str, n: int, metric: str = "ise", checkpoint_every:
     import jax.numpy as jnp
 
     from qjax.controllers import family_of
-    from qjax.sim.rollout import rollout
-    from qjax.study import constraints, sampling, worst
-    from qjax.study import sweep as sweep_mod
+    from qjax.rollout import rollout
+    from qjax.study import constraints, sampling
 
-    one, _ = worst._one_controller(sw, controller)
+    one, _ = batching.one_controller(sw, controller)
     cont = [p for p, (d, _) in sw.axes.items() if p not in sw.grid_axes and not isinstance(d, (sampling.Fixed, sampling.Choice))]
     if not cont or n <= 0:
         return pd.DataFrame(columns=["controller", "parameter", "mean_abs_gradient", "spread", "sensitivity"])
     cfg = dataclasses.replace(one.sim_config(), controller=family_of(controller), checkpoint_every=checkpoint_every,
-                              soft_tilt=worst.SOFT_TILT_BETA if metric == "peak_tilt" else 0.0)  # fmt: skip
+                              soft_tilt=objectives.SOFT_TILT_BETA if metric == "peak_tilt" else 0.0)  # fmt: skip
     idx = np.arange(min(n, sw.n_samples))
     values, _ = sampling.draw(one, idx)
     bad = constraints.invalid(one, values, idx.size)[0]
-    host = sweep_mod.params_for(one, values, idx, rejected=bad)
+    host = batching.params_for(one, values, idx, rejected=bad)
     batch = jax.tree.map(jnp.asarray, host)
     xs = {p: jnp.asarray(np.asarray(values[p], float)) for p in cont}
 
     def total(xs):
-        res = jax.vmap(rollout, in_axes=(0, None))(worst._insert(batch, xs), cfg)
-        v = worst.surrogate(res, cfg, metric)
+        res = jax.vmap(rollout, in_axes=(0, None))(batching.insert(batch, xs), cfg)
+        v = objectives.surrogate(res, cfg, metric)
         return jnp.sum(jnp.where(jnp.asarray(~bad), v, 0.0))
 
-    g = jax.device_get(jax.jit(jax.grad(total))(xs))
+    g = jax.device_get(xla.jit(jax.grad(total))(xs))
     rows = []
     polar = polar_axes(sw.axes)
     for p in cont:
@@ -280,3 +177,17 @@ def gradient(sw, controller: str, n: int, metric: str = "ise", checkpoint_every:
             rows.append({"controller": controller, "parameter": name, "mean_abs_gradient": mag, "spread": float(spread[j]), "sensitivity": mag * float(spread[j])})
     df = pd.DataFrame(rows, columns=["controller", "parameter", "mean_abs_gradient", "spread", "sensitivity"])
     return df.sort_values("sensitivity", ascending=False, kind="stable").reset_index(drop=True)
+
+
+def write(sw, out) -> float:
+    """Gradient sensitivity of every controller (the sweep's ``sensitivity_draws`` first draws)
+    into ``DIR/sensitivity_gradient.csv``, for the report; returns the seconds it took."""
+    import time
+
+    from qjax.study import storage
+
+    t0 = time.perf_counter()
+    frames = [gradient(sw, c, sw.spec.sensitivity_draws, sw.spec.sensitivity_metric) for c in sw.spec.controllers]
+    df = pd.concat(frames, ignore_index=True)
+    storage.write_atomic(out / "sensitivity_gradient.csv", lambda tmp: df.to_csv(tmp, index=False))
+    return time.perf_counter() - t0

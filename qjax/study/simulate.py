@@ -12,12 +12,12 @@ import numpy as np
 import pandas as pd
 
 from qjax import config
-from qjax.sim import analysis
-from qjax.study import storage
 from qjax.config import RunSpec
-from qjax.sim.params import GRAVITY
 from qjax.controllers import family_of
-from qjax.sim.rollout import STATUS_NAMES, rollout_mixed, summarize
+from qjax.rollout import STATUS_NAMES, rollout_mixed, summarize
+from qjax.sim import analysis
+from qjax.sim.params import GRAVITY
+from qjax.study import storage
 
 
 @dataclass

@@ -11,9 +11,13 @@ Z95 = 1.959963984540054
 
 
 def wilson(k: int, n: int, z: float = Z95) -> tuple[float, float]:
-    """Wilson score interval for a binomial proportion k / n (95 % by default)."""
+    """Wilson score interval for a binomial proportion k / n (95 % by default): scipy's
+    ``binomtest(...).proportion_ci("wilson")``; other levels by the closed form."""
     if n <= 0:
         return (math.nan, math.nan)
+    if z == Z95:
+        ci = _st.binomtest(int(k), int(n)).proportion_ci(0.95, "wilson")
+        return (float(ci.low), float(ci.high))
     p = k / n
     denom = 1 + z * z / n
     centre = (p + z * z / (2 * n)) / denom
@@ -22,7 +26,8 @@ def wilson(k: int, n: int, z: float = Z95) -> tuple[float, float]:
 
 
 def clopper_pearson(k: int, n: int, alpha: float = 0.05) -> tuple[float, float]:
-    """Exact (Clopper-Pearson) interval for k / n."""
+    """Exact (Clopper-Pearson) interval for k / n, from the beta quantiles: the closed form of
+    what scipy's ``proportion_ci("exact")`` finds by root-finding (to about 1e-12)."""
     lo = 0.0 if k == 0 else float(_st.beta.ppf(alpha / 2, k, n - k + 1))
     hi = 1.0 if k == n else float(_st.beta.ppf(1 - alpha / 2, k + 1, n - k))
     return (lo, hi)
@@ -168,9 +173,10 @@ def cs_half_width(k, n, alpha: float = 0.05):
     return (hi - lo) / 2
 
 
-def sequential_stop_n(half_width: float, p: float, batch: int = 64, runs: int = 2000, max_n: int = 1_000_000, seed: int = 0) -> float:
-    """Median number of draws at which the confidence-sequence rule (checked every ``batch``
-    draws) stops for a true rate ``p``, over ``runs`` simulated sequential runs."""
+def sequential_runs(half_width: float, p: float, batch: int = 64, runs: int = 2000, max_n: int = 1_000_000, seed=0):
+    """``runs`` simulated sequential runs on a Bernoulli(``p``) simulator, checked after every
+    ``batch`` draws and stopped by the confidence-sequence rule (or ``max_n``): their ``(k, n)``
+    at the stop. ``seed``: an int or a NumPy generator."""
     rng = np.random.default_rng(seed)
     k, n = np.zeros(runs), np.zeros(runs)
     active = np.ones(runs, bool)
@@ -178,7 +184,13 @@ def sequential_stop_n(half_width: float, p: float, batch: int = 64, runs: int = 
         k[active] += rng.binomial(batch, p, active.sum())
         n[active] += batch
         active &= ~((cs_half_width(k, n) <= half_width) | (n >= max_n))
-    return float(np.median(n))
+    return k, n
+
+
+def sequential_stop_n(half_width: float, p: float, batch: int = 64, runs: int = 2000, max_n: int = 1_000_000, seed: int = 0) -> float:
+    """Median number of draws at which the confidence-sequence rule (checked every ``batch``
+    draws) stops for a true rate ``p``, over ``runs`` simulated sequential runs."""
+    return float(np.median(sequential_runs(half_width, p, batch, runs, max_n, seed)[1]))
 
 
 def median_confidence_sequence(x, alpha: float = 0.05):

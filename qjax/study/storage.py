@@ -19,19 +19,7 @@ import uuid
 from pathlib import Path
 from typing import Callable
 
-from qjax.config import ConfigError
-
-
-class DiskFull(ConfigError):
-    """No space left for a file: the message names the folder, the size and the free space."""
-
-
-class FolderBusy(ConfigError):
-    """Another qjax process holds the folder's lock."""
-
-
-class ChunksMissing(ConfigError):
-    """A merge was asked for while some chunks of the sweep are not computed yet."""
+from qjax.errors import ChunksMissing, ConfigError, DiskFull, FolderBusy, FolderError, QjaxError  # noqa: F401  (storage.DiskFull, ...)
 
 
 def _mb(n: float) -> str:
@@ -180,7 +168,7 @@ def file_sha256(path: Path) -> str:
 
 
 class nothing_left_on_refusal:
-    """``with nothing_left_on_refusal(out):`` a :class:`ConfigError` raised inside removes what
+    """``with nothing_left_on_refusal(out):`` a :class:`QjaxError` raised inside removes what
     was made in ``out`` when it was missing or empty before: its lock files, ``manifest.json``,
     an empty ``chunks/`` and the folder itself (a folder with finished chunks is kept, to resume;
     another process's lock, :class:`FolderBusy`, is never touched)."""
@@ -193,7 +181,7 @@ class nothing_left_on_refusal:
         return self.out
 
     def __exit__(self, kind, err, tb) -> None:
-        if not self.fresh or kind is None or not issubclass(kind, ConfigError) or issubclass(kind, FolderBusy):
+        if not self.fresh or kind is None or not issubclass(kind, QjaxError) or issubclass(kind, FolderBusy):
             return
         chunks = self.out / "chunks"
         if chunks.is_dir() and any(chunks.glob("chunk-*.parquet")):

@@ -27,9 +27,11 @@ from pathlib import Path
 import numpy as np
 from scipy.special import ndtr, ndtri
 
-from qjax.config import ConfigError
-from qjax.sim.rollout import STATUS_NAMES, rollout_mixed, summarize
-from qjax.study import constraints, sampling, stats, sweep as sweep_mod
+from qjax.errors import ConfigError
+from qjax.rollout import STATUS_NAMES, rollout_mixed, summarize
+from qjax.study import batch as batching
+from qjax.study import constraints, sampling, stats
+from qjax.study import sweep as sweep_mod
 
 
 def level_values(sw: sampling.Sweep, path: str, values: np.ndarray, level: float) -> np.ndarray:
@@ -210,8 +212,8 @@ def stress(sw: sampling.Sweep, axis: str, low: float | None = None, high: float 
         values, _ = sampling.draw(sw, idx)
         values[path] = level_values(sw, path, values[path], level)
         bad = constraints.invalid(sw, values, n)[0]
-        host = sweep_mod.params_for(sw, values, idx, rejected=bad)
-        res = rollout_mixed(host, cfg, sweep_mod.row_families(controllers, n))
+        host = batching.params_for(sw, values, idx, rejected=bad)
+        res = rollout_mixed(host, cfg, batching.row_families(controllers, n))
         conv = _converged(sw, res, cfg).reshape(n, len(controllers))
         for j, c in enumerate(controllers):
             rows[c].extend((level, bool(v)) for v in conv[~bad, j])
@@ -280,7 +282,7 @@ def figure(result: dict, path: Path) -> str:
     import matplotlib.pyplot as plt
 
     from qjax.study.figures import color_of, linestyle_of, save
-    from qjax.study.report import axis_label
+    from qjax.study.labels import axis_label
 
     fig, ax = plt.subplots(figsize=(8, 4.5))
     lo, hi = result["range"]

@@ -16,8 +16,9 @@ import os
 import platform
 import sys
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Any
 
 import jax
 import jax.numpy as jnp
@@ -26,11 +27,11 @@ import pandas as pd
 from pydantic import ValidationError
 
 from qjax import config
-from qjax.study import constraints, sampling, stats, storage
-from qjax.config import ConfigError
+from qjax.errors import ConfigError
+from qjax.rollout import STATUS_NAMES, rollout_mixed, rollout_segmented, segments, summarize
 from qjax.sim.params import GRAVITY, Params
-from qjax.controllers import family_of
-from qjax.sim.rollout import STATUS_NAMES, rollout_mixed, rollout_segmented, segments, summarize
+from qjax.study import batch as batching
+from qjax.study import constraints, sampling, stats, storage
 
 # device memory per rollout row of a chunk: XLA's memory_analysis() of the compiled rollout
 # gives 0.80 KB (float32) and 1.61 KB (float64) of arguments, temporaries and outputs per row,
@@ -92,57 +93,6 @@ def device_row_cap(dtype: str, n_devices: int) -> int:
     return max(1, limit // 2 // BYTES_PER_ROW[dtype]) * n_devices
 
 
-def row_families(controllers, k: int) -> list[str]:
-    """The law family of each row of a chunk of ``k`` draws (rows ``i * C + c``)."""
-    return [family_of(c) for c in controllers] * k
-
-
-def params_for(sweep: sampling.Sweep, values: dict, idx: np.ndarray, pad_to: int | None = None, rejected: np.ndarray | None = None) -> Params:
-    """Host params batch for draws ``idx`` (``values`` holds exactly their draws, in order):
-    rows ``i * C + c`` (draw-major, controllers paired).
-
-    ``pad_to`` repeats the last draw so every chunk has the same shape (one compile); rows in
-    ``rejected`` run with the base values (their results are discarded)."""
-    controllers = sweep.spec.controllers
-    sel = np.arange(len(idx))
-    if pad_to is not None and len(idx) < pad_to:
-        sel = np.concatenate([sel, np.full(pad_to - len(idx), len(idx) - 1)])
-    keep = None if rejected is None or not rejected.any() else ~rejected[sel]
-    dtype = np.dtype(sweep.run.sim.dtype)
-    flags = np.array([config.CONTROLLERS[c] for c in controllers], dtype)  # (C, 3)
-    k, c = len(sel), len(controllers)
-
-    samples = np.asarray(idx, np.int64)[sel]
-
-    def leaf(keypath, base):
-        name = ".".join(p.name for p in keypath)
-        if name == "noise.seed":  # the rollout's key: (sweep seed, sample index)
-            return np.full(k * c, sweep.spec.seed, np.uint32)
-        if name == "noise.sample":
-            return np.repeat(samples.astype(np.uint32), c)
-        full = np.broadcast_to(np.asarray(base, dtype), (k,) + np.shape(base))
-        if name in values:
-            arr = np.asarray(values[name][sel], dtype)
-            if keep is not None:
-                arr = np.where(keep.reshape((k,) + (1,) * (arr.ndim - 1)), arr, full)
-        else:
-            arr = full
-        return np.repeat(arr, c, axis=0)
-
-    batch = jax.tree_util.tree_map_with_path(leaf, sweep.base_params)
-    ctrl = batch.controller
-    tiled = np.tile(flags, (k, 1))
-    ctrl = type(ctrl)(**{**ctrl.__dict__, "adapt_z": tiled[:, 0], "adapt_xy": tiled[:, 1], "adapt_com": tiled[:, 2]})
-    return type(batch)(**{**batch.__dict__, "controller": ctrl})
-
-
-def _sharding(n_devices: int):
-    from jax.sharding import Mesh, NamedSharding, PartitionSpec
-
-    mesh = Mesh(np.array(jax.devices()[:n_devices]), ("batch",))
-    return NamedSharding(mesh, PartitionSpec("batch"))
-
-
 BAD_STATUSES = ("diverged", "non_finite")  # rows whose metrics are NaN in the table
 
 
@@ -198,7 +148,7 @@ class _Timed(dict):
         return self.cache[key]
 
 
-class _Progress:
+class Progress:
     """tqdm on a terminal, log lines otherwise (one per chunk, and one at least every
     ``every`` seconds within a chunk). The rate and the ETA leave compile time out."""
 
@@ -262,12 +212,12 @@ class _Progress:
 
 
 def versions() -> dict:
-    import qjax
-
     import jaxlib
 
+    from qjax.version import __version__
+
     return {
-        "qjax": qjax.__version__, "jax": jax.__version__, "jaxlib": jaxlib.__version__, "numpy": np.__version__,
+        "qjax": __version__, "jax": jax.__version__, "jaxlib": jaxlib.__version__, "numpy": np.__version__,
         "pandas": pd.__version__, "python": platform.python_version(),
     }  # fmt: skip
 
@@ -384,7 +334,6 @@ def run(
     shard: tuple[int, int] | None = None,
     until_half_width: float | None = None,
     until_metric: str | None = None,
-    sensitivity: bool = True,
 ) -> SweepResult:
     """Run a sweep; with ``out_dir`` every chunk is written as it finishes.
 
@@ -418,11 +367,10 @@ def run(
     if out_dir is None:
         return _run(sweep, None, resume, n_devices, quiet, max_chunks, until=until_half_width, until_metric=until_metric)
     with storage.nothing_left_on_refusal(out_dir):  # a refusal leaves nothing behind
-        return _run_in(sweep, storage.check_writable(out_dir), resume, n_devices, quiet, max_chunks, shard, until_half_width, until_metric,
-                       sensitivity)  # fmt: skip
+        return _run_in(sweep, storage.check_writable(out_dir), resume, n_devices, quiet, max_chunks, shard, until_half_width, until_metric)
 
 
-def _run_in(sweep, out, resume, n_devices, quiet, max_chunks, shard, until_half_width, until_metric, sensitivity) -> SweepResult:
+def _run_in(sweep, out, resume, n_devices, quiet, max_chunks, shard, until_half_width, until_metric) -> SweepResult:
     if jax.process_count() > 1:
         if resume or shard is not None:
             raise ConfigError("--resume and --shard run in one process; a multi-process run starts a fresh folder (resume it with one process)")
@@ -442,7 +390,7 @@ def _run_in(sweep, out, resume, n_devices, quiet, max_chunks, shard, until_half_
             _say(f"qjax: shard {i}/{k} done; {e}", quiet)
             return res
     with storage.FolderLock(out):
-        return _run(sweep, out, resume, n_devices, quiet, max_chunks, until=until_half_width, until_metric=until_metric, sensitivity=sensitivity)
+        return _run(sweep, out, resume, n_devices, quiet, max_chunks, until=until_half_width, until_metric=until_metric)
 
 
 def merge(out_dir: str | Path, quiet: bool = True) -> SweepResult:
@@ -480,252 +428,318 @@ def describe_rule(rule: dict) -> str:
     return f"--until-half-width {rule['until_half_width']:g}{metric}"
 
 
-def _run(sweep, out, resume, n_devices, quiet, max_chunks, shard=None, merge_only=False, until=None, until_metric=None,
-         sensitivity: bool = True) -> SweepResult:  # fmt: skip
-    t_start = time.perf_counter()
-    n_devices = n_devices or len(jax.devices())
-    controllers = list(sweep.spec.controllers)
-    c = len(controllers)
-    cfg = sweep.sim_config()
+def _manifest(sweep, plan: _Plan, cfg, rule: dict, n_devices: int) -> dict:
+    """What a sweep folder records about the sweep before any chunk runs."""
     shapes = {p: s for p, (_, s) in sweep.axes.items()}
-    plan = _plan(sweep, chunk_rows(sweep, n_devices), n_devices)
-    folder = _Folder(out, sweep, quiet) if out is not None else None
-    rule = {"until_half_width": until, "metric": until_metric}
-
-    manifest = {
-        "sweep_file": sweep.source,
-        "sweep_text": sweep.text,
-        "sweep": sweep.spec.model_dump(mode="json"),
-        "run_config": sweep.run.model_dump(mode="json"),
-        "digest": sweep.digest,
-        "seed": sweep.spec.seed,
-        "n_samples": sweep.n_samples,
-        "n_cells": sweep.n_cells,
-        "controllers": controllers,
-        "chunk_draws": plan.draws,
-        "n_chunks": plan.n_chunks,
-        "horizon_s": cfg.horizon,
-        "dt": cfg.dt,
-        "n_steps": cfg.n_steps,
-        "dtype": sweep.run.sim.dtype,
-        "axes": {p: sampling.component_names(p, s) for p, s in shapes.items()},
+    return {
+        "sweep_file": sweep.source, "sweep_text": sweep.text, "sweep": sweep.spec.model_dump(mode="json"),
+        "run_config": sweep.run.model_dump(mode="json"), "digest": sweep.digest, "seed": sweep.spec.seed,
+        "n_samples": sweep.n_samples, "n_cells": sweep.n_cells, "controllers": list(sweep.spec.controllers),
+        "chunk_draws": plan.draws, "n_chunks": plan.n_chunks, "horizon_s": cfg.horizon, "dt": cfg.dt, "n_steps": cfg.n_steps,
+        "dtype": sweep.run.sim.dtype, "axes": {p: sampling.component_names(p, s) for p, s in shapes.items()},
         "grid_axes": sweep.grid_axes,
         "discrete_axes": [p for p, (d, _) in sweep.axes.items() if isinstance(d, (sampling.Grid, sampling.Choice))],
-        "heatmap_columns": sweep.heatmap_columns,
-        "on_invalid": sweep.spec.on_invalid,
-        "stopping_rule": rule,
-        "versions": versions(),
-        "devices": [str(d) for d in jax.devices()[:n_devices]],
-        "platform": jax.devices()[0].platform,
+        "heatmap_columns": sweep.heatmap_columns, "on_invalid": sweep.spec.on_invalid, "stopping_rule": rule,
+        "versions": versions(), "devices": [str(d) for d in jax.devices()[:n_devices]], "platform": jax.devices()[0].platform,
         "complete": False,
-    }
-    if folder is not None and shard is not None:
-        manifest["shards"] = shard[1]
-        with storage.FolderLock(out, name=".lock-manifest", blocking=True):  # the first shard fixes the chunking
-            prev = out / "manifest.json"
-            if prev.exists():
-                old = storage.read_manifest(prev)
-                if old.get("digest") != sweep.digest:
-                    raise ConfigError(f"{out}: --shard: the folder holds a different sweep (digest {old.get('digest')} != {sweep.digest})")
-                plan = _plan(sweep, old["chunk_draws"], n_devices)
-                manifest = old
-            else:
-                manifest["chunk_draws"], manifest["n_chunks"] = plan.draws, plan.n_chunks
-                storage.check_space(out, sweep.n_samples * c * _bytes_per_row(sweep) * 2, f"{sweep.n_samples} draws x {c} controllers")
-                folder.chunks.mkdir(parents=True, exist_ok=True)
-                storage.write_json(manifest, prev)
-    elif folder is not None:
+    }  # fmt: skip
+
+
+def _space_needed(folder: _Folder) -> tuple[int, str]:
+    sw, c = folder.sweep, len(folder.controllers)
+    return sw.n_samples * c * _bytes_per_row(sw) * 2, f"{sw.n_samples} draws x {c} controllers"
+
+
+def _open_shard(folder: _Folder, plan: _Plan, manifest: dict, shard, n_devices: int) -> tuple[_Plan, dict]:
+    """The first shard fixes the chunking and writes the manifest; the others adopt it."""
+    out, sweep = folder.out, folder.sweep
+    manifest["shards"] = shard[1]
+    with storage.FolderLock(out, name=".lock-manifest", blocking=True):
         prev = out / "manifest.json"
         if prev.exists():
             old = storage.read_manifest(prev)
-            if not resume:
-                raise ConfigError(f"{out}: already holds a sweep; pass --resume to finish it or choose another --out")
             if old.get("digest") != sweep.digest:
-                raise ConfigError(f"{out}: --resume: the folder was made from a different sweep or config (digest {old.get('digest')} != {sweep.digest})")
-            if not isinstance(old.get("chunk_draws"), int) or old["chunk_draws"] < 1:
-                raise ConfigError(f"{prev}: chunk_draws: corrupt (expected a positive integer, got {old.get('chunk_draws')!r})")
-            plan = _plan(sweep, old["chunk_draws"], n_devices)
-            if old.get("complete") and (out / "results.parquet").is_file():
-                try:
-                    meta = storage.parquet_metadata(out / "results.parquet") or {}
-                except ValueError:
-                    meta = {}
-                n_done = (old.get("sequential") or {}).get("n_used", sweep.n_samples)  # a sequential sweep stopped early is complete
-                if meta.get("digest") == sweep.digest and meta.get("rows") == n_done * c:
-                    _say(f"qjax: {out}: already complete ({n_done * c} rows); nothing to do", quiet)
-                    return SweepResult(None, old, out, _counts_of(storage.read_parquet(out / "results.parquet")))
-            if old.get("stopping_rule", NO_RULE) != rule:
-                was = old.get("stopping_rule", NO_RULE)
-                raise ConfigError(f"{out}: --resume: the folder was started with {describe_rule(was)}, this run asks for {describe_rule(rule)}; "
-                                  "resume with the same stopping rule (or choose another --out)")  # fmt: skip
-            for k in ("wall_s", "compile_s"):  # kept from the runs that computed the chunks
-                if k in old:
-                    manifest[k + "_before"] = old[k]
-        elif folder.existing():
-            if not resume:
-                raise ConfigError(f"{out}: already holds sweep chunks; pass --resume to finish it or choose another --out")
-            draws = _draws_from_chunks(folder)
-            if draws is not None:
-                plan = _plan(sweep, draws, n_devices)
+                raise ConfigError(f"{out}: --shard: the folder holds a different sweep (digest {old.get('digest')} != {sweep.digest})")
+            return _plan(sweep, old["chunk_draws"], n_devices), old
         manifest["chunk_draws"], manifest["n_chunks"] = plan.draws, plan.n_chunks
-        storage.check_space(out, sweep.n_samples * c * _bytes_per_row(sweep) * 2, f"{sweep.n_samples} draws x {c} controllers")
+        storage.check_space(out, *_space_needed(folder))
         folder.chunks.mkdir(parents=True, exist_ok=True)
-        storage.write_json(manifest, out / "manifest.json")
+        storage.write_json(manifest, prev)
+    return plan, manifest
 
-    metas: dict[int, dict] = {}
-    if folder is not None:
-        for i in range(plan.n_chunks):
-            meta = folder.check(i, plan)
-            if meta is not None:
-                metas[i] = meta
+
+def _already_complete(folder: _Folder, old: dict) -> bool:
+    """Is the folder's merged table this sweep's, complete (a sequential sweep that stopped early included)?"""
+    if not (old.get("complete") and (folder.out / "results.parquet").is_file()):
+        return False
+    try:
+        meta = storage.parquet_metadata(folder.out / "results.parquet") or {}
+    except ValueError:
+        meta = {}
+    n_done = (old.get("sequential") or {}).get("n_used", folder.sweep.n_samples)
+    return meta.get("digest") == folder.sweep.digest and meta.get("rows") == n_done * len(folder.controllers)
+
+
+def _check_resumable(folder: _Folder, old: dict, resume: bool) -> None:
+    out, sweep, prev = folder.out, folder.sweep, folder.out / "manifest.json"
+    if not resume:
+        raise ConfigError(f"{out}: already holds a sweep; pass --resume to finish it or choose another --out")
+    if old.get("digest") != sweep.digest:
+        raise ConfigError(f"{out}: --resume: the folder was made from a different sweep or config (digest {old.get('digest')} != {sweep.digest})")
+    if not isinstance(old.get("chunk_draws"), int) or old["chunk_draws"] < 1:
+        raise ConfigError(f"{prev}: chunk_draws: corrupt (expected a positive integer, got {old.get('chunk_draws')!r})")
+
+
+def _open(folder: _Folder, plan: _Plan, manifest: dict, resume: bool, rule: dict, n_devices: int):
+    """Set up an unsharded folder: ``(plan, manifest, result)``, ``result`` not None when the
+    folder is already complete (then it is left alone)."""
+    out, sweep = folder.out, folder.sweep
+    prev = out / "manifest.json"
+    if prev.exists():
+        old = storage.read_manifest(prev)
+        _check_resumable(folder, old, resume)
+        plan = _plan(sweep, old["chunk_draws"], n_devices)
+        if _already_complete(folder, old):
+            rows = (old.get("sequential") or {}).get("n_used", sweep.n_samples) * len(folder.controllers)
+            _say(f"qjax: {out}: already complete ({rows} rows); nothing to do", folder.quiet)
+            return plan, old, SweepResult(None, old, out, _counts_of(storage.read_parquet(out / "results.parquet")))
+        if old.get("stopping_rule", NO_RULE) != rule:
+            raise ConfigError(f"{out}: --resume: the folder was started with {describe_rule(old.get('stopping_rule', NO_RULE))}, this run asks "
+                              f"for {describe_rule(rule)}; resume with the same stopping rule (or choose another --out)")  # fmt: skip
+        manifest.update({k + "_before": old[k] for k in ("wall_s", "compile_s") if k in old})  # kept from the runs that computed the chunks
+    elif folder.existing():
+        if not resume:
+            raise ConfigError(f"{out}: already holds sweep chunks; pass --resume to finish it or choose another --out")
+        draws = _draws_from_chunks(folder)
+        plan = plan if draws is None else _plan(sweep, draws, n_devices)
+    manifest["chunk_draws"], manifest["n_chunks"] = plan.draws, plan.n_chunks
+    storage.check_space(out, *_space_needed(folder))
+    folder.chunks.mkdir(parents=True, exist_ok=True)
+    storage.write_json(manifest, prev)
+    return plan, manifest, None
+
+
+class SequentialRule:
+    """``--until-half-width H`` (and ``--metric M``): after each chunk, stop once every
+    controller's time-uniform 95 % confidence sequence (on its convergence rate, or on the
+    metric's median) is narrow enough; valid under checking after every chunk."""
+
+    def __init__(self, controllers, half_width: float, metric: str | None = None):
+        self.half_width, self.metric = half_width, metric
+        self.seen = {c: [0, 0, []] for c in controllers}  # converged, ran, metric values
+
+    def update(self, frame: pd.DataFrame) -> bool:
+        """Add a chunk's outcomes; True once the rule says stop."""
+        ran = frame[frame.status != "rejected"]
+        for ctrl, df in ran.groupby("controller", sort=False):
+            self.seen[ctrl][0] += int(df["converged"].astype(bool).sum())
+            self.seen[ctrl][1] += len(df)
+            if self.metric is not None:
+                v = df[self.metric].to_numpy(float)
+                self.seen[ctrl][2].append(v[np.isfinite(v)])
+        return all(self._narrow(k, m, vals) for k, m, vals in self.seen.values())
+
+    def _narrow(self, k: int, m: int, vals: list) -> bool:
+        if self.metric is None:
+            return m > 0 and float(stats.cs_half_width(k, m)) <= self.half_width
+        x = np.concatenate(vals) if vals else np.zeros(0)
+        lo, hi = stats.median_confidence_sequence(x)
+        med = float(np.median(x)) if x.size else math.nan
+        return bool(x.size and math.isfinite(lo) and math.isfinite(hi) and (hi - lo) / 2 <= self.half_width * abs(med))
+
+    def record(self, max_n: int, stopped: bool, n_used: int) -> dict:
+        what = (f"the 95 % confidence sequence of its median {self.metric} (the values m for which 1/2 lies in the "
+                "beta-binomial confidence sequence of the rate #{x <= m}) has half-width <= H times the median") if self.metric else (
+                "the 95 % confidence sequence on its convergence rate (beta-binomial mixture, Jeffreys prior) has half-width <= H")  # fmt: skip
+        return {
+            "rule": f"stop after the first chunk at which, for every controller, {what}; time-uniform, so valid under checking after every chunk",
+            "half_width": self.half_width, "metric": self.metric, "max_n": max_n, "stopped": stopped, "n_used": n_used,
+            "controllers": {c: self._state(k, m, vals) for c, (k, m, vals) in self.seen.items()},
+        }  # fmt: skip
+
+    def _state(self, k: int, m: int, vals: list) -> dict:
+        out = {"converged": k, "n": m, "interval": [float(v) for v in stats.confidence_sequence(k, m)]}
+        if self.metric is not None:
+            x = np.concatenate(vals) if vals else np.zeros(0)
+            out.update(median=float(np.median(x)) if x.size else None, median_interval=list(stats.median_confidence_sequence(x)))
+        return out
+
+
+@dataclass
+class _Engine:
+    """One pass of the chunk loop: the sweep, its plan and the compiled programs it shares."""
+
+    sweep: sampling.Sweep
+    plan: _Plan
+    cfg: Any
+    n_devices: int
+    progress: Any
+    compiled: dict = field(default_factory=dict)  # family -> its AOT-compiled segment programs
+    compile_times: dict = field(default_factory=dict)
+    compile_s: float = 0.0
+    run_s: float = 0.0
+
+    def __post_init__(self):
+        self.sharding = batching.sharding(self.n_devices)
+
+    def chunk(self, i: int) -> tuple[pd.DataFrame, dict]:
+        """Draw, run and tabulate chunk ``i``: its frame and its metadata."""
+        sweep, plan, cfg = self.sweep, self.plan, self.cfg
+        controllers = list(sweep.spec.controllers)
+        start, stop = plan.rng(i, sweep.n_samples)
+        idx = np.arange(start, stop)
+        values, cell = sampling.draw(sweep, idx)
+        rejected = batching.validate(sweep, values, idx)
+        host = batching.params_for(sweep, values, idx, pad_to=plan.pad_draws, rejected=rejected)
+        times = {"compile": 0.0, "run": 0.0, "rows": 0.0}
+        res = rollout_mixed(host, cfg, batching.row_families(controllers, plan.pad_draws), lambda sub, fcfg: self._call(sub, fcfg, i, len(idx), times))
+        self.compile_s += times["compile"]
+        self.run_s += times["run"]
+        n_real = len(idx) * len(controllers)
+        res = jax.tree.map(lambda x: np.asarray(x)[:n_real], res)
+        host = jax.tree.map(lambda x: x[:n_real], host)
+        frame = _frame(sweep, res, cfg, host, idx, values, cell, {p: s for p, (_, s) in sweep.axes.items()}, controllers, rejected)
+        meta = {"digest": sweep.digest, "chunk": i, "start": start, "stop": stop, "controllers": controllers, "chunk_draws": plan.draws,
+                "run_s": times["run"], "compile_s": times["compile"], "n_steps": cfg.n_steps, "devices": self.n_devices,
+                "data_sha256": storage.frame_sha256(frame)}  # fmt: skip
+        return frame, meta
+
+    def _call(self, sub, fcfg, i: int, n_draws: int, times: dict):
+        """One family's rows of a chunk, on the devices, with progress within the chunk."""
+        sharding = self.sharding
+        batch = jax.device_put(sub, sharding)
+        cache = self.compiled.setdefault(fcfg.controller, {})
+        before, t0, rows = sum(self.compile_times.values()), time.perf_counter(), jax.tree.leaves(sub)[0].shape[0]
+        rows_before = times["rows"]
+
+        def seg(done, total):  # progress within the chunk, in rollout-equivalents
+            self.progress.within((rows_before + rows * done / total) * n_draws / self.plan.pad_draws, i, self.plan.n_chunks)
+
+        out = rollout_segmented(batch, fcfg, on_segment=seg, compiled=_Timed(cache, self.compile_times, fcfg.controller, self.progress), sharding=sharding)
+        jax.block_until_ready(out.status)
+        new_compile = sum(self.compile_times.values()) - before
+        times["compile"] += new_compile
+        times["run"] += time.perf_counter() - t0 - new_compile
+        times["rows"] += rows
+        return batching.to_host(out)
+
+
+def _todo(folder: _Folder | None, plan: _Plan, shard, seq, merge_only: bool, metas: dict) -> list[int]:
+    """The chunks this call computes (or, with a stopping rule, walks in order)."""
     todo = [i for i in range(plan.n_chunks) if i not in metas]
     if shard is not None:
         todo = [i for i in todo if i % shard[1] == shard[0]]
-    seq = {ctrl: [0, 0, []] for ctrl in controllers} if until is not None else None  # converged, ran, metric values
-    if seq is not None and until_metric == "final_window_rms_m" and cfg.window_steps <= 0:
-        raise ConfigError("--metric final_window_rms_m: the sweep has no final window (final_window)")
-    stop_at = None
     if seq is not None:
         todo = list(range(plan.n_chunks))  # in order: the rule looks at a prefix of the draws
     if merge_only and todo:
         shown = ", ".join(str(i) for i in todo[:20]) + (" ..." if len(todo) > 20 else "")
-        raise storage.ChunksMissing(f"{out}: {len(todo)} of {plan.n_chunks} chunks are missing ({shown}); run the shards that compute them, or --resume to compute them here")
-    sharding = _sharding(n_devices)
-    compiled: dict = {}  # family -> its AOT-compiled segment programs (static dispatch: one set each)
-    compile_times: dict = {}
-    compile_s = 0.0
-    frames: dict[int, pd.DataFrame] = {}
+        raise storage.ChunksMissing(f"{folder.out}: {len(todo)} of {plan.n_chunks} chunks are missing ({shown}); run the shards that compute them, "
+                                    "or --resume to compute them here")  # fmt: skip
+    return todo
+
+
+def _loop(engine: _Engine, folder, todo, metas, frames, seq, max_chunks) -> tuple[int | None, int]:
+    """Run the chunks in ``todo``: ``(the chunk the stopping rule stopped at, or None; new rollouts)``."""
+    c, new = len(engine.sweep.spec.controllers), 0
+    for count, i in enumerate(todo):
+        if max_chunks is not None and count >= max_chunks:
+            break
+        if seq is not None and i in metas:  # resumed: count the chunk, do not recompute it
+            if seq.update(folder.read_chunk(i, engine.plan)):
+                return i, new
+            continue
+        frame, meta = engine.chunk(i)
+        if folder is None:
+            frames[i] = frame
+        else:
+            if jax.process_index() == 0:
+                storage.write_parquet(frame, folder.path(i), meta)
+            metas[i] = meta
+        n_real = (meta["stop"] - meta["start"]) * c
+        new += n_real
+        engine.progress.update(n_real, i, engine.plan.n_chunks)
+        if seq is not None and seq.update(frame):
+            return i, new
+    return None, new
+
+
+def _totals(manifest: dict, engine: _Engine, folder, metas: dict, frames: dict, n_used: int, new: int, t_start: float):
+    """Complete or not, the table (in memory) and the timings, into the manifest."""
+    c, cfg = len(engine.sweep.spec.controllers), engine.cfg
+    if folder is None:
+        complete = len(frames) == n_used
+        table = pd.concat([frames[i] for i in sorted(frames)], ignore_index=True) if frames else pd.DataFrame()
+        counts, total_run = _counts_of(table), engine.run_s
+        done_rows = sum(len(f) for f in frames.values())
+    else:
+        complete, table, counts = len(metas) == n_used, None, {}
+        total_run = sum(float(m.get("run_s") or 0.0) for m in metas.values())
+        done_rows = sum(int(m["stop"]) - int(m["start"]) for m in metas.values()) * c
+    manifest.update(
+        complete=complete, wall_s=time.perf_counter() - t_start + float(manifest.get("wall_s_before") or 0.0),
+        compile_s=engine.compile_s if engine.compile_s else float(manifest.get("compile_s_before") or 0.0), run_s=total_run,
+        rollouts=done_rows, new_rollouts=new, rollouts_per_s=done_rows / total_run if total_run > 0 else None,
+        env_steps_per_s=done_rows * cfg.n_steps / total_run if total_run > 0 else None,
+    )  # fmt: skip
+    return complete, table, counts
+
+
+def _finish(folder: _Folder, plan: _Plan, manifest: dict, n_used: int) -> dict:
+    """Merge the checked chunks, record their checksums, write the kept traces; time each phase."""
+    out, sweep, quiet = folder.out, folder.sweep, folder.quiet
+    phases = {"chunks_s": manifest["wall_s"]}
+    t0 = time.perf_counter()
+    _say(f"merging {n_used} chunks into {out / 'results.parquet'}", quiet)
+    counts = _merge(folder, plan, out / "results.parquet", n_used)
+    manifest["chunk_sha256"] = {str(i): (storage.parquet_metadata(folder.path(i)) or {}).get("data_sha256") for i in range(n_used)}
+    manifest["results_sha256"] = storage.file_sha256(out / "results.parquet")
+    phases["merge_s"], t0 = time.perf_counter() - t0, time.perf_counter()
+    if sweep.spec.keep_traces > 0:
+        _say(f"traces: re-running the first {min(sweep.spec.keep_traces, sweep.n_samples)} draws with traces (one more compile)", quiet)
+        storage.write_parquet(kept_traces(sweep, folder.controllers), out / "traces.parquet")
+        phases["traces_s"] = time.perf_counter() - t0
+    manifest["phases_s"] = phases
+    manifest["wall_s"] = manifest["wall_s"] + sum(v for k, v in phases.items() if k != "chunks_s")
+    return counts
+
+
+def _run(sweep, out, resume, n_devices, quiet, max_chunks, shard=None, merge_only=False, until=None, until_metric=None) -> SweepResult:
+    """The engine: open the folder, find its sound chunks, run the rest, merge (see :func:`run`)."""
+    t_start, n_devices = time.perf_counter(), n_devices or len(jax.devices())
+    cfg, c, rule = sweep.sim_config(), len(sweep.spec.controllers), {"until_half_width": until, "metric": until_metric}
+    plan = _plan(sweep, chunk_rows(sweep, n_devices), n_devices)
+    folder = _Folder(out, sweep, quiet) if out is not None else None
+    manifest = _manifest(sweep, plan, cfg, rule, n_devices)
+    if folder is not None and shard is not None:
+        plan, manifest = _open_shard(folder, plan, manifest, shard, n_devices)
+    elif folder is not None:
+        plan, manifest, done = _open(folder, plan, manifest, resume, rule, n_devices)
+        if done is not None:
+            return done
+    metas = {i: m for i in range(plan.n_chunks) if folder is not None and (m := folder.check(i, plan)) is not None}
+    seq = SequentialRule(sweep.spec.controllers, until, until_metric) if until is not None else None
+    if seq is not None and until_metric == "final_window_rms_m" and cfg.window_steps <= 0:
+        raise ConfigError("--metric final_window_rms_m: the sweep has no final window (final_window)")
+    todo = _todo(folder, plan, shard, seq, merge_only, metas)
     done_before = sum(int(m["stop"]) - int(m["start"]) for m in metas.values()) * c
-    families = len(set(row_families(controllers, 1)))
-    progress = _Progress(sweep.n_samples * c, done_before, quiet, programs=families * (2 + len(set(segments(cfg)))) if todo else 0)
-    run_s, new_rollouts = 0.0, 0
+    families = len(set(batching.row_families(sweep.spec.controllers, 1)))
+    progress = Progress(sweep.n_samples * c, done_before, quiet, programs=families * (2 + len(set(segments(cfg)))) if todo else 0)
+    engine, frames = _Engine(sweep, plan, cfg, n_devices, progress), {}
     try:
-        for count, i in enumerate(todo):
-            if max_chunks is not None and count >= max_chunks:
-                break
-            if seq is not None and i in metas:  # resumed: count the chunk, do not recompute it
-                if _sequential_update(seq, folder.read_chunk(i, plan), until, until_metric):
-                    stop_at = i
-                    break
-                continue
-            start, stop = plan.rng(i, sweep.n_samples)
-            idx = np.arange(start, stop)
-            values, cell = sampling.draw(sweep, idx)
-            rejected = _validate(sweep, values, idx)
-            host = params_for(sweep, values, idx, pad_to=plan.pad_draws, rejected=rejected)
-            chunk_compile, chunk_run = 0.0, 0.0
-
-            rows_before = 0.0
-
-            def run(sub, fcfg):
-                nonlocal chunk_compile, chunk_run, rows_before
-                batch = jax.device_put(sub, sharding)
-                cache = compiled.setdefault(fcfg.controller, {})
-                compiled_before = sum(compile_times.values())
-                t0 = time.perf_counter()
-                rows = jax.tree.leaves(sub)[0].shape[0]
-
-                def seg(done, total):  # progress within the chunk, in rollout-equivalents
-                    progress.within((rows_before + rows * done / total) * len(idx) / plan.pad_draws, i, plan.n_chunks)
-
-                out = rollout_segmented(batch, fcfg, on_segment=seg, compiled=_Timed(cache, compile_times, fcfg.controller, progress), sharding=sharding)
-                jax.block_until_ready(out.status)
-                new_compile = sum(compile_times.values()) - compiled_before
-                chunk_compile += new_compile
-                chunk_run += time.perf_counter() - t0 - new_compile
-                rows_before += rows
-                return _to_host(out)
-
-            res = rollout_mixed(host, cfg, row_families(controllers, plan.pad_draws), run)
-            compile_s += chunk_compile
-            run_s += chunk_run
-            n_real = len(idx) * c
-            new_rollouts += n_real
-            res = jax.tree.map(lambda x: np.asarray(x)[:n_real], res)
-            host = jax.tree.map(lambda x: x[:n_real], host)
-            frame = _frame(sweep, res, cfg, host, idx, values, cell, shapes, controllers, rejected)
-            if folder is None:
-                frames[i] = frame
-            else:
-                meta = {"digest": sweep.digest, "chunk": i, "start": start, "stop": stop, "controllers": controllers,
-                        "chunk_draws": plan.draws, "run_s": chunk_run, "compile_s": chunk_compile, "n_steps": cfg.n_steps,
-                        "devices": n_devices, "data_sha256": storage.frame_sha256(frame)}  # fmt: skip
-                if jax.process_index() == 0:
-                    storage.write_parquet(frame, folder.path(i), meta)
-                metas[i] = meta
-            progress.update(n_real, i, plan.n_chunks)
-            if seq is not None and _sequential_update(seq, frame, until, until_metric):
-                stop_at = i
-                break
+        stop_at, new = _loop(engine, folder, todo, metas, frames, seq, max_chunks)
     finally:
         progress.close()
     n_used = plan.n_chunks if stop_at is None else stop_at + 1
     if seq is not None:
-        what = (f"the 95 % confidence sequence of its median {until_metric} (the values m for which 1/2 lies in the "
-                "beta-binomial confidence sequence of the rate #{x <= m}) has half-width <= H times the median") if until_metric else (
-                "the 95 % confidence sequence on its convergence rate (beta-binomial mixture, Jeffreys prior) has half-width <= H")
-        manifest["sequential"] = {
-            "rule": f"stop after the first chunk at which, for every controller, {what}; time-uniform, so valid under checking after every chunk",
-            "half_width": until, "metric": until_metric, "max_n": sweep.n_samples, "stopped": stop_at is not None,
-            "n_used": plan.rng(n_used - 1, sweep.n_samples)[1] if n_used else 0,
-            "controllers": {ctrl: _sequential_state(k, m, vals, until_metric) for ctrl, (k, m, vals) in seq.items()},
-        }  # fmt: skip
+        manifest["sequential"] = seq.record(sweep.n_samples, stop_at is not None, plan.rng(n_used - 1, sweep.n_samples)[1] if n_used else 0)
         if stop_at is not None:
-            metas = {i: mt for i, mt in metas.items() if i < n_used}
-            frames = {i: f for i, f in frames.items() if i < n_used}
-
-    if folder is None:
-        complete = len(frames) == n_used
-        table = pd.concat([frames[i] for i in sorted(frames)], ignore_index=True) if frames else pd.DataFrame()
-        counts, total_run = _counts_of(table), run_s
-    else:
-        complete = len(metas) == n_used
-        table, counts = None, {}
-        total_run = sum(float(m.get("run_s") or 0.0) for m in metas.values())
-    done_rows = sum(int(m["stop"]) - int(m["start"]) for m in metas.values()) * c if folder is not None else sum(len(f) for f in frames.values())
-    manifest.update(
-        complete=complete,
-        wall_s=time.perf_counter() - t_start + float(manifest.get("wall_s_before") or 0.0),
-        compile_s=compile_s if compile_s else float(manifest.get("compile_s_before") or 0.0),
-        run_s=total_run,
-        rollouts=done_rows,
-        new_rollouts=new_rollouts,
-        rollouts_per_s=done_rows / total_run if total_run > 0 else None,
-        env_steps_per_s=done_rows * cfg.n_steps / total_run if total_run > 0 else None,
-    )
-    if shard is not None:  # a shard never merges inside its shared lock (see run)
-        complete = False
+            metas, frames = {i: m for i, m in metas.items() if i < n_used}, {i: f for i, f in frames.items() if i < n_used}
+    complete, table, counts = _totals(manifest, engine, folder, metas, frames, n_used, new, t_start)
     if folder is not None and jax.process_index() == 0 and (shard is None or not (out / "manifest.json").exists()):
-        if complete:
-            phases = {"chunks_s": manifest["wall_s"]}
-            t0 = time.perf_counter()
-            _say(f"merging {n_used} chunks into {out / 'results.parquet'}", quiet)
-            counts = _merge(folder, plan, out / "results.parquet", n_used)
-            manifest["chunk_sha256"] = {str(i): (storage.parquet_metadata(folder.path(i)) or {}).get("data_sha256") for i in range(n_used)}
-            manifest["results_sha256"] = storage.file_sha256(out / "results.parquet")
-            phases["merge_s"], t0 = time.perf_counter() - t0, time.perf_counter()
-            if sweep.spec.keep_traces > 0:
-                _say(f"traces: re-running the first {min(sweep.spec.keep_traces, sweep.n_samples)} draws with traces (one more compile)", quiet)
-                storage.write_parquet(kept_traces(sweep, controllers), out / "traces.parquet")
-                phases["traces_s"], t0 = time.perf_counter() - t0, time.perf_counter()
-            if sweep.spec.sensitivity_draws > 0 and sensitivity:
-                _say(f"gradient sensitivity: jax.grad through {sweep.spec.sensitivity_draws} draws per controller (compiles the gradient)", quiet)
-                write_sensitivity(sweep, out)
-                phases["sensitivity_s"] = time.perf_counter() - t0
-            manifest["phases_s"] = phases
-            manifest["wall_s"] = manifest["wall_s"] + sum(v for k, v in phases.items() if k != "chunks_s")
+        if complete and shard is None:  # a shard never merges inside its shared lock (see run)
+            counts = _finish(folder, plan, manifest, n_used)
         storage.write_json(manifest, out / "manifest.json")
     return SweepResult(table, manifest, out, counts)
-
-
-def write_sensitivity(sweep: sampling.Sweep, out: Path) -> None:
-    """Gradient sensitivity of every controller (``sensitivity_draws`` first draws) into
-    ``DIR/sensitivity_gradient.csv``, for the report."""
-    from qjax.study import sensitivity
-
-    frames = [sensitivity.gradient(sweep, c, sweep.spec.sensitivity_draws, sweep.spec.sensitivity_metric) for c in sweep.spec.controllers]
-    df = pd.concat(frames, ignore_index=True)
-    storage.write_atomic(out / "sensitivity_gradient.csv", lambda tmp: df.to_csv(tmp, index=False))
 
 
 def _draws_from_chunks(folder: _Folder) -> int | None:
@@ -742,35 +756,6 @@ def _draws_from_chunks(folder: _Folder) -> int | None:
 
 def _counts_of(table: pd.DataFrame) -> dict:
     return table.groupby(["controller", "status"]).size().to_dict() if len(table) else {}
-
-
-def _sequential_update(seq: dict, frame: pd.DataFrame, until: float, metric: str | None = None) -> bool:
-    """Add a chunk's outcomes to the running counts; True once every controller's confidence
-    sequence (of its rate, or of its metric's median) is narrow enough."""
-    ran = frame[frame.status != "rejected"]
-    for ctrl, df in ran.groupby("controller", sort=False):
-        seq[ctrl][0] += int(df["converged"].astype(bool).sum())
-        seq[ctrl][1] += len(df)
-        if metric is not None:
-            v = df[metric].to_numpy(float)
-            seq[ctrl][2].append(v[np.isfinite(v)])
-    if metric is None:
-        return all(m > 0 and float(stats.cs_half_width(k, m)) <= until for k, m, _ in seq.values())
-    for _, _, vals in seq.values():
-        x = np.concatenate(vals) if vals else np.zeros(0)
-        lo, hi = stats.median_confidence_sequence(x)
-        med = float(np.median(x)) if x.size else math.nan
-        if not (x.size and math.isfinite(lo) and math.isfinite(hi) and (hi - lo) / 2 <= until * abs(med)):
-            return False
-    return True
-
-
-def _sequential_state(k: int, m: int, vals: list, metric: str | None) -> dict:
-    out = {"converged": k, "n": m, "interval": [float(v) for v in stats.confidence_sequence(k, m)]}
-    if metric is not None:
-        x = np.concatenate(vals) if vals else np.zeros(0)
-        out.update(median=float(np.median(x)) if x.size else None, median_interval=list(stats.median_confidence_sequence(x)))
-    return out
 
 
 def _merge(folder: _Folder, plan: _Plan, path: Path, n_chunks: int | None = None) -> dict:
@@ -801,28 +786,6 @@ def _merge(folder: _Folder, plan: _Plan, path: Path, n_chunks: int | None = None
 
     storage.write_atomic(path, write)
     return counts
-
-
-def _validate(sweep, values: dict, idx: np.ndarray) -> np.ndarray:
-    """Check drawn rows against the config constraints before they run: an error naming the
-    sample (``on_invalid = "error"``), or the mask of the rows to reject."""
-    bad, why = constraints.invalid(sweep, values, idx.size)
-    if bad.any() and sweep.spec.on_invalid != "reject":
-        j = int(np.flatnonzero(bad)[0])
-        raise ConfigError(f"{sweep.source}: sample {int(idx[j])}: drawn values break a constraint ({why[j]}); "
-                          'narrow the distributions, or set on_invalid = "resample" or "reject"')  # fmt: skip
-    return bad
-
-
-def _to_host(tree):
-    """Fetch a (possibly multi-process) sharded result: with ``jax.distributed`` initialised,
-    every process gathers the whole batch (only process 0 writes files). Single-process runs,
-    the only ones tested here, take the plain ``device_get`` path."""
-    if jax.process_count() == 1:
-        return jax.device_get(tree)
-    from jax.experimental import multihost_utils
-
-    return multihost_utils.process_allgather(tree, tiled=True)
 
 
 def _frame(sweep, res, cfg, host, idx, values, cell, shapes, controllers, rejected=None) -> pd.DataFrame:
@@ -870,8 +833,8 @@ def kept_traces(sweep: sampling.Sweep, controllers: list[str]) -> pd.DataFrame:
     idx = np.arange(k)
     cfg = sweep.sim_config(trace_every=sweep.spec.trace_every)
     values, _ = sampling.draw(sweep, idx)
-    host = params_for(sweep, values, idx, rejected=constraints.invalid(sweep, values, k)[0])
-    res = rollout_mixed(jax.tree.map(jnp.asarray, host), cfg, row_families(controllers, k))
+    host = batching.params_for(sweep, values, idx, rejected=constraints.invalid(sweep, values, k)[0])
+    res = rollout_mixed(jax.tree.map(jnp.asarray, host), cfg, batching.row_families(controllers, k))
     tr = res.trace
     n_t = np.asarray(tr.t).shape[1]
     return pd.DataFrame(
@@ -913,24 +876,14 @@ def replay_row(sweep: sampling.Sweep, sample: int) -> dict[str, dict]:
     controllers = list(sweep.spec.controllers)
     nd = len(jax.devices())
     pad = _plan(sweep, 1, nd).pad_draws
-    host = replay_params(sweep, sample, pad_to=pad)
-    sharding, cfg = _sharding(nd), sweep.sim_config()
+    host = batching.replay_params(sweep, sample, pad_to=pad)
+    sharding, cfg = batching.sharding(nd), sweep.sim_config()
 
     def run(sub, fcfg):
-        return _to_host(rollout_segmented(jax.device_put(sub, sharding), fcfg, sharding=sharding))
+        return batching.to_host(rollout_segmented(jax.device_put(sub, sharding), fcfg, sharding=sharding))
 
-    res = rollout_mixed(host, cfg, row_families(controllers, pad), run)
+    res = rollout_mixed(host, cfg, batching.row_families(controllers, pad), run)
     summary = summarize(jax.tree.map(lambda x: np.asarray(x)[: len(controllers)], res), cfg)
     return {c: {k: np.asarray(v)[i] for k, v in summary.items()} for i, c in enumerate(controllers)}
 
 
-def replay_params(sweep: sampling.Sweep, sample: int, pad_to: int | None = None) -> Params:
-    """Host params (one row per controller) of draw ``sample`` (padded to ``pad_to`` draws)."""
-    if not 0 <= sample < sweep.n_samples:
-        raise ConfigError(f"--sample: must be in [0, {sweep.n_samples - 1}], got {sample}")
-    idx = np.array([sample])
-    values, _ = sampling.draw(sweep, idx)
-    bad, why = constraints.invalid(sweep, values, 1)
-    if bad[0]:
-        raise ConfigError(f"--sample {sample}: this draw was rejected by the sweep ({why[0]}); it has no rollout to replay")
-    return params_for(sweep, values, idx, pad_to=pad_to)

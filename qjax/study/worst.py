@@ -37,47 +37,16 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from qjax.config import ConfigError
+from qjax import xla
 from qjax.controllers import family_of
-from qjax.sim.rollout import STATUS_NAMES, rollout, soft_peak_tilt_deg, summarize
-from qjax.study import constraints, sampling, sweep as sweep_mod
+from qjax.errors import ConfigError
+from qjax.rollout import STATUS_NAMES, rollout, summarize
+from qjax.study import batch as batching
+from qjax.study import objectives, sampling
 
-# metric -> (column of the results table, what it needs)
-METRICS = {
-    "final_position_error": "final_position_error_m",
-    "ise": "ise_position",
-    "final_window_rms": "final_window_rms_m",
-    "peak_tilt": "peak_tilt_deg",
-}
-NOT_DIFFERENTIABLE = {
-    "settling_time": "a last-exit time (piecewise constant in the parameters)",
-    "converged": "a pass/fail outcome", "status": "a pass/fail outcome",
-    "recovery_time": "a last-exit time", "final_window_max": "a maximum (use final_window_rms)",
-    "final_window_p95": "a sampled quantile (use final_window_rms)", "clipped_fraction": "a count of steps",
-}  # fmt: skip
-SOFT_TILT_BETA = 200.0
 MAX_BUDGET = 1_000_000  # rollouts: about 3 h of 10 s rollouts on two cores; more is a typo
 MC_CHUNK = 4096  # draws per Monte-Carlo call (memory bounded whatever the budget)
 BAD = tuple(STATUS_NAMES.index(s) for s in ("diverged", "non_finite"))
-
-
-def check_metric(metric: str) -> str:
-    if metric in METRICS:
-        return metric
-    why = NOT_DIFFERENTIABLE.get(metric.removesuffix("_s").removesuffix("_m"))
-    head = f"--metric: {metric!r} is not differentiable ({why})" if why else f"--metric: unknown {metric!r}"
-    raise ConfigError(f"{head}; allowed: {', '.join(METRICS)}")
-
-
-def surrogate(res, cfg, metric: str):
-    m = res.metrics
-    if metric == "final_position_error":
-        return res.final_position_error
-    if metric == "ise":
-        return m.ise_position
-    if metric == "final_window_rms":
-        return jnp.sqrt(m.window_sq / (cfg.window_steps * cfg.dt))
-    return soft_peak_tilt_deg(m, cfg)
 
 
 # ----------------------------------------------------------------------------- supports
@@ -165,28 +134,6 @@ def supports(sw: sampling.Sweep, sigmas: float = 3.0) -> dict[str, Support]:
 # ----------------------------------------------------------------------------- search
 
 
-def _insert(batch, xs: dict):
-    def leaf(keypath, x):
-        name = ".".join(k.name for k in keypath)
-        return xs[name].astype(x.dtype) if name in xs else x
-
-    return jax.tree_util.tree_map_with_path(leaf, batch)
-
-
-def _one_controller(sw: sampling.Sweep, controller: str | None) -> tuple[sampling.Sweep, str]:
-    names = list(sw.spec.controllers)
-    c = controller or names[0]
-    if c not in names:
-        raise ConfigError(f"--controller: {c!r} is not in this sweep; allowed: {', '.join(names)}")
-    return sampling.Sweep(sw.spec.model_copy(update={"controllers": (c,)}), sw.run, sw.source, sw.text), c
-
-
-def _batch(sw, idx):
-    values, _ = sampling.draw(sw, idx)
-    bad = constraints.invalid(sw, values, idx.size)[0]
-    return values, sweep_mod.params_for(sw, values, idx, rejected=bad), bad
-
-
 def check_budget(budget, starts) -> None:
     if not isinstance(budget, int) or not 1 <= budget <= MAX_BUDGET:
         raise ConfigError(f"--budget: must be a whole number of rollouts in [1, {MAX_BUDGET}], got {budget}")
@@ -200,7 +147,7 @@ def _phase(sw, run, n: int, keep: int = 0):
     true, status, sur = [], [], []
     for s in range(0, n, MC_CHUNK):
         idx = np.arange(s, min(n, s + MC_CHUNK))
-        _, host, bad = _batch(sw, idx)
+        _, host, bad = batching.draw_batch(sw, idx)
         out = run(jax.tree.map(jnp.asarray, host))
         v, st = np.asarray(out[-2], float), np.asarray(out[-1])
         v[bad] = np.nan
@@ -217,78 +164,91 @@ def _phase(sw, run, n: int, keep: int = 0):
     sur = np.concatenate(sur)
     sur[np.isin(status, BAD)] = np.inf  # a diverged draw is the worst there is
     order = np.argsort(-np.nan_to_num(sur, nan=-np.inf), kind="stable")[:keep]
-    values, host, _ = _batch_at(sw, order)
+    values, host, _ = batching.draw_batch_at(sw, order)
     return true, status, (order, values, host)
 
 
-def _batch_at(sw, idx):
-    """Draws at arbitrary sample indices (one contiguous draw each), stacked."""
-    parts = [_batch(sw, np.array([i])) for i in idx]
-    values = {p: np.concatenate([v[p] for v, _, _ in parts]) for p in parts[0][0]}
-    host = jax.tree.map(lambda *xs: np.concatenate(xs), *[h for _, h, _ in parts])
-    return values, host, np.concatenate([b for _, _, b in parts])
-
-
-def search(sw: sampling.Sweep, metric: str = "final_position_error", budget: int = 1024, controller: str | None = None,
-           starts: int = 4, sigmas: float = 3.0, learning_rate: float = 0.25, checkpoint_every: int = 25, log=print) -> dict:  # fmt: skip
-    """Projected gradient ascent of ``metric`` over the supports of ``sw`` (see the module doc)."""
-    metric = check_metric(metric)
-    check_budget(budget, starts)
-    sw, controller = _one_controller(sw, controller)
+def _problem(sw: sampling.Sweep, metric: str, controller: str | None, sigmas: float, checkpoint_every: int):
+    """The one-controller sweep, its config, the supports, the results column and the forward pass."""
+    sw, controller = batching.one_controller(sw, controller)
     cfg = dataclasses.replace(sw.sim_config(), controller=family_of(controller), checkpoint_every=checkpoint_every,
-                              soft_tilt=SOFT_TILT_BETA if metric == "peak_tilt" else 0.0)  # fmt: skip
+                              soft_tilt=objectives.SOFT_TILT_BETA if metric == "peak_tilt" else 0.0)  # fmt: skip
     if metric == "final_window_rms" and cfg.window_steps <= 0:
         raise ConfigError("--metric final_window_rms: the sweep has no final window; set final_window in the sweep file")
     sup = supports(sw, sigmas)
     if not sup:
         raise ConfigError(f"{sw.source}: no continuous axis to search (grid, choice and fixed axes are held)")
-    column = METRICS[metric]
-    import optax
+    column = objectives.METRICS[metric]
 
     def forward(batch):
         res = jax.vmap(rollout, in_axes=(0, None))(batch, cfg)
         s = summarize(res, cfg)
-        return surrogate(res, cfg, metric), s[column], s["status"]
+        return objectives.surrogate(res, cfg, metric), s[column], s["status"]
 
-    fwd = jax.jit(forward)
+    return sw, controller, cfg, sup, column, forward
 
+
+def _gradient_cost(forward, vg, u, batch) -> float:
+    """A gradient's time over a forward pass of the same batch, both compiled first (>= 1)."""
+    fwd = xla.jit(lambda b: forward(b))
+    jax.block_until_ready(fwd(batch))
+    jax.block_until_ready(vg(u, batch))
+    t0 = time.perf_counter()
+    jax.block_until_ready(fwd(batch))
+    t_fwd = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    jax.block_until_ready(vg(u, batch))
+    return max(1.0, (time.perf_counter() - t0) / max(t_fwd, 1e-9))
+
+
+def _ascend(vg, objective, u, batch, sup, scales, iterations: int, learning_rate: float, on_step):
+    """Adam ascent projected onto the supports. ``on_step(it, true, status, u)`` sees every
+    point evaluated and may stop the ascent by returning a value; returns (u, that value)."""
+    import optax
+
+    opt = optax.adam(learning_rate)
+    state = opt.init(u)
+    for it in range(iterations):
+        (_, (_, true, status)), g = vg(u, batch)
+        stop = on_step(it, np.asarray(true, float), status, u)
+        if stop is not None:
+            return u, stop
+        g = jax.tree.map(lambda a: -jnp.nan_to_num(a), g)  # ascent
+        upd, state = opt.update(g, state, u)
+        u = optax.apply_updates(u, upd)
+        u = {p: jnp.asarray(sup[p].project(np.asarray(u[p]) * sup[p].scale) / sup[p].scale) for p in u}
+    _, (_, true, status) = objective(u, batch)  # the end points
+    return u, on_step(iterations, np.asarray(true, float), status, u)
+
+
+def search(sw: sampling.Sweep, metric: str = "final_position_error", budget: int = 1024, controller: str | None = None,
+           starts: int = 4, sigmas: float = 3.0, learning_rate: float = 0.25, checkpoint_every: int = 25, log=print) -> dict:  # fmt: skip
+    """Projected gradient ascent of ``metric`` over the supports of ``sw`` (see the module doc)."""
+    metric = objectives.check_metric(metric)
+    check_budget(budget, starts)
+    sw, controller, cfg, sup, column, forward = _problem(sw, metric, controller, sigmas, checkpoint_every)
     # 1. Monte-Carlo phase: the sweep's first draws, the worst become the starts
     starts = min(starts, budget)
     n_mc = max(starts, budget // 4)
     log(f"worst: Monte-Carlo phase, {n_mc} draws (compiling the forward rollout first)")
-    true_mc, status_mc, (sel, values, host) = _phase(sw, fwd, n_mc, keep=starts)
+    true_mc, status_mc, (sel, values, host) = _phase(sw, xla.jit(forward), n_mc, keep=starts)
+    base = {"metric": metric, "column": column, "controller": controller, "budget": budget, "monte_carlo_phase": n_mc, "starts": starts,
+            "sigmas": sigmas}  # fmt: skip
     diverged = divergence(sw, controller, sel, values, status_mc, "monte-carlo phase")
     if diverged is not None:  # the worst case there is: report it, no ascent needed
         log(f"worst: {diverged['count']} of {n_mc} Monte-Carlo draws diverged inside the supports (first: sample {diverged['sample']})")
-        mc = monte_carlo(sw, cfg, column, budget)
-        return {"metric": metric, "column": column, "controller": controller, "value": math.inf, "found_by": diverged["found_by"],
-                "status": diverged["status"], "diverged": diverged, "params": diverged["params"], "held": diverged["held"],
-                "start_sample": diverged["sample"], "budget": budget, "used": n_mc, "monte_carlo_phase": n_mc, "starts": starts,
-                "iterations": 0, "gradient_cost_rollouts": None, "sigmas": sigmas, "history": [{"used": n_mc, "best": math.inf}],
-                "monte_carlo_same_budget": mc, "replay": diverged["replay"]}  # fmt: skip
-    x0 = {p: np.asarray(values[p], float) for p in sup}
-    start_batch = jax.tree.map(jnp.asarray, host)
-
+        return {**base, **_diverged_result(diverged, n_mc, 0, None, [{"used": n_mc, "best": math.inf}], monte_carlo(sw, cfg, column, budget))}
     # 2. the gradient's cost relative to a forward pass, measured on the starts' batch
-    scales = {p: jnp.asarray(s.scale) for p, s in sup.items()}
+    batch, scales = jax.tree.map(jnp.asarray, host), {p: jnp.asarray(s.scale) for p, s in sup.items()}
 
-    def objective(u, batch):
-        vals, true, status = forward(_insert(batch, {p: u[p] * scales[p] for p in u}))
+    def objective(u, b):
+        vals, true, status = forward(batching.insert(b, {p: u[p] * scales[p] for p in u}))
         return jnp.sum(vals), (vals, true, status)
 
-    vg = jax.jit(jax.value_and_grad(objective, has_aux=True))
-    u = {p: jnp.asarray(x0[p] / sup[p].scale) for p in sup}
-    fwd_s = jax.jit(lambda b: forward(b))
+    vg = xla.jit(jax.value_and_grad(objective, has_aux=True))
+    u = {p: jnp.asarray(np.asarray(values[p], float) / sup[p].scale) for p in sup}
     log(f"worst: compiling value_and_grad through the rollout ({starts} starts) and timing it against a forward pass")
-    jax.block_until_ready(fwd_s(start_batch))
-    jax.block_until_ready(vg(u, start_batch))
-    t0 = time.perf_counter()
-    jax.block_until_ready(fwd_s(start_batch))
-    t_fwd = time.perf_counter() - t0
-    t0 = time.perf_counter()
-    jax.block_until_ready(vg(u, start_batch))
-    t_grad = time.perf_counter() - t0
-    ratio = max(1.0, t_grad / max(t_fwd, 1e-9))
+    ratio = _gradient_cost(forward, vg, u, batch)
     step_cost = starts * ratio
     iterations = int((budget - n_mc - starts) // step_cost)  # the last `starts`: evaluating the end points
     if iterations < 1:
@@ -296,61 +256,49 @@ def search(sw: sampling.Sweep, metric: str = "final_position_error", budget: int
                           f"{starts} starts); use at least {int(math.ceil(n_mc + starts + step_cost))}")  # fmt: skip
     log(f"worst: {metric} of {controller}, budget {budget} rollouts: {n_mc} Monte-Carlo, then {iterations} steps of {starts} starts "
         f"(a gradient costs {ratio:.1f} rollouts, measured)")  # fmt: skip
-
-    # 3. ascent
-    opt = optax.adam(learning_rate)
-    state = opt.init(u)
+    # 3. ascent, every point evaluated checked for divergence
     history = [{"used": n_mc, "best": float(np.nanmax(true_mc)) if np.isfinite(true_mc).any() else math.nan}]
-    best_true, best_x = -math.inf, None
-    for it in range(iterations):
-        (_, (vals, true, status)), g = vg(u, start_batch)
-        true = np.asarray(true, float)
+    best = {"true": -math.inf, "x": None}
+
+    def on_step(it, true, status, u):
         hit = _ascent_divergence(sw, controller, sel, values, u, scales, status, sup)
         if hit is not None:
             log(f"worst: gradient ascent step {it + 1} reached a diverged rollout (start sample {hit['sample']})")
-            return _diverged_result(hit, metric, column, controller, budget, n_mc + (it + 1) * step_cost, n_mc, starts, it + 1, ratio,
-                                    sigmas, history, monte_carlo(sw, cfg, column, budget))  # fmt: skip
-        if np.isfinite(true).any() and np.nanmax(true) > best_true:
+            return hit
+        if np.isfinite(true).any() and np.nanmax(true) > best["true"]:
             j = int(np.nanargmax(true))
-            best_true, best_x = float(true[j]), ({p: np.asarray(u[p][j] * scales[p]) for p in u}, j)
-        g = jax.tree.map(lambda a: -jnp.nan_to_num(a), g)  # ascent
-        upd, state = opt.update(g, state, u)
-        u = optax.apply_updates(u, upd)
-        u = {p: jnp.asarray(sup[p].project(np.asarray(u[p]) * sup[p].scale) / sup[p].scale) for p in u}
-        history.append({"used": n_mc + (it + 1) * step_cost, "best": max(best_true, history[0]["best"])})
-    _, (vals, true, status) = objective(u, start_batch)  # the end points
-    true = np.asarray(true, float)
-    hit = _ascent_divergence(sw, controller, sel, values, u, scales, status, sup)
-    if hit is not None:
-        return _diverged_result(hit, metric, column, controller, budget, n_mc + iterations * step_cost + starts, n_mc, starts, iterations,
-                                ratio, sigmas, history, monte_carlo(sw, cfg, column, budget))  # fmt: skip
-    if np.isfinite(true).any() and np.nanmax(true) > best_true:
-        j = int(np.nanargmax(true))
-        best_true, best_x = float(true[j]), ({p: np.asarray(u[p][j] * scales[p]) for p in u}, j)
-    used = n_mc + iterations * step_cost + starts
+            best.update(true=float(true[j]), x=({p: np.asarray(u[p][j] * scales[p]) for p in u}, j))
+        if it < iterations:
+            history.append({"used": n_mc + (it + 1) * step_cost, "best": max(best["true"], history[0]["best"])})
+        return None
 
-    # the same budget on plain Monte-Carlo
+    u, hit = _ascend(vg, objective, u, batch, sup, scales, iterations, learning_rate, on_step)
     log(f"worst: plain Monte-Carlo with the same budget, {budget} draws")
     mc = monte_carlo(sw, cfg, column, budget)
+    if hit is not None:
+        steps = min(len(history), iterations)
+        used = n_mc + steps * step_cost + (starts if steps == iterations else 0)
+        return {**base, **_diverged_result(hit, used, steps, ratio, history + [{"used": used, "best": math.inf}], mc)}
+    point, held, sample, value, source = _pick(sw, sup, sel, values, true_mc, best)
+    return {**base, "value": value, "found_by": source, "params": {p: np.asarray(v, float).tolist() for p, v in point.items()}, "held": held,
+            "start_sample": sample, "used": n_mc + iterations * step_cost + starts, "iterations": iterations, "gradient_cost_rollouts": ratio,
+            "history": history, "monte_carlo_same_budget": mc, "diverged": None,
+            "replay": replay_command(sw, controller, {**held, **{p: np.asarray(v).tolist() for p, v in point.items()}}, sample)}  # fmt: skip
+
+
+def _pick(sw, sup, sel, values, true_mc, best):
+    """The worse of the Monte-Carlo phase's best draw and the ascent's best point."""
     mc_best = int(np.nanargmax(true_mc)) if np.isfinite(true_mc).any() else 0
-    if best_x is None or (np.isfinite(true_mc).any() and true_mc[mc_best] > best_true):
+    if best["x"] is None or (np.isfinite(true_mc).any() and true_mc[mc_best] > best["true"]):
         j = int(np.flatnonzero(sel == mc_best)[0]) if mc_best in sel else None
-        mc_values = values if j is not None else _batch(sw, np.array([mc_best]))[0]
+        mc_values = values if j is not None else batching.draw_batch(sw, np.array([mc_best]))[0]
         j = 0 if j is None else j
         point = {p: np.asarray(mc_values[p][j], float) for p in sup}
         held = {p: np.asarray(mc_values[p][j], float).tolist() for p in sw.axes if p not in sup}
-        sample, best_true, source = mc_best, float(true_mc[mc_best]), "monte-carlo phase"
-    else:
-        point, j = best_x
-        sample, source = int(sel[j]), "gradient ascent"
-        held = {p: np.asarray(values[p][j], float).tolist() for p in sw.axes if p not in sup}
-    return {
-        "metric": metric, "column": column, "controller": controller, "value": best_true, "found_by": source,
-        "params": {p: np.asarray(v, float).tolist() for p, v in point.items()}, "held": held, "start_sample": sample,
-        "budget": budget, "used": used, "monte_carlo_phase": n_mc, "starts": starts, "iterations": iterations,
-        "gradient_cost_rollouts": ratio, "sigmas": sigmas, "history": history, "monte_carlo_same_budget": mc, "diverged": None,
-        "replay": replay_command(sw, controller, {**held, **{p: np.asarray(v).tolist() for p, v in point.items()}}, sample),
-    }  # fmt: skip
+        return point, held, mc_best, float(true_mc[mc_best]), "monte-carlo phase"
+    point, j = best["x"]
+    held = {p: np.asarray(values[p][j], float).tolist() for p in sw.axes if p not in sup}
+    return point, held, int(sel[j]), best["true"], "gradient ascent"
 
 
 def divergence(sw, controller, sel, values, status, found_by: str) -> dict | None:
@@ -379,18 +327,16 @@ def _ascent_divergence(sw, controller, sel, values, u, scales, status, sup) -> d
             "found_by": "gradient ascent", "params": point, "held": {}, "replay": replay_command(sw, controller, point, sample)}  # fmt: skip
 
 
-def _diverged_result(hit, metric, column, controller, budget, used, n_mc, starts, iterations, ratio, sigmas, history, mc) -> dict:
-    return {"metric": metric, "column": column, "controller": controller, "value": math.inf, "found_by": hit["found_by"],
-            "status": hit["status"], "diverged": hit, "params": hit["params"], "held": {}, "start_sample": hit["sample"], "budget": budget,
-            "used": used, "monte_carlo_phase": n_mc, "starts": starts, "iterations": iterations, "gradient_cost_rollouts": ratio,
-            "sigmas": sigmas, "history": history + [{"used": used, "best": math.inf}], "monte_carlo_same_budget": mc,
-            "replay": hit["replay"]}  # fmt: skip
+def _diverged_result(hit: dict, used: float, iterations: int, ratio, history: list, mc: dict) -> dict:
+    return {"value": math.inf, "found_by": hit["found_by"], "status": hit["status"], "diverged": hit, "params": hit["params"], "held": {},
+            "start_sample": hit["sample"], "used": used, "iterations": iterations, "gradient_cost_rollouts": ratio, "history": history,
+            "monte_carlo_same_budget": mc, "replay": hit["replay"]}  # fmt: skip
 
 
 def monte_carlo(sw: sampling.Sweep, cfg, column: str, n: int) -> dict:
     """The largest true ``column`` over the sweep's first ``n`` draws, the running maximum, and
     how many diverged (a diverged draw counts as +inf: it is worse than any finite value)."""
-    run = jax.jit(lambda b: (lambda s: (s[column], s["status"]))(summarize(jax.vmap(rollout, in_axes=(0, None))(b, cfg), cfg)))
+    run = xla.jit(lambda b: (lambda s: (s[column], s["status"]))(summarize(jax.vmap(rollout, in_axes=(0, None))(b, cfg), cfg)))
     v, status, _ = _phase(sw, run, n)
     bad = np.isin(status, BAD)
     v = np.where(bad, np.inf, v)
@@ -449,9 +395,9 @@ def figure(result: dict, path: Path) -> str:
 
 def run(sweep_path: str, out_dir: str, metric: str = "final_position_error", budget: int = 1024, controller: str | None = None,
         starts: int = 4, log=print) -> dict:  # fmt: skip
-    from qjax.study import report, storage
+    from qjax.study import storage
 
-    check_metric(metric)
+    objectives.check_metric(metric)
     check_budget(budget, starts)
     sw = sampling.load(sweep_path)
     with storage.nothing_left_on_refusal(out_dir):
@@ -459,6 +405,4 @@ def run(sweep_path: str, out_dir: str, metric: str = "final_position_error", bud
         result = search(sw, metric, budget, controller, starts=starts, log=log)
     result["figure"] = figure(result, out / "worst.png")
     storage.write_json(result, out / "worst.json")
-    if (out / "results.parquet").is_file() and (out / "manifest.json").is_file():
-        report.build(out)
     return result

@@ -17,12 +17,12 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from qjax.sim import allocation, plant, reference, scenarios
-from qjax.sim._pytree import pytree
-from qjax import controllers
+from qjax import controllers, xla
 from qjax.controllers.common import Measured
+from qjax.sim import allocation, plant, reference, scenarios
 from qjax.sim.params import Params
 from qjax.sim.plant import PlantState
+from qjax.sim.pytrees import pytree
 from qjax.sim.rotations import V3, attitude, attitude_of, clip_st, euler_to_quat, quat_to_rot, rot_of, wrap_angle
 
 # status codes of a rollout (per-rollout data, never an exception inside a batch)
@@ -296,32 +296,24 @@ def _capture(ps, jump: tuple, now):
     return ps._replace(velocity=V3(*out[:3]), omega=V3(*out[3:]))
 
 
-def step(cfg: SimConfig, p: Params, md: Model, carry: Carry):
-    """One control period. Returns ``(next carry, trace sample of the current state)``."""
-    ps, bd = carry.plant, md.body
-    t = (carry.k * cfg.dt).astype(bd.mass.dtype)
-    ref = reference.evaluate(cfg.reference, p.reference, t, cfg.yaw_mode)
-    rot = quat_to_rot(ps.quat)
-    att = attitude(rot)
-    e = (ref.position - ps.position).error_norm()
-    yaw_err = wrap_angle(ref.yaw - att.psi)
-
-    ex = carry.extra
+def _sense(cfg: SimConfig, p: Params, md: Model, ex: Extra, k, ps, rot, att):
+    """What the controller reads: the true state, or the sensors' and the latency's version of it."""
     meas = Measured(ps.position, rot @ ps.velocity, att, ps.omega, rot)
-    if cfg.sensors or cfg.max_measurement_delay > 0:
-        y = (*meas.position, *meas.velocity, att.phi, att.theta, att.psi, *meas.omega)
-        if cfg.sensors:
-            y, ex = _measure(cfg, md, ex, carry.k, y)
-        if cfg.max_measurement_delay > 0:
-            buf, y = scenarios.delay_push(ex.measurement_delay, y, jnp.round(p.sensors.delay_steps).astype(jnp.int32))
-            ex = ex._replace(measurement_delay=buf)
-        att_m = attitude_of(*y[6:9])
-        meas = Measured(V3(*y[0:3]), V3(*y[3:6]), att_m, V3(*y[9:12]), rot_of(att_m))
-    lw, law_mod = md.law, controllers.family(cfg.controller)
-    ref_at = lambda s: reference.evaluate(cfg.reference, p.reference, s, cfg.yaw_mode)  # noqa: E731
-    cmd, ctrl_next = law_mod.control(carry.ctrl, lw, ref, meas, cfg.dt, ref_at, t)
-    est = law_mod.estimates(carry.ctrl, lw)
-    u_cmd = allocation.allocate(cfg.allocation, cmd.z, cmd.k, cmd.m, cmd.n, est.com_x, est.com_y, lw.b, lw.d, lw.l)
+    if not (cfg.sensors or cfg.max_measurement_delay > 0):
+        return meas, ex
+    y = (*meas.position, *meas.velocity, att.phi, att.theta, att.psi, *meas.omega)
+    if cfg.sensors:
+        y, ex = _measure(cfg, md, ex, k, y)
+    if cfg.max_measurement_delay > 0:
+        buf, y = scenarios.delay_push(ex.measurement_delay, y, jnp.round(p.sensors.delay_steps).astype(jnp.int32))
+        ex = ex._replace(measurement_delay=buf)
+    att_m = attitude_of(*y[6:9])
+    return Measured(V3(*y[0:3]), V3(*y[3:6]), att_m, V3(*y[9:12]), rot_of(att_m)), ex
+
+
+def _actuate(cfg: SimConfig, p: Params, md: Model, ex: Extra, t, u_cmd, bd):
+    """The rotor commands clipped to the rotor window (``u``, and whether any was clipped),
+    then what the rotors apply: delayed, through the motors, with a fault's loss (``u_act``)."""
     clip = jnp.clip if cfg.clip_grad == "exact" else clip_st
     u = tuple(clip(x, p.vehicle.min_rotor_speed_sq, bd.u_max) for x in u_cmd)
     clipped = _max(*(jnp.abs(a - b) for a, b in zip(u, u_cmd))) > 0
@@ -335,11 +327,16 @@ def step(cfg: SimConfig, p: Params, md: Model, carry: Carry):
     if cfg.rotor_fault:
         faulted = t >= p.actuator.fault_time
         u_act = tuple(jnp.where(faulted, u_act[i] * md.effectiveness[i], u_act[i]) for i in range(4))
+    return u, u_act, clipped, ex
+
+
+def _surroundings(cfg: SimConfig, p: Params, md: Model, ex: Extra, t, k, ps, bd):
+    """The payload event (body, and the capture's velocity jump) and the air (mean, gust, turbulence)."""
     if cfg.payload != "none":
         after = t >= p.payload.time
         bd = jax.tree.map(lambda a, b: jnp.where(after, a, b), md.body_after, bd)
         if md.attach_jump is not None:
-            ps = _capture(ps, md.attach_jump, after & (((carry.k - 1) * cfg.dt).astype(t.dtype) < p.payload.time))
+            ps = _capture(ps, md.attach_jump, after & (((k - 1) * cfg.dt).astype(t.dtype) < p.payload.time))
     dist = md.dist
     if cfg.air:
         air = scenarios.mean_of(md.air, t)
@@ -349,14 +346,15 @@ def step(cfg: SimConfig, p: Params, md: Model, carry: Carry):
             turb_next, y = scenarios.dryden_step(md.dryden, ex.turbulence, ex.noise_turbulence)
             air, ex = air + scenarios.turbulence_inertial(md.dryden, y), ex._replace(turbulence=turb_next)
         dist = dist._replace(air=air)
-    ps_next, comp = plant.rk4_step(ps, u_act, bd, dist, cfg.plant, cfg.dt, cfg.substeps, carry.position_comp)
+    return ps, bd, dist, ex
 
-    m = carry.metrics
+
+def _metrics(cfg: SimConfig, m: Metrics, k, t, e, yaw_err, rot, u, u_cmd, clipped, ps, ps_next) -> Metrics:
+    """The metrics reduced in the carry; once a rollout has gone bad they are frozen (its state
+    runs on, unused: freezing the state too, with a select per carry leaf, measured 40 % slower)."""
     stopped = m.diverged | m.non_finite
     finite = jnp.isfinite(e + sum(jax.tree.leaves(ps_next)))
     blown = e > cfg.diverge_position
-    # once a rollout has gone bad its metrics are frozen (its state runs on, unused: freezing
-    # the state too, with a select per carry leaf, measured 40 % slower)
     live = ~stopped & ~blown & finite
     zero = jnp.zeros_like(e)
     e_l = jnp.where(live, e, zero)
@@ -392,28 +390,41 @@ def step(cfg: SimConfig, p: Params, md: Model, carry: Carry):
             metrics, tilt_lse_max=top, tilt_lse_sum=m.tilt_lse_sum * jnp.exp(m.tilt_lse_max - top_safe) + jnp.exp(x - top_safe)
         )
     if cfg.window_steps > 0:
-        inside = live & (carry.k >= cfg.n_steps - cfg.window_steps)
+        inside = live & (k >= cfg.n_steps - cfg.window_steps)
         metrics = dataclasses.replace(
             metrics,
             window_sq=m.window_sq + jnp.where(inside, cfg.dt * e * e, zero),
             window_max=jnp.where(inside, jnp.maximum(m.window_max, e), m.window_max),
         )
+    return metrics
+
+
+def step(cfg: SimConfig, p: Params, md: Model, carry: Carry):
+    """One control period. Returns ``(next carry, trace sample of the current state)``."""
+    ps, bd = carry.plant, md.body
+    t = (carry.k * cfg.dt).astype(bd.mass.dtype)
+    ref = reference.evaluate(cfg.reference, p.reference, t, cfg.yaw_mode)
+    rot = quat_to_rot(ps.quat)
+    att = attitude(rot)
+    e = (ref.position - ps.position).error_norm()
+    yaw_err = wrap_angle(ref.yaw - att.psi)
+    meas, ex = _sense(cfg, p, md, carry.extra, carry.k, ps, rot, att)
+    lw, law_mod = md.law, controllers.family(cfg.controller)
+    ref_at = lambda s: reference.evaluate(cfg.reference, p.reference, s, cfg.yaw_mode)  # noqa: E731
+    cmd, ctrl_next = law_mod.control(carry.ctrl, lw, ref, meas, cfg.dt, ref_at, t)
+    est = law_mod.estimates(carry.ctrl, lw)
+    u_cmd = allocation.allocate(cfg.allocation, cmd.z, cmd.k, cmd.m, cmd.n, est.com_x, est.com_y, lw.b, lw.d, lw.l)
+    u, u_act, clipped, ex = _actuate(cfg, p, md, ex, t, u_cmd, bd)
+    ps, bd, dist, ex = _surroundings(cfg, p, md, ex, t, carry.k, ps, bd)
+    ps_next, comp = plant.rk4_step(ps, u_act, bd, dist, cfg.plant, cfg.dt, cfg.substeps, carry.position_comp)
+    metrics = _metrics(cfg, carry.metrics, carry.k, t, e, yaw_err, rot, u, u_cmd, clipped, ps, ps_next)
     nxt = Carry(ps_next, ctrl_next, metrics, carry.k + 1, comp, _draw_ahead(cfg, md, ex, carry.k + 1, carried=True))
     sample = Trace(
-        t=t,
-        position=ps.position.array(),
-        position_d=ref.position.array(),
-        euler=jnp.stack([att.phi, att.theta, att.psi]),
-        euler_d=jnp.stack([cmd.phi_d, cmd.theta_d, cmd.psi_d]),
-        wrench=jnp.stack([cmd.z, cmd.k, cmd.m, cmd.n]),
-        rotor=jnp.stack(u),
-        gamma_z=est.gamma_z,
-        gamma_xy=jnp.stack([est.gamma_x, est.gamma_y]),
-        com=jnp.stack([est.com_x, est.com_y]),
-        mass=est.mass,
-        position_error=e,
-        yaw_error=yaw_err,
-    )
+        t=t, position=ps.position.array(), position_d=ref.position.array(), euler=jnp.stack([att.phi, att.theta, att.psi]),
+        euler_d=jnp.stack([cmd.phi_d, cmd.theta_d, cmd.psi_d]), wrench=jnp.stack([cmd.z, cmd.k, cmd.m, cmd.n]), rotor=jnp.stack(u),
+        gamma_z=est.gamma_z, gamma_xy=jnp.stack([est.gamma_x, est.gamma_y]), com=jnp.stack([est.com_x, est.com_y]), mass=est.mass,
+        position_error=e, yaw_error=yaw_err,
+    )  # fmt: skip
     return nxt, sample
 
 
@@ -536,13 +547,13 @@ def event_time(p: Params, cfg: SimConfig):
     return t
 
 
-@functools.partial(jax.jit, static_argnames="cfg")
+@functools.partial(xla.jit, static_argnames="cfg")
 def rollout_batch(params: Params, cfg: SimConfig) -> Result:
     """``jit(vmap(rollout))``: every leaf of ``params`` has a leading batch axis."""
     return jax.vmap(rollout, in_axes=(0, None))(params, cfg)
 
 
-rollout_jit = jax.jit(rollout, static_argnames="cfg")
+rollout_jit = xla.jit(rollout, static_argnames="cfg")
 
 
 def _start_v(params, cfg):
@@ -557,17 +568,19 @@ def _finish_v(params, carry, cfg):
     return jax.vmap(finish, in_axes=(0, None, 0))(params, cfg, carry)
 
 
-@functools.lru_cache(maxsize=None)
+# bounded: a jitted program keeps its executables alive; 64 covers every (kind, config, segment
+# length) of the largest study here (6 law families x start/advance/finish x 2 segment lengths)
+@functools.lru_cache(maxsize=64)
 def _segment_program(kind: str, cfg: SimConfig, n: int = 0, sharding=None):
     """The jitted start / advance / finish program of a config (and segment length); with a
     sharding, every argument and output (all batch-leading) is placed by it, so the carry stays
     sharded between segments."""
     kw = {} if sharding is None else {"in_shardings": sharding, "out_shardings": sharding}
     if kind == "start":
-        return jax.jit(lambda params: _start_v(params, cfg), **kw)
+        return xla.jit(lambda params: _start_v(params, cfg), **kw)
     if kind == "advance":
-        return jax.jit(lambda params, carry: _advance_v(params, carry, cfg, n), **kw)
-    return jax.jit(lambda params, carry: _finish_v(params, carry, cfg), **kw)
+        return xla.jit(lambda params, carry: _advance_v(params, carry, cfg, n), **kw)
+    return xla.jit(lambda params, carry: _finish_v(params, carry, cfg), **kw)
 
 
 def segments(cfg: SimConfig, max_segments: int = 16, min_steps: int = 1000) -> list[int]:

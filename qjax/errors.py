@@ -1,0 +1,40 @@
+"""The errors qjax raises for its users: one hierarchy, told apart by type, never by message.
+
+Every one carries a single line that names the file, the key or the folder and what would be
+accepted; the CLI prints it as ``qjax: error: ...`` and exits with the type's ``exit_code``,
+without a traceback. This module imports nothing, so every layer may use it.
+"""
+
+from __future__ import annotations
+
+
+class QjaxError(Exception):
+    """Base of qjax's user-facing errors."""
+
+    exit_code = 2
+
+
+class ConfigError(QjaxError, ValueError):
+    """A bad config, sweep or tune file, option or value: the message names the key and the
+    allowed values (also a ``ValueError``, for callers that catch that)."""
+
+
+class PrecisionError(ConfigError):
+    """A float64 config while JAX's 64-bit mode is off: a process-wide switch that qjax never
+    flips as a side effect; call :func:`qjax.enable_x64` first (the CLI does, when asked)."""
+
+
+class FolderError(QjaxError):
+    """A sweep folder that cannot be used as asked (another sweep's, corrupt, incomplete)."""
+
+
+class FolderBusy(FolderError):
+    """Another qjax process holds the folder's lock."""
+
+
+class ChunksMissing(FolderError):
+    """A merge was asked for while some chunks of the sweep are not computed yet."""
+
+
+class DiskFull(QjaxError):
+    """No space left for a file: the message names the folder, the size and the free space."""

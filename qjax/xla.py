@@ -1,0 +1,55 @@
+"""XLA options passed per program, never through the process's environment.
+
+On CPU, qjax compiles every program with ``xla_cpu_copy_insertion_use_region_analysis``:
+XLA's copy insertion then proves more loop-carried buffers dead before they are overwritten.
+On the all-on scenario's loop it halved the copies (462 -> 247) and ran 1.19x faster
+(interleaved in one process); it only moves data, so results are bit for bit the same (the
+paper case's golden test holds). Passing it per program (``jax.jit(..., compiler_options=)``)
+leaves ``XLA_FLAGS`` and every other program in the process alone; a backend that refuses the
+option compiles without it.
+"""
+
+from __future__ import annotations
+
+import functools
+
+import jax
+
+CPU_OPTIONS = {"xla_cpu_copy_insertion_use_region_analysis": True}
+
+
+@functools.cache
+def options() -> dict:
+    """The options for the default backend (asked only when a program first runs or lowers,
+    so that importing qjax does not start JAX's backend)."""
+    return dict(CPU_OPTIONS) if jax.default_backend() == "cpu" else {}
+
+
+class jit:
+    """``jax.jit`` with :func:`options`, made at the first call or ``lower`` (see above); the
+    same keyword arguments as ``jax.jit``. Use as ``jit(f, static_argnames=...)`` or as a
+    decorator through ``functools.partial(jit, ...)``."""
+
+    def __init__(self, fun, **kwargs):
+        self.fun, self.kwargs, self._jitted = fun, kwargs, None
+        functools.update_wrapper(self, fun)
+
+    def _get(self):
+        if self._jitted is None:
+            try:
+                self._jitted = jax.jit(self.fun, compiler_options=options(), **self.kwargs)
+            except (TypeError, ValueError):  # a JAX without per-program options: plain jit
+                self._jitted = jax.jit(self.fun, **self.kwargs)
+        return self._jitted
+
+    def __call__(self, *args, **kwargs):
+        try:
+            return self._get()(*args, **kwargs)
+        except Exception as e:  # noqa: BLE001  (a backend that refuses the option: once, then without it)
+            if not options() or "compiler_options" in self.kwargs or "xla_cpu" not in str(e):
+                raise
+            self._jitted = jax.jit(self.fun, **self.kwargs)
+            return self._jitted(*args, **kwargs)
+
+    def lower(self, *args, **kwargs):
+        return self._get().lower(*args, **kwargs)

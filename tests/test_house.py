@@ -1,0 +1,227 @@
+"""The house rules, checked on the code itself: layers without cycles, no reaching into another
+module's private names, short functions, no global side effects at import, a simulator that
+imports without the study layer's dependencies."""
+
+import ast
+import json
+import pathlib
+import subprocess
+import sys
+
+ROOT = pathlib.Path(__file__).resolve().parent.parent / "qjax"
+# each layer may import only from the layers before it (qjax.errors, qjax.version and qjax.xla: anyone)
+LAYERS = ["qjax.sim", "qjax.controllers", "qjax.rollout", "qjax.numpy_twin", "qjax.config", "qjax.study", "qjax.tune", "qjax.bench", "qjax.cli"]
+ANYONE = ("qjax.errors", "qjax.version", "qjax.xla")
+# functions longer than MAX_LINES, each with the reason it stays one function
+LONG = {}
+MAX_LINES = 80
+
+
+def _modules():
+    out = {}
+    for f in ROOT.rglob("*.py"):
+        parts = f.relative_to(ROOT.parent).with_suffix("").parts
+        out[".".join(parts[:-1] if parts[-1] == "__init__" else parts)] = f
+    return out
+
+
+MODULES = _modules()
+
+
+def _imports(name: str, path: pathlib.Path):
+    """Every qjax module a file imports (anywhere in it), and the private names it takes from them."""
+    tree = ast.parse(path.read_text())
+    pkg = name if path.name == "__init__.py" else name.rsplit(".", 1)[0]
+    deps, private, aliases = set(), [], {}
+    for node in ast.walk(tree):
+        if isinstance(node, ast.Import):
+            for a in node.names:
+                if a.name.startswith("qjax"):
+                    deps.add(a.name)
+                    aliases[a.asname or a.name] = a.name
+        elif isinstance(node, ast.ImportFrom):
+            mod = node.module or ""
+            if node.level:
+                mod = ".".join(pkg.split(".")[: len(pkg.split(".")) - node.level + 1] + ([mod] if mod else []))
+            if not mod.startswith("qjax"):
+                continue
+            for a in node.names:
+                full = f"{mod}.{a.name}"
+                if full in MODULES:
+                    deps.add(full)
+                    aliases[a.asname or a.name] = full
+                else:
+                    deps.add(mod)
+                    if a.name.startswith("_") and not a.name.startswith("__"):
+                        private.append(f"{name} imports {a.name} from {mod}")
+    for node in ast.walk(tree):  # module._name
+        if isinstance(node, ast.Attribute) and isinstance(node.value, ast.Name) and node.value.id in aliases:
+            if node.attr.startswith("_") and not node.attr.startswith("__"):
+                private.append(f"{name} uses {aliases[node.value.id]}.{node.attr}")
+    return {d for d in deps if d in MODULES and d != name}, private
+
+
+GRAPH, PRIVATE = {}, []
+for _n, _f in MODULES.items():
+    GRAPH[_n], _p = _imports(_n, _f)
+    PRIVATE += _p
+
+
+def _cycles():
+    index, low, stack, on, found, counter = {}, {}, [], set(), [], [0]
+
+    def visit(v):
+        index[v] = low[v] = counter[0]
+        counter[0] += 1
+        stack.append(v)
+        on.add(v)
+        for w in GRAPH[v]:
+            if w not in index:
+                visit(w)
+                low[v] = min(low[v], low[w])
+            elif w in on:
+                low[v] = min(low[v], index[w])
+        if low[v] == index[v]:
+            comp = []
+            while True:
+                w = stack.pop()
+                on.discard(w)
+                comp.append(w)
+                if w == v:
+                    break
+            if len(comp) > 1:
+                found.append(sorted(comp))
+
+    for v in GRAPH:
+        if v not in index:
+            visit(v)
+    return found
+
+
+def _layer(name: str) -> int | None:
+    return next((i for i, p in enumerate(LAYERS) if name == p or name.startswith(p + ".")), None)
+
+
+def test_the_import_graph_has_no_cycle_and_no_private_reach():
+    assert _cycles() == []
+    assert PRIVATE == []
+
+
+def test_every_import_points_down_the_layers():
+    up = []
+    for name, deps in GRAPH.items():
+        me = _layer(name)
+        for d in deps:
+            if d.startswith(ANYONE) or me is None or name.startswith(ANYONE):
+                continue
+            them = _layer(d)
+            if them is not None and them > me:
+                up.append(f"{name} -> {d}")
+    assert up == []
+
+
+def test_the_study_layer_imports_in_its_stated_order():
+    """draws -> batch -> sweep -> analyses -> report (a module imports only from before it)."""
+    order = ["stats", "storage", "labels", "figures", "distributions", "constraints", "design", "sampling", "objectives", "batch", "sweep",
+             "worst", "stress", "sensitivity", "simulate", "report"]  # fmt: skip
+    study = {f"qjax.study.{m}": i for i, m in enumerate(order)}
+    assert set(study) == {m for m in MODULES if m.startswith("qjax.study.")}
+    up = [f"{n} -> {d}" for n, deps in GRAPH.items() if n in study for d in deps if d in study and study[d] > study[n]]
+    assert up == []
+
+
+def test_no_function_is_longer_than_a_screen():
+    long = []
+    for name, f in MODULES.items():
+        for node in ast.walk(ast.parse(f.read_text())):
+            if isinstance(node, (ast.FunctionDef, ast.AsyncFunctionDef)):
+                n = node.end_lineno - node.lineno + 1
+                if n > MAX_LINES and f"{name}.{node.name}" not in LONG:
+                    long.append(f"{name}.{node.name}: {n} lines")
+    assert long == []
+
+
+def _python(code: str) -> str:
+    proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300)
+    assert proc.returncode == 0, proc.stderr
+    return proc.stdout
+
+
+def test_importing_qjax_changes_neither_the_environment_nor_jax():
+    out = _python("""
+import json, os, jax
+env, cfg = dict(os.environ), {k: getattr(jax.config, k) for k in ("jax_enable_x64", "jax_num_cpu_devices", "jax_platforms")}
+import qjax, qjax.cli, qjax.config, qjax.rollout, qjax.tune, qjax.bench
+from qjax.study import report, sweep, worst, stress, sensitivity
+import qjax.config as c
+c.to_params(c.load("configs/paper.toml"))  # building float32 params, too
+after = {k: getattr(jax.config, k) for k in cfg}
+print(json.dumps({"env": env == dict(os.environ), "jax": cfg == after}))
+""")
+    assert json.loads(out.strip().splitlines()[-1]) == {"env": True, "jax": True}
+
+
+def test_a_float64_config_asks_for_64_bit_mode_instead_of_flipping_it():
+    out = _python("""
+import jax, qjax
+from qjax import config
+try:
+    config.to_params(config.load("configs/paper.toml", ["sim.dtype='float64'"]))
+except qjax.QjaxError as e:
+    print(type(e).__name__, jax.config.jax_enable_x64, "enable_x64" in str(e))
+""")
+    assert out.split() == ["PrecisionError", "False", "True"]
+
+
+def test_the_simulator_imports_without_the_study_dependencies():
+    out = _python("""
+import sys
+for m in ("matplotlib", "jinja2", "tqdm", "pyarrow", "pandas"):
+    sys.modules[m] = None  # any import of them fails
+import qjax.sim.plant, qjax.sim.scenarios, qjax.controllers, qjax.rollout, qjax.config
+print("ok")
+""")
+    assert out.strip() == "ok"
+
+
+def test_the_production_default_matches_the_golden_values_and_the_suites_sweep(tmp_path):
+    """float32 with x64 off, as the CLI runs: the paper case's golden values bit for bit, and a
+    sweep's table equal to the one this (x64) process computes."""
+    import pandas as pd
+
+    from qjax.study import sampling, sweep
+    from tests.test_hardening import sweep_file
+
+    path = sweep_file(tmp_path)
+    out = tmp_path / "prod"
+    _python(f"""
+import json, jax, numpy as np
+assert not jax.config.jax_enable_x64
+from qjax import config
+from qjax.rollout import rollout_batch
+gold = json.load(open("tests/data/paper_golden.json"))["float32"]
+spec = config.load("configs/paper.toml", ["sim.horizon=3.0", "sim.trace_every=0"])
+res = jax.device_get(rollout_batch(config.stack([config.to_params(spec, c) for c in spec.sim.controllers]), spec.sim_config()))
+hexes = lambda x: [float(v).hex() for v in np.ravel(np.asarray(x, dtype=float))]
+got = {{k: hexes(v) for k, v in res._asdict().items() if k not in ("trace", "metrics", "event_time")}}
+got.update({{f"metrics.{{k}}": hexes(v) for k, v in res.metrics.__dict__.items()}})
+for key, want in gold.items():
+    assert got[key] == [float(x).hex() if isinstance(x, bool) else x for x in want], key
+from qjax.study import sampling, sweep
+sweep.run(sampling.load({str(path)!r}), {str(out)!r}, quiet=True)
+""")
+    pd.testing.assert_frame_equal(pd.read_parquet(out / "results.parquet"), sweep.run(sampling.load(path), quiet=True).table)
+
+
+def test_the_docs_python_examples_run(tmp_path):
+    """Every ```python block of the README and the docs runs, so the examples cannot go stale."""
+    import re
+
+    repo = ROOT.parent
+    blocks = []
+    for page in [repo / "README.md", *sorted(p for p in (repo / "docs").glob("*.md") if p.name != "index.md")]:  # index.md: the README
+        blocks += [(page.name, b) for b in re.findall(r"```python\n(.*?)```", page.read_text(), flags=re.S)]
+    assert len(blocks) >= 3
+    for name, code in blocks:
+        proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=600, cwd=repo)
+        assert proc.returncode == 0, (name, code, proc.stderr[-2000:])
