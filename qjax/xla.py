@@ -53,3 +53,7 @@ class jit:
 
     def lower(self, *args, **kwargs):
         return self._get().lower(*args, **kwargs)
+
+    def cache_size(self) -> int:
+        """How many programs this function has compiled (0 before its first call)."""
+        return 0 if self._jitted is None else self._jitted._cache_size()

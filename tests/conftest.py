@@ -54,6 +54,9 @@ SLOW = {
     "test_the_geometric_law_with_lees_frame_is_rotorpys_se3_control", "test_importing_qjax_changes_neither_the_environment_nor_jax",
     "test_the_production_default_matches_the_golden_values_and_the_suites_sweep", "test_the_docs_python_examples_run",
     "test_no_report_skips_the_gradient_sensitivity_and_the_manifest_times_every_phase", "test_a_second_process_on_the_same_folder_gets_the_holders_pid",
+    "test_report_escapes_strings_from_configs", "test_paper_scenario", "test_stress_recovers_a_known_boundary_within_its_ci",
+    "test_com_estimate_limit", "test_the_noise_hash_is_jax_threefry_and_its_normals_are_standard",
+    "test_sensitivity_ranks_the_drawn_magnitude_and_direction_in_both_tables", "test_report_in_headless_chromium",
 }  # fmt: skip
 
 

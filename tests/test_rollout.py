@@ -50,9 +50,9 @@ def test_second_batch_does_not_recompile():
     spec = spec_with("sim.horizon=0.2", "sim.trace_every=0")
     cfg = spec.sim_config()
     jax.block_until_ready(rollout_batch(_batch(spec, seed=1), cfg))
-    before = rollout_batch._cache_size()
+    before = rollout_batch.cache_size()
     jax.block_until_ready(rollout_batch(_batch(spec, seed=2), cfg))
-    assert rollout_batch._cache_size() == before
+    assert rollout_batch.cache_size() == before >= 1
 
 
 def test_bad_rollouts_are_flagged_not_fatal():

@@ -489,6 +489,7 @@ def test_sensitivity_ranks_the_drawn_magnitude_and_direction_in_both_tables(tmp_
     body = "sensitivity_draws = 4\n" + SWEEP.replace("n = 6", "n = 24").replace("chunk_size = 2", "chunk_size = 8")
     out = tmp_path / "sens"
     sweep.run(sampling.load(sweep_file(tmp_path, body)), out, quiet=True)
+    report.ensure_sensitivity(out, json.loads((out / "manifest.json").read_text()))  # what qjax report does first
     tables = report.sensitivity_tables(pd.read_parquet(out / "results.parquet"), json.loads((out / "manifest.json").read_text()), out)
     for name in ("spearman", "gradient"):
         params = set(tables[name].parameter)
