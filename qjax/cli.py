@@ -59,9 +59,10 @@ def _print_run(run) -> None:
     for name, row in run.summary["controllers"].items():
         st = row["settling_time_s"]
         settle = "n/a" if row["status"] in ("diverged", "non_finite") else "never" if st is None else f"{st:.2f} s"
+        com = "n/a" if row["com_hat_m"] is None else f"[{', '.join(_fmt(v, '.4g') for v in row['com_hat_m'])}] m"
         print(
             f"{name:>13}: status={row['status']}, final |e_p| = {_fmt(row['final_position_error_m'], '.3g', ' m')}, "
-            f"yaw = {_fmt(row['final_yaw_error_deg'], '.3g', ' deg')}, settling = {settle}, r_C_hat = [{', '.join(_fmt(v, '.4g') for v in row['com_hat_m'])}] m"
+            f"yaw = {_fmt(row['final_yaw_error_deg'], '.3g', ' deg')}, settling = {settle}, r_C_hat = {com}"
         )
 
 

@@ -288,6 +288,13 @@ def _max(*xs):
     return out
 
 
+def time_of(k, dt: float, dtype):
+    """``t = k dt`` in the state's dtype, by the same operations whether JAX's x64 mode is on or
+    off (``k`` cast, times ``dt`` in that dtype): an int times a Python float would be computed in
+    float64 under x64 and rounded, so a float32 rollout would differ between the two modes."""
+    return k.astype(dtype) * jnp.asarray(dt, dtype)
+
+
 def _capture(ps, jump: tuple, now):
     """The body velocities after an inelastic capture (``nu+ = J nu-``) at the step ``now``."""
     nu = (*ps.velocity, *ps.omega)
@@ -336,7 +343,7 @@ def _surroundings(cfg: SimConfig, p: Params, md: Model, ex: Extra, t, k, ps, bd)
         after = t >= p.payload.time
         bd = jax.tree.map(lambda a, b: jnp.where(after, a, b), md.body_after, bd)
         if md.attach_jump is not None:
-            ps = _capture(ps, md.attach_jump, after & (((k - 1) * cfg.dt).astype(t.dtype) < p.payload.time))
+            ps = _capture(ps, md.attach_jump, after & (time_of(k - 1, cfg.dt, t.dtype) < p.payload.time))
     dist = md.dist
     if cfg.air:
         air = scenarios.mean_of(md.air, t)
@@ -402,7 +409,7 @@ def _metrics(cfg: SimConfig, m: Metrics, k, t, e, yaw_err, rot, u, u_cmd, clippe
 def step(cfg: SimConfig, p: Params, md: Model, carry: Carry):
     """One control period. Returns ``(next carry, trace sample of the current state)``."""
     ps, bd = carry.plant, md.body
-    t = (carry.k * cfg.dt).astype(bd.mass.dtype)
+    t = time_of(carry.k, cfg.dt, bd.mass.dtype)
     ref = reference.evaluate(cfg.reference, p.reference, t, cfg.yaw_mode)
     rot = quat_to_rot(ps.quat)
     att = attitude(rot)
@@ -503,7 +510,7 @@ def rollout(p: Params, cfg: SimConfig) -> Result:
 def _result(p: Params, cfg: SimConfig, md: Model, carry: Carry, trace, window_e) -> Result:
     ps, m = carry.plant, carry.metrics
     cs = controllers.family(cfg.controller).estimates(carry.ctrl, md.law)
-    t_end = (carry.k * cfg.dt).astype(p.vehicle.mass.dtype)
+    t_end = time_of(carry.k, cfg.dt, p.vehicle.mass.dtype)
     ref = reference.evaluate(cfg.reference, p.reference, t_end, cfg.yaw_mode)
     e = (ref.position - ps.position).error_norm()
     yaw = wrap_angle(ref.yaw - attitude(quat_to_rot(ps.quat)).psi)

@@ -21,18 +21,23 @@ def _load(tmp_path, body, name="s.toml"):
     return sampling.load(sweep_file(tmp_path, body, name))
 
 
+def _refuses(tmp_path, head, cases):
+    for body, pattern in cases:
+        with pytest.raises(ConfigError, match=pattern):
+            _load(tmp_path, head + body)
+
+
 # ----------------------------------------------------------------------------- silent wrong results
 
 
 def test_an_integer_axis_refuses_continuous_and_fractional_draws(tmp_path):
     """A latency grid [0, 0.5, 1] ran its 0.5 cell as 0 (rounded) and recorded 0.5."""
     head = "n = 2\nhorizon = 0.2\nkeep_traces = 0\n"
-    with pytest.raises(ConfigError, match=r"axes.actuator.delay_steps: is a whole number of control periods"):
-        _load(tmp_path, head + '[axes."actuator.delay_steps"]\ndist = "uniform"\nlow = 0\nhigh = 1e9\n')
-    with pytest.raises(ConfigError, match=r"whole numbers in \[0, 199\].*got 0.5"):
-        _load(tmp_path, head + '[axes."actuator.delay_steps"]\ndist = "grid"\nvalues = [0.0, 0.5, 1.0]\n')
-    with pytest.raises(ConfigError, match=r"whole numbers in \[0, 199\].*got 1e\+09"):
-        _load(tmp_path, head + '[axes."actuator.delay_steps"]\ndist = "grid"\nvalues = [0, 1e9]\n')
+    _refuses(tmp_path, head, [
+        ('[axes."actuator.delay_steps"]\ndist = "uniform"\nlow = 0\nhigh = 1e9\n', r"axes.actuator.delay_steps: is a whole number of control periods"),
+        ('[axes."actuator.delay_steps"]\ndist = "grid"\nvalues = [0.0, 0.5, 1.0]\n', r"whole numbers in \[0, 199\].*got 0.5"),
+        ('[axes."actuator.delay_steps"]\ndist = "grid"\nvalues = [0, 1e9]\n', r"whole numbers in \[0, 199\].*got 1e\+09"),
+    ])  # fmt: skip
     sw = _load(tmp_path, head + '[axes."actuator.delay_steps"]\ndist = "grid"\nvalues = [0, 2]\n')
     t = sweep.run(sw, quiet=True).table
     assert sorted(t["actuator.delay_steps"].unique()) == [0.0, 2.0]
@@ -43,14 +48,12 @@ def test_an_integer_axis_refuses_continuous_and_fractional_draws(tmp_path):
 def test_an_axis_that_cannot_change_the_simulation_is_refused(tmp_path):
     """Intensity swept with the turbulence level "none" gave 16 identical rows and no warning."""
     head = "n = 2\nhorizon = 0.2\nkeep_traces = 0\n"
-    with pytest.raises(ConfigError, match=r"axes.wind.turbulence.intensity: has no effect.*set wind.turbulence.level or sigma"):
-        _load(tmp_path, head + '[axes."wind.turbulence.intensity"]\ndist = "grid"\nvalues = [0.5, 1.0]\n')
-    with pytest.raises(ConfigError, match=r"axes.wind.gust.onset: has no effect.*set wind.gust.peak"):
-        _load(tmp_path, head + '[axes."wind.gust.onset"]\ndist = "uniform"\nlow = 0.0\nhigh = 0.1\n')
-    with pytest.raises(ConfigError, match=r"axes.controller.pid.k_p: has no effect.*none of the sweep's controllers"):
-        _load(tmp_path, head + '[axes."pid.k_p"]\ndist = "uniform"\nlow = 1.0\nhigh = 2.0\n')
-    with pytest.raises(ConfigError, match=r'axes.reference.radius: has no effect.*reference.kind = "step"'):
-        _load(tmp_path, head + '[axes."reference.radius"]\ndist = "uniform"\nlow = 1.0\nhigh = 2.0\n')
+    _refuses(tmp_path, head, [
+        ('[axes."wind.turbulence.intensity"]\ndist = "grid"\nvalues = [0.5, 1.0]\n', r"axes.wind.turbulence.intensity: has no effect.*set wind.turbulence.level or sigma"),
+        ('[axes."wind.gust.onset"]\ndist = "uniform"\nlow = 0.0\nhigh = 0.1\n', r"axes.wind.gust.onset: has no effect.*set wind.gust.peak"),
+        ('[axes."pid.k_p"]\ndist = "uniform"\nlow = 1.0\nhigh = 2.0\n', r"axes.controller.pid.k_p: has no effect.*none of the sweep's controllers"),
+        ('[axes."reference.radius"]\ndist = "uniform"\nlow = 1.0\nhigh = 2.0\n', r'axes.reference.radius: has no effect.*reference.kind = "step"'),
+    ])  # fmt: skip
     # switched on by the base config (or by another axis), the same axes are accepted
     _load(tmp_path, head + '[set]\n"wind.turbulence.level" = "light"\n[axes."wind.turbulence.intensity"]\ndist = "grid"\nvalues = [0.5, 1.0]\n')
     _load(tmp_path, head + '[axes."wind.gust.peak"]\ndist = "grid"\nvalues = [0.0, 2.0]\n[axes."wind.gust.onset"]\ndist = "uniform"\nlow = 0.0\nhigh = 0.1\n')
