@@ -40,13 +40,17 @@ def _formats(args) -> tuple[str, ...]:
     return () if args.format == "png" else (args.format,)
 
 
-def _devices(args) -> None:
+def _check_devices(args) -> None:
     """``--devices K``: 0 = one CPU device per core (the default), 1 .. cores otherwise."""
     import os
 
     cores = len(os.sched_getaffinity(0))
     if not 0 <= args.devices <= cores:
         raise ConfigError(f"--devices: must be in [0, {cores}] (0: one device per core; this machine has {cores} cores), got {args.devices}")
+
+
+def _devices(args) -> None:
+    _check_devices(args)
     if args.devices != 1:
         qjax.use_cpu_devices(args.devices or None)
 
@@ -93,9 +97,7 @@ def _sweep(args) -> int:
     qjax.check_distributed(args.coordinator, args.num_processes, args.process_id)
     if args.coordinator is not None and os.environ.get("QJAX_SUPERVISED") != "1":
         return _supervise(sys.argv[1:] if args.argv is None else args.argv, args.out, args.sweep)
-    cores = len(os.sched_getaffinity(0))
-    if not 0 <= args.devices <= cores:
-        raise ConfigError(f"--devices: must be in [0, {cores}] (0: one device per core; this machine has {cores} cores), got {args.devices}")
+    _check_devices(args)
     distributed = qjax.use_distributed(args.coordinator, args.num_processes, args.process_id)
     if not distributed:
         _devices(args)

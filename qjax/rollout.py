@@ -28,6 +28,7 @@ from qjax.sim.rotations import V3, attitude, attitude_of, clip_st, euler_to_quat
 # status codes of a rollout (per-rollout data, never an exception inside a batch)
 OK, NOT_SETTLED, DIVERGED, NON_FINITE = 0, 1, 2, 3
 STATUS_NAMES = ("ok", "not_settled", "diverged", "non_finite")
+BAD_STATUSES = ("diverged", "non_finite")  # rollouts whose metrics are not measurements (NaN in a table)
 WINDOW_SAMPLES = 500  # |e_p| samples of the final window for its p95 (every max(1, W // 500) steps)
 
 

@@ -242,22 +242,21 @@ class Sweep:
         """The base config's scenario switches, plus those that a swept axis needs."""
         feats = self.run.features()
         for path, (dist, shape) in self.axes.items():
-            for prefix, feat in FEATURE_OF.items():
-                if not path.startswith(prefix) or (prefix == "sensors." and path == "sensors.delay_steps"):
-                    continue
-                if feat == "sensors" and path.startswith(("sensors.noise_std", "sensors.bias_walk")):
-                    # a swept noise or walk draws for every group of its kind (values may be > 0)
-                    first = 0 if path.startswith("sensors.noise_std") else 4
-                    feats["sensor_draws"] = tuple(on or first <= g < first + 4 for g, on in enumerate(feats["sensor_draws"]))
-                if feat in ("max_delay", "max_measurement_delay"):
-                    lo, hi = constraints.support(dist, shape, get_path(self.base_params, path))
-                    feats[feat] = max(feats[feat], int(math.ceil(float(np.max(hi)))))
-                else:
-                    feats[feat] = True
-                if feat in ("turbulence", "gust"):
-                    feats["air"] = True
-                if path.startswith("wind.drag_quadratic"):
-                    feats["quadratic_drag"] = True
+            matching = [p for p in FEATURE_OF if path.startswith(p)]
+            feat = FEATURE_OF[max(matching, key=len)] if matching else None  # the most specific prefix decides
+            if feat == "sensors" and path.startswith(("sensors.noise_std", "sensors.bias_walk")):
+                # a swept noise or walk draws for every group of its kind (values may be > 0)
+                first = 0 if path.startswith("sensors.noise_std") else 4
+                feats["sensor_draws"] = tuple(on or first <= g < first + 4 for g, on in enumerate(feats["sensor_draws"]))
+            if feat in ("max_delay", "max_measurement_delay"):
+                lo, hi = constraints.support(dist, shape, get_path(self.base_params, path))
+                feats[feat] = max(feats[feat], int(math.ceil(float(np.max(hi)))))
+            elif feat is not None:
+                feats[feat] = True
+            if feat in ("turbulence", "gust"):
+                feats["air"] = True
+            if path.startswith("wind.drag_quadratic"):
+                feats["quadratic_drag"] = True
             if path.startswith("payload.") and feats["payload"] == "none":
                 raise ConfigError(f"{self.source}: axes.{path}: set payload.mode = \"attach\" or \"release\" (and a payload.mass > 0) in the base config to sweep the payload")
         return feats

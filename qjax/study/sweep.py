@@ -28,7 +28,7 @@ from pydantic import ValidationError
 
 from qjax import config
 from qjax.errors import ConfigError
-from qjax.rollout import STATUS_NAMES, rollout_mixed, rollout_segmented, segments, summarize
+from qjax.rollout import BAD_STATUSES, STATUS_NAMES, rollout_mixed, rollout_segmented, segments, summarize
 from qjax.sim.params import GRAVITY, Params
 from qjax.study import batch as batching
 from qjax.study import constraints, sampling, stats, storage
@@ -93,7 +93,6 @@ def device_row_cap(dtype: str, n_devices: int) -> int:
     return max(1, limit // 2 // BYTES_PER_ROW[dtype]) * n_devices
 
 
-BAD_STATUSES = ("diverged", "non_finite")  # rows whose metrics are NaN in the table
 
 
 def metrics_frame(res, cfg, batch: Params) -> pd.DataFrame:

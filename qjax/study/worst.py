@@ -40,13 +40,13 @@ import numpy as np
 from qjax import xla
 from qjax.controllers import family_of
 from qjax.errors import ConfigError
-from qjax.rollout import STATUS_NAMES, rollout, summarize
+from qjax.rollout import BAD_STATUSES, STATUS_NAMES, rollout, summarize
 from qjax.study import batch as batching
 from qjax.study import objectives, sampling
 
 MAX_BUDGET = 1_000_000  # rollouts: about 3 h of 10 s rollouts on two cores; more is a typo
 MC_CHUNK = 4096  # draws per Monte-Carlo call (memory bounded whatever the budget)
-BAD = tuple(STATUS_NAMES.index(s) for s in ("diverged", "non_finite"))
+BAD = tuple(STATUS_NAMES.index(s) for s in BAD_STATUSES)
 
 
 # ----------------------------------------------------------------------------- supports
@@ -301,30 +301,33 @@ def _pick(sw, sup, sel, values, true_mc, best):
     return point, held, int(sel[j]), best["true"], "gradient ascent"
 
 
+def _hit(sw, controller, status, j: int, sample: int, point: dict, found_by: str) -> dict:
+    """The record of a diverged rollout: how many of ``status`` diverged, row ``j``'s draw and a replay command."""
+    bad = np.isin(status, BAD)
+    return {"count": int(bad.sum()), "of": int(status.size), "sample": sample, "status": STATUS_NAMES[int(status[j])],
+            "found_by": found_by, "params": point, "held": {}, "replay": replay_command(sw, controller, point, sample)}  # fmt: skip
+
+
 def divergence(sw, controller, sel, values, status, found_by: str) -> dict | None:
     """The first diverged (or non-finite) draw among the kept ``sel`` ones (they are ranked with
     diverged draws first), with its point and a replay command; None when no draw diverged."""
     status = np.asarray(status)
-    bad = np.isin(status, BAD)
-    if not bad.any():
+    if not np.isin(status, BAD).any():
         return None
     j = int(np.flatnonzero(np.isin(status[sel], BAD))[0])
-    point = {p: np.asarray(values[p][j], float).tolist() for p in sw.axes}
     sample = int(sel[j])
-    return {"count": int(bad.sum()), "of": int(status.size), "sample": sample, "status": STATUS_NAMES[int(status[sample])],
-            "found_by": found_by, "params": point, "held": {}, "replay": replay_command(sw, controller, point, sample)}  # fmt: skip
+    return _hit(sw, controller, status, sample, sample, {p: np.asarray(values[p][j], float).tolist() for p in sw.axes}, found_by)
 
 
 def _ascent_divergence(sw, controller, sel, values, u, scales, status, sup) -> dict | None:
+    """The first start of the ascent whose rollout diverged at the current point (None if none)."""
     status = np.asarray(status)
     if not np.isin(status, BAD).any():
         return None
     j = int(np.flatnonzero(np.isin(status, BAD))[0])
     point = {p: np.asarray(values[p][j], float).tolist() for p in sw.axes if p not in sup}
     point.update({p: np.asarray(u[p][j] * scales[p], float).tolist() for p in sup})
-    sample = int(sel[j])
-    return {"count": int(np.isin(status, BAD).sum()), "of": int(status.size), "sample": sample, "status": STATUS_NAMES[int(status[j])],
-            "found_by": "gradient ascent", "params": point, "held": {}, "replay": replay_command(sw, controller, point, sample)}  # fmt: skip
+    return _hit(sw, controller, status, j, int(sel[j]), point, "gradient ascent")
 
 
 def _diverged_result(hit: dict, used: float, iterations: int, ratio, history: list, mc: dict) -> dict:
