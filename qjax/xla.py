@@ -7,15 +7,25 @@ On the all-on scenario's loop it halved the copies (462 -> 247) and ran 1.19x fa
 paper case's golden test holds). Passing it per program (``jax.jit(..., compiler_options=)``)
 leaves ``XLA_FLAGS`` and every other program in the process alone; a backend that refuses the
 option compiles without it.
+
+On x86-64 every program is also compiled for at most AVX2 (``xla_cpu_max_isa``), so that a
+result is the same bit for bit on machines with and without AVX-512: the paper case recorded on
+an AVX-512 machine differed on an AVX2 one in the last bits (1 ulp of a float32 position, 3 ulps
+of a float64 one), which broke the golden test and the bit-exact replay of a folder made on
+another machine. (Whether AVX-512 would be faster is a ``qjax bench`` question; a faster width
+that changes results would have to be chosen explicitly, for every machine alike.)
 """
 
 from __future__ import annotations
 
 import functools
+import platform
 
 import jax
 
 CPU_OPTIONS = {"xla_cpu_copy_insertion_use_region_analysis": True}
+if platform.machine().lower() in ("x86_64", "amd64"):
+    CPU_OPTIONS["xla_cpu_max_isa"] = "AVX2"  # the same bits with and without AVX-512 (see above)
 
 
 @functools.cache
