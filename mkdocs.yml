@@ -9,6 +9,7 @@ nav:
   - Guide: guide.md
   - Conventions: conventions.md
   - Controllers: controllers.md
+  - Bring your own controller: byo-controller.md
   - Scenarios: scenarios.md
   - Scaling out: scaling.md
   - Performance: performance.md

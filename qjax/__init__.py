@@ -24,6 +24,11 @@ from qjax.version import __version__  # noqa: F401
 
 _EXPORTS = {
     "steady_state": "qjax.sim.analysis",
+    "LawSpec": "qjax.controllers.interface",
+    "Variant": "qjax.controllers.interface",
+    "register_controller": "qjax.controllers.interface",
+    "GainTable": "qjax.schema",
+    "gain": "qjax.schema",
     "ConfigError": "qjax.errors",
     "QjaxError": "qjax.errors",
     "load": "qjax.config",

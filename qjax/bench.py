@@ -19,7 +19,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from qjax.controllers import CONTROLLERS, family_of
+from qjax.controllers import BUILTIN, family_of
 from qjax.numpy_twin import Twin
 from qjax.rollout import rollout_batch, summarize
 from qjax.study import batch as batching
@@ -81,7 +81,7 @@ def _interleaved(preps: dict, rounds: int, what: str, base: str, log) -> dict:
     return out
 
 
-def controllers(names=tuple(CONTROLLERS), n: int = 4096, horizon: float = 2.0, rounds: int = 6, log=print) -> dict:
+def controllers(names=BUILTIN, n: int = 4096, horizon: float = 2.0, rounds: int = 6, log=print) -> dict:
     """env-steps/s of each controller at N float32 on all devices on the paper's task (the
     draws of sweeps/wind_com.toml), and each one's ratio to the reduced adaptive law, measured
     in one run: every controller is compiled first, then the passes are interleaved over

@@ -468,7 +468,7 @@ def _parser_bench(sub) -> None:
     b.add_argument("--horizon", type=float, help="seconds simulated per case (default: 2; --full: 10)")
     b.add_argument("--devices", type=int, default=0, help="CPU devices (default: all cores)")
     b.add_argument("--grad", action="store_true", help="also time value_and_grad vs forward (N = 256, 20 s)")
-    b.add_argument("--controllers", nargs="+", choices=tuple(qjax.controllers.CONTROLLERS),
+    b.add_argument("--controllers", nargs="+", metavar="NAME",
                    help="instead: throughput of these controllers at N = 4096 float32, each against adaptive, in one run")
     b.add_argument("--segments", action="store_true", help="instead: the cost of qjax sweep's progress segments vs one call (N = 4096, 10 s)")
     b.add_argument("--scenario", nargs="+", choices=("all-off", "turbulence", "all-on"),

@@ -11,7 +11,6 @@ from __future__ import annotations
 import dataclasses
 import math
 import tomllib
-import types
 import typing
 from pathlib import Path
 from typing import Annotated, Any, Literal
@@ -19,52 +18,52 @@ from typing import Annotated, Any, Literal
 import jax
 import jax.numpy as jnp
 import numpy as np
-from pydantic import AfterValidator, BaseModel, ConfigDict, Field, ValidationError, model_validator
+from pydantic import AfterValidator, Field, ValidationError, create_model, model_validator
 
 from qjax import controllers
 from qjax.errors import ConfigError, PrecisionError  # noqa: F401  (re-exported: qjax.config.ConfigError)
 from qjax.rollout import SimConfig, n_steps_for
+from qjax.schema import (  # noqa: F401  (re-exported: the value types of config tables)
+    Finite,
+    NonNegative,
+    NonNegVec3,
+    Positive,
+    PositiveOrInf,
+    PosVec3,
+    Section,
+    StrictInt,
+    Vec2,
+    Vec3,
+    field_bounds,
+)
 from qjax.sim.params import (
     GRAVITY,
     Actuator,
     Controller,
-    FullGains,
-    Gains,
-    GeometricGains,
     Gust,
     Initial,
     Noise,
     Params,
     Payload,
-    PidGains,
     Reference,  # fmt: skip
     Sensors,
     Turbulence,
     Vehicle,
     Wind,
 )
+from qjax.sim.pytrees import Table
 
 
-def _not_nan(x: float) -> float:
-    if math.isnan(x):
-        raise ValueError("Input should be a number, not NaN")
-    return x
+def _known_controller(name: str) -> str:
+    try:
+        controllers.registry().lookup(name)
+    except ConfigError as e:
+        raise ValueError(str(e).removeprefix("controllers: ").replace("; allowed: ", " (allowed ", 1) + ")") from None
+    return name
 
 
-Finite = Annotated[float, Field(strict=True, allow_inf_nan=False)]
-Positive = Annotated[float, Field(strict=True, gt=0, allow_inf_nan=False)]
-NonNegative = Annotated[float, Field(strict=True, ge=0, allow_inf_nan=False)]
-PositiveOrInf = Annotated[float, Field(strict=True, gt=0), AfterValidator(_not_nan)]
-Vec2 = tuple[Finite, Finite]
-Vec3 = tuple[Finite, Finite, Finite]
-PosVec3 = tuple[Positive, Positive, Positive]
-StrictInt = Annotated[int, Field(strict=True)]
-
-# named controllers (qjax.controllers): a law family and its switches (altitude, horizontal,
-# CoM). The baseline `non_adaptive` still adapts gamma_z (the thrust's mass-times-g estimate,
-# eq. 12): it switches off only the horizontal wind estimate (14) and the CoM estimate (15).
-CONTROLLERS = {name: flags for name, (_, flags) in controllers.CONTROLLERS.items()}
-ControllerName = Literal[tuple(CONTROLLERS)]  # derived: a new law is named in one place only
+# a controller name: built-in, registered, installed (entry point) or "package.module:NAME"
+ControllerName = Annotated[str, Field(strict=True), AfterValidator(_known_controller)]
 
 # the longest rollout: t = k dt is formed in the state's dtype, and in float32 its resolution
 # at 1e4 s (2^-10 s ~ 1 ms) reaches a 1 ms control period
@@ -74,14 +73,13 @@ MAX_MASS = 1e6  # kg: far above any multirotor; products like m |r|^2 stay finit
 
 def check_controllers(names) -> None:
     if not names:
-        raise ValueError("controllers: needs at least one of " + ", ".join(CONTROLLERS))
+        raise ValueError("controllers: needs at least one of " + ", ".join(controllers.names()))
     twice = sorted({c for c in names if list(names).count(c) > 1})
     if twice:
         raise ValueError(f"controllers: {', '.join(twice)} listed twice (each controller runs once per draw)")
 
 
-class _Section(BaseModel):
-    model_config = ConfigDict(extra="forbid", frozen=True)
+_Section = Section
 
 
 class VehicleSpec(_Section):
@@ -125,7 +123,6 @@ class VehicleSpec(_Section):
         return self
 
 
-NonNegVec3 = tuple[NonNegative, NonNegative, NonNegative]
 Time = Annotated[float, Field(strict=True, ge=0)]  # s, may be inf (never)
 
 
@@ -246,64 +243,6 @@ class ActuatorSpec(_Section):
         return math.isfinite(self.fault_time) and any(e != 1.0 for e in self.effectiveness)
 
 
-class GainsSpec(_Section):
-    lambda_z: Positive = 1.1
-    k_pz: Positive = 3.0
-    k_gamma_z: Positive = 0.3
-    lambda_xy: Positive = 1.0
-    k_pxy: Positive = 2.0
-    k_gamma_xy: Positive = 0.5
-    k_p_att: Positive | PosVec3 = 40.0
-    k_v_att: Positive | PosVec3 = 10.0
-    k_rc: Positive = 5.0
-
-
-class _GainSection(_Section):
-    """A controller's gains table: a key of another controller's table is named as such."""
-
-    @model_validator(mode="before")
-    @classmethod
-    def _own_keys(cls, data):
-        if isinstance(data, dict):
-            unknown = [k for k in data if k not in cls.model_fields]
-            if unknown:
-                raise ValueError(f"{unknown[0]}: not a gain of this controller; allowed: {', '.join(cls.model_fields)}")
-        return data
-
-
-class FullGainsSpec(_GainSection):
-    """adaptive_full's mass adaptation (it reads the Table II gains of [gains] too)."""
-
-    k_mass_z: Positive = 100.0
-    k_mass_xy: Positive = 5.0  # 0.5 diverged at 2 m/s on the circle: the adaptation outran the attitude loop
-
-
-class PidSpec(_GainSection):
-    """Defaults: the linear part of the paper's reduced law written as a PID, so that the two
-    differ only in what the PID lacks (the CoM estimate) and adds (feedforward, the clamp):
-    k_p = k_p,xy lambda_xy + 1/k_gamma,xy, k_d = k_p,xy, k_i = lambda_xy / k_gamma,xy (z alike)."""
-
-    k_p: Positive | PosVec3 = (4.0, 4.0, 3.3 + 1 / 0.3)  # N/m
-    k_d: Positive | PosVec3 = (2.0, 2.0, 3.0)  # N s/m
-    k_i: NonNegative | NonNegVec3 = (2.0, 2.0, 1.1 / 0.3)  # N/(m s)
-    i_max: Positive | PosVec3 = 5.0  # N
-
-
-class GeometricSpec(_GainSection):
-    """Defaults: the PID's position gains and Table II's attitude gains (in moment units)."""
-
-    k_x: Positive | PosVec3 = (4.0, 4.0, 3.3 + 1 / 0.3)  # N/m
-    k_v: Positive | PosVec3 = (2.0, 2.0, 3.0)  # N s/m
-    k_i: NonNegative | NonNegVec3 = (2.0, 2.0, 1.1 / 0.3)  # N/(m s), geometric_integral
-    i_max: Positive | PosVec3 = 5.0  # N
-    k_r: Positive | PosVec3 = 40.0  # N m/rad
-    k_w: Positive | PosVec3 = 10.0  # N m s/rad
-    # b1 of the desired frame: "heading_plane" keeps it in the vertical plane of the heading, so
-    # the ZYX yaw is exactly psi_d as for every other law (the default: yaw references compare);
-    # "lee" projects the heading onto the plane normal to b3, as Lee et al. (2010) and RotorPy
-    desired_frame: Literal["heading_plane", "lee"] = "heading_plane"
-
-
 class ControllerSpec(_Section):
     mass_estimate: Positive = 1.49  # kg: gamma_z_hat(0) = mass_estimate * g
     gamma_xy0: Vec2 = (0.0, 0.0)  # N
@@ -370,12 +309,12 @@ class SimSpec(_Section):
 
 
 class RunSpec(_Section):
+    """A run config. The gains tables (``[gains]``, ``[pid]``, a plug-in law's own table) are not
+    fields of this class: each law declares its own, and :func:`run_model` adds every registered
+    law's tables to it (validate with :func:`validate`)."""
+
     vehicle: VehicleSpec = VehicleSpec()
     wind: WindSpec = WindSpec()
-    gains: GainsSpec = GainsSpec()
-    adaptive_full: FullGainsSpec = FullGainsSpec()
-    pid: PidSpec = PidSpec()
-    geometric: GeometricSpec = GeometricSpec()
     controller: ControllerSpec = ControllerSpec()
     reference: ReferenceSpec = ReferenceSpec()
     initial: InitialSpec = InitialSpec()
@@ -443,51 +382,32 @@ class RunSpec(_Section):
 
 # ----------------------------------------------------------------------------- bounds of swept values
 
-# the spec section behind each params section whose leaves map by name (see to_params)
+# the spec section behind each params section whose leaves map by name (see to_params); the gains
+# tables come from the laws (spec_of_section)
 SPEC_OF = {
     "vehicle": VehicleSpec, "wind": WindSpec, "wind.turbulence": TurbulenceSpec, "wind.gust": GustSpec, "controller": ControllerSpec,
-    "controller.gains": GainsSpec, "controller.adaptive_full": FullGainsSpec, "controller.pid": PidSpec, "controller.geometric": GeometricSpec,
     "reference": ReferenceSpec, "initial": InitialSpec, "payload": PayloadSpec, "sensors": SensorSpec, "actuator": ActuatorSpec,
 }  # fmt: skip
 
 
-def _annotation_bounds(annotation) -> dict:
-    """``{"gt"|"ge"|"lt"|"le": value}`` that every number of an annotation must meet (the bounds
-    shared by all its members: ``Positive | PosVec3`` gives gt 0)."""
-    found = []
-
-    def walk(a, acc):
-        if typing.get_origin(a) is Annotated:
-            acc = dict(acc)
-            for m in a.__metadata__:
-                for meta in getattr(m, "metadata", [m]):
-                    for k in ("gt", "ge", "lt", "le"):
-                        if getattr(meta, k, None) is not None:
-                            acc[k] = getattr(meta, k)
-            walk(typing.get_args(a)[0], acc)
-        elif typing.get_origin(a) in (typing.Union, types.UnionType, tuple, list):
-            for x in typing.get_args(a):
-                if x is not type(None) and x is not Ellipsis:
-                    walk(x, acc)
-        elif a in (float, int):
-            found.append(acc)
-
-    walk(annotation, {})
-    if not found:
-        return {}
-    return {k: v for k, v in found[0].items() if all(f.get(k) == v for f in found)}
+def spec_of_section(section: str):
+    """The spec class behind a params section (``controller.pid``, ``controller.plugins.l1``), or None."""
+    if section in SPEC_OF:
+        return SPEC_OF[section]
+    for table, (law, schema) in controllers.registry().tables().items():
+        if law.table_path(table) == section:
+            return schema
+    return None
 
 
 def swept_bounds(path: str) -> dict:
     """The bounds a drawn value of params leaf ``path`` must meet, from its spec field's own
     annotation (the one place they are stated); ``{}`` where the leaf maps to no spec field."""
     section, _, name = path.rpartition(".")
-    spec = SPEC_OF.get(section)
+    spec = spec_of_section(section)
     if spec is None or name not in spec.model_fields:
         return {}
-    info = spec.model_fields[name]
-    top = {k: getattr(m, k) for m in info.metadata for k in ("gt", "ge", "lt", "le") if getattr(m, k, None) is not None}
-    return {**_annotation_bounds(info.annotation), **top}  # pydantic keeps a top-level Annotated's bounds in .metadata
+    return field_bounds(spec.model_fields[name])
 
 
 # ----------------------------------------------------------------------------- errors
@@ -514,8 +434,8 @@ def format_validation_error(err: ValidationError, source: str = "") -> str:
     got = "" if e["type"] in ("missing", "value_error") else f" (got {_short_repr(e['input'])})"
     more = f" [+{len(errors) - 1} more]" if len(errors) > 1 else ""
     prefix = f"{source}: " if source else ""
-    if e["type"] == "value_error" and ": " in msg:  # model validators already name their field
-        field, _, rest = msg.partition(": ")
+    field, _, rest = msg.partition(": ")
+    if e["type"] == "value_error" and rest and field.replace("_", "a").replace(".", "a").isalnum():  # model validators name their field
         loc, msg = (f"{loc}.{field}" if loc else field), rest
     return f"{prefix}{loc}: {msg}{got}{more}"
 
@@ -593,9 +513,36 @@ def set_path(raw: dict, path: list[str], value, what: str = "--set") -> None:
     node[path[-1]] = value
 
 
+_MODELS: dict[int, type] = {}
+
+
+def run_model() -> type[RunSpec]:
+    """:class:`RunSpec` with a table per registered law's gains table (rebuilt when a law is
+    registered)."""
+    reg = controllers.registry()
+    if reg.generation not in _MODELS:
+        tables = {t: (schema, schema()) for t, (_, schema) in reg.tables().items()}
+        _MODELS[reg.generation] = create_model("RunSpec", __base__=RunSpec, __module__=__name__, **tables)
+    return _MODELS[reg.generation]
+
+
+def _resolve_named(raw: dict, source: str) -> None:
+    """Register the laws a config names by entry point or ``"package.module:NAME"`` before it is
+    validated, so that their gains tables are known (an unknown name is reported by the field)."""
+    names = raw.get("sim", {}).get("controllers", ()) if isinstance(raw.get("sim"), dict) else ()
+    for name in names if isinstance(names, (list, tuple)) else ():
+        if isinstance(name, str):
+            try:
+                controllers.registry().lookup(name)
+            except ConfigError as e:
+                if "cannot be" in str(e):  # a plug-in that fails to import or load: its own message
+                    raise ConfigError(f"{source}: sim.{e}") from None
+
+
 def validate(raw: dict, source: str = "config") -> RunSpec:
+    _resolve_named(raw, source)
     try:
-        return RunSpec.model_validate(raw)
+        return run_model().model_validate(raw)
     except ValidationError as e:
         raise ConfigError(format_validation_error(e, source)) from None
 
@@ -650,11 +597,27 @@ def _leaves(cls, section, cast, **explicit):
     for f in dataclasses.fields(cls):
         if f.name in explicit:
             x = explicit[f.name]
-            values[f.name] = x if dataclasses.is_dataclass(x) else cast(x)
+            values[f.name] = x if dataclasses.is_dataclass(x) or isinstance(x, Table) else cast(x)
             continue
         v = getattr(section, f.name)
         values[f.name] = cast(np.broadcast_to(np.asarray(v, float), (3,)) if f.name in vec else v)
     return cls(**values)
+
+
+def _tables(spec: RunSpec, cast) -> tuple[dict, dict]:
+    """The params of every gains table: built-in tables as their typed classes (fields of
+    ``Controller``), the tables of plug-in laws listed in ``sim.controllers`` under ``plugins``."""
+    typed, plugins = {}, {}
+    listed = {controllers.family_of(c) for c in spec.sim.controllers}
+    for table, (law, schema) in controllers.registry().tables().items():
+        values = getattr(spec, table).leaves()
+        vec = _vector_fields(getattr(spec, table))
+        leaves = {k: cast(np.broadcast_to(np.asarray(v, float), (3,)) if k in vec else v) for k, v in values.items()}
+        if table in law.params_classes:
+            typed[table] = law.params_classes[table](**leaves)
+        elif law.family in listed:
+            plugins[table] = Table(leaves)
+    return typed, plugins
 
 
 def to_params(spec: RunSpec, controller: str = "adaptive") -> Params:
@@ -665,22 +628,19 @@ def to_params(spec: RunSpec, controller: str = "adaptive") -> Params:
     dt = jnp.dtype(spec.sim.dtype)
     a = lambda x: jnp.asarray(np.asarray(x, dtype=np.float64), dtype=dt)  # noqa: E731
     v, w, c, r = spec.vehicle, spec.wind, spec.controller, spec.reference
-    try:
-        az, axy, acom = CONTROLLERS[controller]
-    except KeyError:
-        raise ConfigError(f"controller: unknown {controller!r}; allowed: {', '.join(CONTROLLERS)}") from None
+    az, axy, acom = controllers.switches(controller)
     sig, length = w.turbulence.resolved()
     noise_std, bias, walk = spec.sensors.arrays()
+    typed, plugins = _tables(spec, a)
     return Params(
         vehicle=_leaves(Vehicle, v, a, inertia=v.inertia_matrix()),
         wind=_leaves(Wind, w, a, turbulence=_leaves(Turbulence, w.turbulence, a, sigma=sig, length=length), gust=_leaves(Gust, w.gust, a)),
         controller=_leaves(
-            Controller, c, a, gains=_leaves(Gains, spec.gains, a), adapt_z=az, adapt_xy=axy, adapt_com=acom,
+            Controller, c, a, adapt_z=az, adapt_xy=axy, adapt_com=acom,
             gamma_z0=c.mass_estimate * GRAVITY, max_tilt=math.radians(c.max_tilt_deg),
             thrust_coeff=c.assumed_thrust_coeff or v.thrust_coeff, drag_coeff=c.assumed_drag_coeff or v.drag_coeff,
             arm_length=c.assumed_arm_length or v.arm_length, inertia=c.inertia_estimate or np.diag(v.inertia_matrix()),
-            adaptive_full=_leaves(FullGains, spec.adaptive_full, a), pid=_leaves(PidGains, spec.pid, a),
-            geometric=_leaves(GeometricGains, spec.geometric, a, lee_frame=float(spec.geometric.desired_frame == "lee")),
+            plugins=Table(plugins), **typed,
         ),
         reference=_leaves(Reference, r, a, yaw=math.radians(r.yaw_deg), start_yaw=math.radians(r.start_yaw_deg)),
         initial=_leaves(Initial, spec.initial, a, euler=np.radians(spec.initial.euler_deg)),

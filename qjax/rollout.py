@@ -41,7 +41,7 @@ class SimConfig:
     substeps: int = 1  # RK4 steps per control period
     plant: str = "physical"  # "physical" | "paper"
     allocation: str = "exact"  # "exact" | "paper"
-    controller: str = "adaptive"  # the control law's family: qjax.controllers.FAMILIES
+    controller: str = "adaptive"  # the control law's family (qjax.controllers.registry().families)
     reference: str = "step"  # qjax.sim.reference.KINDS
     yaw_mode: str = "constant"  # "constant" | "tangent"
     trace_every: int = 0  # record a trace sample every k steps; 0: no traces
@@ -421,7 +421,8 @@ def step(cfg: SimConfig, p: Params, md: Model, carry: Carry):
     ref_at = lambda s: reference.evaluate(cfg.reference, p.reference, s, cfg.yaw_mode)  # noqa: E731
     cmd, ctrl_next = law_mod.control(carry.ctrl, lw, ref, meas, cfg.dt, ref_at, t)
     est = law_mod.estimates(carry.ctrl, lw)
-    u_cmd = allocation.allocate(cfg.allocation, cmd.z, cmd.k, cmd.m, cmd.n, est.com_x, est.com_y, lw.b, lw.d, lw.l)
+    c = p.controller  # the rotor constants the allocation assumes
+    u_cmd = allocation.allocate(cfg.allocation, cmd.z, cmd.k, cmd.m, cmd.n, est.com_x, est.com_y, c.thrust_coeff, c.drag_coeff, c.arm_length)
     u, u_act, clipped, ex = _actuate(cfg, p, md, ex, t, u_cmd, bd)
     ps, bd, dist, ex = _surroundings(cfg, p, md, ex, t, carry.k, ps, bd)
     ps_next, comp = plant.rk4_step(ps, u_act, bd, dist, cfg.plant, cfg.dt, cfg.substeps, carry.position_comp)

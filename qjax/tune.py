@@ -38,7 +38,7 @@ import jax.numpy as jnp
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, ValidationError
 
-from qjax import config, xla
+from qjax import config, controllers, xla
 from qjax.config import NonNegative, Positive, format_validation_error
 from qjax.controllers import family_of
 from qjax.errors import ConfigError
@@ -47,16 +47,14 @@ from qjax.sim.params import Params
 from qjax.study import batch as batching
 from qjax.study import constraints, sampling, storage, sweep
 
-GAINS = ("lambda_z", "k_pz", "k_gamma_z", "lambda_xy", "k_pxy", "k_gamma_xy", "k_p_att", "k_v_att", "k_rc")
-# the tunable gains of each controller and the Params section (of `controller`) holding them
-TUNABLE = {
-    "adaptive": {k: "gains" for k in GAINS},
-    "non_adaptive": {k: "gains" for k in GAINS if k not in ("k_gamma_xy", "k_rc")},
-    "adaptive_full": {**{k: "gains" for k in GAINS}, "k_mass_z": "adaptive_full", "k_mass_xy": "adaptive_full"},
-    "pid": {"k_p": "pid", "k_d": "pid", "k_i": "pid", "k_p_att": "gains", "k_v_att": "gains"},
-    "geometric": {k: "geometric" for k in ("k_x", "k_v", "k_r", "k_w")},
-    "geometric_integral": {k: "geometric" for k in ("k_x", "k_v", "k_i", "k_r", "k_w")},
-}
+
+def tunable(controller: str) -> tuple[str, ...]:
+    """The gains ``qjax tune`` changes by default for a controller (declared by its law)."""
+    law, variant = controllers.registry().lookup(controller)
+    return law.tunable(variant)
+
+
+GAINS = tunable("adaptive")  # the Table II gains
 Count = Annotated[int, Field(strict=True, gt=0)]
 
 
@@ -88,7 +86,7 @@ class TuneSpec(BaseModel):
     model_config = ConfigDict(extra="forbid", frozen=True)
     sweep: str = "../sweeps/wind_com.toml"  # perturbations (base config and axes), relative to this file
     controller: config.ControllerName = "adaptive"
-    gains: Annotated[tuple[str, ...], Field(min_length=1)] | None = None  # default: all of the controller's (TUNABLE)
+    gains: Annotated[tuple[str, ...], Field(min_length=1)] | None = None  # default: the controller's tunable gains (tunable())
     horizon: Positive = 10.0  # s, training horizon
     n_train: Count = 64
     n_val: Count = 128
@@ -135,10 +133,18 @@ def aggregate(per_sample, loss: LossSpec):
 
 
 def section_of(name: str, family: str = "adaptive") -> str:
-    """The Params section of ``controller`` that holds gain ``name`` for a law family."""
-    table = {"adaptive": TUNABLE["adaptive"], "adaptive_full": TUNABLE["adaptive_full"], "pid": TUNABLE["pid"],
-             "geometric": TUNABLE["geometric_integral"]}[family]  # fmt: skip
-    return table[name]
+    """The gains table that holds gain ``name`` for a law family (``gains``, ``pid``, a plug-in's)."""
+    return controllers.family(family).gain_sections()[name]
+
+
+def _typed(section: str) -> bool:
+    """Is a gains table a typed field of ``Controller`` (a built-in table) or under ``plugins``?"""
+    owner = controllers.registry().tables()[section][0]
+    return section in owner.params_classes
+
+
+def _table(c, section: str):
+    return getattr(c, section) if _typed(section) else c.plugins[section]
 
 
 def with_gains(batch: Params, theta: dict, family: str = "adaptive") -> Params:
@@ -148,10 +154,11 @@ def with_gains(batch: Params, theta: dict, family: str = "adaptive") -> Params:
     sections: dict = {}
     for k, v in theta.items():
         sec = section_of(k, family)
-        old = getattr(getattr(c, sec), k)
+        old = getattr(_table(c, sec), k)
         sections.setdefault(sec, {})[k] = jnp.broadcast_to(jnp.exp(v), (n,) + jnp.shape(v)).astype(old.dtype)
-    new = {sec: dataclasses.replace(getattr(c, sec), **vals) for sec, vals in sections.items()}
-    return dataclasses.replace(batch, controller=dataclasses.replace(c, **new))
+    typed = {sec: dataclasses.replace(getattr(c, sec), **vals) for sec, vals in sections.items() if _typed(sec)}
+    plugins = {sec: c.plugins[sec].replace(**vals) for sec, vals in sections.items() if sec not in typed}
+    return dataclasses.replace(batch, controller=dataclasses.replace(c, **typed, plugins=c.plugins.replace(**plugins)))
 
 
 def batch_loss(theta: dict, batch: Params, cfg: SimConfig, loss: LossSpec):
@@ -161,7 +168,7 @@ def batch_loss(theta: dict, batch: Params, cfg: SimConfig, loss: LossSpec):
 
 def initial_theta(p: Params, names=GAINS, family: str = "adaptive") -> dict:
     """Log-gains of a (single, unbatched) params pytree."""
-    return {k: jnp.log(getattr(getattr(p.controller, section_of(k, family)), k)) for k in names}
+    return {k: jnp.log(getattr(_table(p.controller, section_of(k, family)), k)) for k in names}
 
 
 # ----------------------------------------------------------------------------- setup
@@ -198,8 +205,8 @@ def load(path: str | Path) -> TuneSpec:
     except ValidationError as e:
         raise ConfigError(format_validation_error(e, str(path))) from None
     sweep_path = sampling.resolve(spec.sweep, path)  # relative to the tune file, never the cwd
-    allowed = TUNABLE[spec.controller]
-    gains = spec.gains if spec.gains is not None else tuple(allowed)
+    allowed = tunable(spec.controller)
+    gains = spec.gains if spec.gains is not None else allowed
     if len(set(gains)) != len(gains):
         raise ConfigError(f"{path}: gains: a gain is listed twice")
     for g in gains:

@@ -17,7 +17,7 @@ from qjax.sim import analysis, reference
 from qjax.sim.params import GRAVITY
 from qjax.sim.rotations import M3, V3, attitude
 
-NAMES = list(controllers.CONTROLLERS)
+NAMES = list(controllers.BUILTIN)
 NOMINAL = ["sim.dtype='float64'", "wind.force=[0,0,0]", "vehicle.com=[0,0,0]", "controller.mass_estimate=1.5", "sim.trace_every=0"]
 CIRCLE = ["reference.kind='circle'", "reference.centre=[0,0,1]", "reference.radius=1.0", "reference.period=6.283185307179586"]
 

@@ -110,7 +110,7 @@ def test_tuning_lowers_validation_loss_and_gains_round_trip(tmp_path):
         ("learning_rate = -1.0\n", "learning_rate: Input should be greater than 0"),
         ("stepz = 3\n", "stepz: Extra inputs are not permitted"),
         ('controller = "pid"\ngains = ["k_p", "k_rc"]\n', "gains: 'k_rc' is not a tunable gain of pid; allowed: k_p, k_d, k_i, k_p_att, k_v_att"),
-        ('controller = "lqr"\n', "controller: Input should be"),
+        ('controller = "lqr"\n', "controller: unknown 'lqr' (allowed adaptive, non_adaptive"),
     ],
 )
 def test_bad_tune_config_names_the_key(tmp_path, body, needle):
@@ -128,7 +128,7 @@ def test_any_controller_tunes_its_own_gains_and_they_round_trip(tmp_path, contro
     out = tmp_path / "out"
     summary = tune.run(path, out, log=lambda *_: None)
     spec = tune.load(path)
-    assert set(summary["gains_after"]) == set(tune.TUNABLE[controller]) and summary["final"]["val"] < summary["initial"]["val"]
+    assert set(summary["gains_after"]) == set(tune.tunable(controller)) and summary["final"]["val"] < summary["initial"]["val"]
     section = "pid" if controller == "pid" else "geometric"
     text = (out / "tuned_gains.toml").read_text()
     assert f"[{section}]" in text

@@ -1,8 +1,9 @@
-"""Position/yaw control laws, one module each, behind one interface (:mod:`.common`).
+"""Position/yaw control laws, one module each, behind one interface (:mod:`.interface`).
 
 A *controller name* (what a sweep lists) is a law *family* (what compiles: the static
 ``SimConfig.controller``) plus data switches, so names of one family share one compiled
-rollout and run side by side in one batch:
+rollout and run side by side in one batch. The built-in laws register themselves here through
+the same :class:`~qjax.controllers.interface.LawSpec` a user's law uses:
 
 ===================  ==============  ======================================================
 name                 family          switches (adapt_z, adapt_xy, adapt_com)
@@ -21,30 +22,36 @@ channel; ``adapt_com`` switches CoM estimation.
 
 from __future__ import annotations
 
-from types import ModuleType
-
 from qjax.controllers import adaptive, adaptive_full, geometric, pid
+from qjax.controllers.interface import LawSpec, Variant, register_controller, registry
 
-FAMILIES: dict[str, ModuleType] = {"adaptive": adaptive, "adaptive_full": adaptive_full, "pid": pid, "geometric": geometric}
+for _spec in (adaptive.LAW, adaptive_full.LAW, pid.LAW, geometric.LAW):
+    register_controller(_spec)
+BUILTIN = ("adaptive", "non_adaptive", "adaptive_full", "pid", "geometric", "geometric_integral")
 
-CONTROLLERS: dict[str, tuple[str, tuple[float, float, float]]] = {
-    "adaptive": ("adaptive", (1.0, 1.0, 1.0)),
-    "non_adaptive": ("adaptive", (1.0, 0.0, 0.0)),
-    "adaptive_full": ("adaptive_full", (1.0, 1.0, 1.0)),
-    "pid": ("pid", (1.0, 1.0, 0.0)),
-    "geometric": ("geometric", (0.0, 0.0, 0.0)),
-    "geometric_integral": ("geometric", (1.0, 1.0, 0.0)),
-}
+__all__ = ["LawSpec", "Variant", "register_controller", "registry", "family", "family_of", "spec_of", "switches", "names", "BUILTIN"]
 
-def family(name: str) -> ModuleType:
+
+def family(name: str) -> LawSpec:
+    """The law of a family name (``SimConfig.controller``)."""
     try:
-        return FAMILIES[name]
+        return registry().families[name]
     except KeyError:
-        raise ValueError(f"sim.controller: unknown family {name!r}; allowed: {', '.join(FAMILIES)}") from None
+        raise ValueError(f"sim.controller: unknown family {name!r}; allowed: {', '.join(registry().families)}") from None
+
+
+def spec_of(controller: str) -> LawSpec:
+    return registry().lookup(controller)[0]
 
 
 def family_of(controller: str) -> str:
-    try:
-        return CONTROLLERS[controller][0]
-    except KeyError:
-        raise ValueError(f"controllers: unknown {controller!r}; allowed: {', '.join(CONTROLLERS)}") from None
+    return spec_of(controller).family
+
+
+def switches(controller: str) -> tuple[float, float, float]:
+    return registry().lookup(controller)[1].switches
+
+
+def names() -> tuple[str, ...]:
+    """Every controller name known now (built-in, registered, installed)."""
+    return registry().all_names()

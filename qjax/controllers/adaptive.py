@@ -31,7 +31,9 @@ from typing import Any, NamedTuple
 import jax.numpy as jnp
 
 from qjax.controllers.common import Command, Estimates, Measured, attitude_pd, force_command, integrate
-from qjax.sim.params import Controller
+from qjax.controllers.interface import LawSpec, Variant
+from qjax.schema import GainTable, Positive, PosVec3, gain
+from qjax.sim.params import Controller, Gains
 from qjax.sim.reference import RefPoint
 from qjax.sim.rotations import V3
 
@@ -110,3 +112,26 @@ def control(cs: ControllerState, lw: Law, ref: RefPoint, meas: Measured, dt, ref
     )
     values, comps = integrate((cs.gamma_z, cs.gamma_x, cs.gamma_y, cs.com_x, cs.com_y), cs.comp, increments)
     return Command(z_c, k_c, m_c, n_c, phi_d, theta_d, ref.yaw), ControllerState(*values, comps)
+
+
+class GainsTable(GainTable):
+    """Table II: the paper's gains (``[gains]``)."""
+
+    lambda_z: Positive = gain(1.1, "1/s")
+    k_pz: Positive = gain(3.0, "N s/m")
+    k_gamma_z: Positive = gain(0.3, "m/N", doc="altitude adaptation: d(gamma_z_hat)/dt = s_z / k_gamma_z")
+    lambda_xy: Positive = gain(1.0, "1/s")
+    k_pxy: Positive = gain(2.0, "N s/m")
+    k_gamma_xy: Positive = gain(0.5, "m/N", doc="horizontal adaptation (14)")
+    k_p_att: Positive | PosVec3 = gain(40.0, "N m/rad", doc="attitude PD: roll, pitch, yaw")
+    k_v_att: Positive | PosVec3 = gain(10.0, "N m s/rad")
+    k_rc: Positive = gain(5.0, "m/(rad s)", doc="CoM estimation rate, eq. (15)")
+
+
+_OFF = ("k_gamma_xy", "k_rc")  # the gains of what non_adaptive switches off
+LAW = LawSpec(
+    "adaptive", law, initial_state, control, estimates, tables={"gains": GainsTable}, params_classes={"gains": Gains},
+    variants={"adaptive": Variant((1.0, 1.0, 1.0)),
+              "non_adaptive": Variant((1.0, 0.0, 0.0), tuple(g for g in GainsTable.model_fields if g not in _OFF))},
+    needs=("mass", "force", "com", "max_tilt"), doc="the paper's reduced adaptive law (11)-(15); non_adaptive: gamma_z only",
+)  # fmt: skip

@@ -46,7 +46,9 @@ from qjax.controllers.common import (
     time_derivatives,
     yaw_frame,
 )
-from qjax.sim.params import GRAVITY, Controller
+from qjax.controllers.interface import LawSpec, Variant
+from qjax.schema import GainTable, Positive, gain
+from qjax.sim.params import GRAVITY, Controller, FullGains
 from qjax.sim.reference import RefPoint
 from qjax.sim.rotations import V3, attitude, attitude_of
 
@@ -146,3 +148,17 @@ def euler_body_rates(att, d_eta: V3) -> V3:
         -att.sphi * d_eta.y + att.ctheta * att.cphi * d_eta.z,
     )
 
+
+class FullGainsTable(GainTable):
+    """adaptive_full's mass adaptation (it reads the Table II gains of ``[gains]`` too)."""
+
+    k_mass_z: Positive = gain(100.0, "m^2/(kg s^3)", doc="vertical mass adaptation")
+    k_mass_xy: Positive = gain(5.0, "m^2/(kg s^3)", doc="horizontal (0.5 diverged at 2 m/s on the circle: the adaptation outran the attitude loop)")
+
+
+LAW = LawSpec(
+    "adaptive_full", law, initial_state, control, estimates, tables={"adaptive_full": FullGainsTable},
+    params_classes={"adaptive_full": FullGains}, reads=("controller.gains.",),
+    variants={"adaptive_full": Variant((1.0, 1.0, 1.0), tuple(adaptive.GainsTable.model_fields) + tuple(FullGainsTable.model_fields))},
+    needs=("mass", "force", "com", "inertia", "max_tilt"), doc="the full-regressor adaptive law of Sec. III (mass adaptation)",
+)  # fmt: skip

@@ -25,7 +25,7 @@ than Lee's per-unit-mass/inertia form.
 
 from __future__ import annotations
 
-from typing import Any, NamedTuple
+from typing import Any, Literal, NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -42,8 +42,10 @@ from qjax.controllers.common import (
     vee_skew,
     yaw_frame,
 )
+from qjax.controllers.interface import LawSpec, Variant
 from qjax.controllers.pid import clamped_integrate
-from qjax.sim.params import GRAVITY, Controller
+from qjax.schema import GainTable, NonNegative, NonNegVec3, Positive, PosVec3, gain
+from qjax.sim.params import GRAVITY, Controller, GeometricGains
 from qjax.sim.reference import RefPoint
 from qjax.sim.rotations import M3, V3, attitude
 
@@ -127,3 +129,32 @@ def control(st: State, lw: Law, ref: RefPoint, meas: Measured, dt, ref_at, t):
     att_d = attitude(r_d)
     return Command(thrust, m.x, m.y, m.z, att_d.phi, att_d.theta, att_d.psi), State(*values, comps)
 
+
+FRAMES = ("heading_plane", "lee")  # desired_frame, in the order of the params leaf lee_frame (0, 1)
+
+
+class GeometricTable(GainTable):
+    """Defaults: the PID's position gains and Table II's attitude gains (in moment units)."""
+
+    k_x: Positive | PosVec3 = gain((4.0, 4.0, 3.3 + 1 / 0.3), "N/m")
+    k_v: Positive | PosVec3 = gain((2.0, 2.0, 3.0), "N s/m")
+    k_i: NonNegative | NonNegVec3 = gain((2.0, 2.0, 1.1 / 0.3), "N/(m s)", doc="geometric_integral only")
+    i_max: Positive | PosVec3 = gain(5.0, "N", tunable=False, doc="clamp of the integral term")
+    k_r: Positive | PosVec3 = gain(40.0, "N m/rad")
+    k_w: Positive | PosVec3 = gain(10.0, "N m s/rad")
+    # b1 of the desired frame: "heading_plane" keeps it in the vertical plane of the heading, so
+    # the ZYX yaw is exactly psi_d as for every other law (the default: yaw references compare);
+    # "lee" projects the heading onto the plane normal to b3, as Lee et al. (2010) and RotorPy
+    desired_frame: Literal[FRAMES] = gain("heading_plane", "", tunable=False)
+
+    def leaves(self) -> dict:
+        out = {k: v for k, v in super().leaves().items() if k != "desired_frame"}
+        return {**out, "lee_frame": float(FRAMES.index(self.desired_frame))}
+
+
+_POSE = ("k_x", "k_v", "k_r", "k_w")
+LAW = LawSpec(
+    "geometric", law, initial_state, control, estimates, tables={"geometric": GeometricTable}, params_classes={"geometric": GeometricGains},
+    variants={"geometric": Variant((0.0, 0.0, 0.0), _POSE), "geometric_integral": Variant((1.0, 1.0, 0.0), ("k_x", "k_v", "k_i", "k_r", "k_w"))},
+    needs=("mass", "force", "inertia"), doc="Lee et al. (2010) SE(3) tracking; geometric_integral: with an integral of the position error",
+)  # fmt: skip

@@ -21,7 +21,9 @@ from typing import Any, NamedTuple
 import jax.numpy as jnp
 
 from qjax.controllers.common import Command, Estimates, Measured, attitude_pd, force_command, integrate
-from qjax.sim.params import GRAVITY, Controller
+from qjax.controllers.interface import LawSpec, Variant
+from qjax.schema import GainTable, NonNegative, NonNegVec3, Positive, PosVec3, gain
+from qjax.sim.params import GRAVITY, Controller, PidGains
 from qjax.sim.reference import RefPoint
 from qjax.sim.rotations import V3
 
@@ -87,3 +89,21 @@ def control(st: State, lw: Law, ref: RefPoint, meas: Measured, dt, ref_at=None, 
     inc = (dt * lw.adapt_xy * lw.k_i.x * e.x, dt * lw.adapt_xy * lw.k_i.y * e.y, dt * lw.adapt_z * lw.k_i.z * e.z)
     values, comps = clamped_integrate((st.i_x, st.i_y, st.i_z), st.comp, inc, (lw.i_max.x, lw.i_max.y, lw.i_max.z))
     return Command(z_c, k_c, m_c, n_c, phi_d, theta_d, ref.yaw), State(*values, comps)
+
+
+class PidTable(GainTable):
+    """Defaults: the linear part of the paper's reduced law written as a PID, so that the two
+    differ only in what the PID lacks (the CoM estimate) and adds (feedforward, the clamp):
+    k_p = k_p,xy lambda_xy + 1/k_gamma,xy, k_d = k_p,xy, k_i = lambda_xy / k_gamma,xy (z alike)."""
+
+    k_p: Positive | PosVec3 = gain((4.0, 4.0, 3.3 + 1 / 0.3), "N/m")
+    k_d: Positive | PosVec3 = gain((2.0, 2.0, 3.0), "N s/m")
+    k_i: NonNegative | NonNegVec3 = gain((2.0, 2.0, 1.1 / 0.3), "N/(m s)")
+    i_max: Positive | PosVec3 = gain(5.0, "N", tunable=False, doc="clamp of the integral term (anti-windup)")
+
+
+LAW = LawSpec(
+    "pid", law, initial_state, control, estimates, tables={"pid": PidTable}, params_classes={"pid": PidGains},
+    reads=("controller.gains.k_p_att", "controller.gains.k_v_att"), variants={"pid": Variant((1.0, 1.0, 0.0))},
+    needs=("mass", "force", "max_tilt"), doc="position PID with feedforward over the Table II attitude PD",
+)  # fmt: skip

@@ -8,7 +8,7 @@ from __future__ import annotations
 
 import jax.numpy as jnp
 
-from qjax.sim.pytrees import pytree
+from qjax.sim.pytrees import Table, pytree
 
 
 @pytree
@@ -140,6 +140,7 @@ class Controller:
     adaptive_full: FullGains
     pid: PidGains
     geometric: GeometricGains
+    plugins: Table  # the gains tables of laws registered from outside qjax ({} when none is listed)
 
 
 @pytree

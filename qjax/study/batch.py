@@ -11,8 +11,7 @@ from __future__ import annotations
 import jax
 import numpy as np
 
-from qjax import config
-from qjax.controllers import family_of
+from qjax.controllers import family_of, switches
 from qjax.errors import ConfigError
 from qjax.sim.params import Params
 from qjax.study import constraints, sampling
@@ -35,7 +34,7 @@ def params_for(sweep: sampling.Sweep, values: dict, idx: np.ndarray, pad_to: int
         sel = np.concatenate([sel, np.full(pad_to - len(idx), len(idx) - 1)])
     keep = None if rejected is None or not rejected.any() else ~rejected[sel]
     dtype = np.dtype(sweep.run.sim.dtype)
-    flags = np.array([config.CONTROLLERS[c] for c in controllers], dtype)  # (C, 3)
+    flags = np.array([switches(c) for c in controllers], dtype)  # (C, 3)
     k, c = len(sel), len(controllers)
 
     samples = np.asarray(idx, np.int64)[sel]

@@ -47,6 +47,8 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_valida
 
 from qjax import config
 from qjax.config import Positive, format_validation_error
+from qjax.controllers import registry, spec_of
+from qjax.controllers.interface import NEEDS
 from qjax.errors import ConfigError
 from qjax.sim.params import Params
 from qjax.study import constraints, design
@@ -69,8 +71,6 @@ from qjax.study.distributions import (  # noqa: F401
     redraw_value,
 )
 
-ALIASES = {"gains.": "controller.gains.", "pid.": "controller.pid.", "geometric.": "controller.geometric.",
-           "adaptive_full.": "controller.adaptive_full."}  # fmt: skip
 FROZEN = {"controller.adapt_z", "controller.adapt_xy", "controller.adapt_com", "noise.seed", "noise.sample",
           "controller.geometric.lee_frame"}  # set by the sweep, or a choice of the config (geometric.desired_frame)
 # a swept path under one of these prefixes compiles its scenario in (see qjax.sim.scenarios)
@@ -116,8 +116,14 @@ class SweepSpec(BaseModel):
 # ----------------------------------------------------------------------------- paths
 
 
+def aliases() -> dict[str, str]:
+    """A gains table's config name as a path prefix (``pid.k_p`` = ``controller.pid.k_p``,
+    ``l1.a_s`` = ``controller.plugins.l1.a_s`` for a plug-in law's table)."""
+    return {f"{t}.": law.table_path(t) + "." for t, (law, _) in registry().tables().items()}
+
+
 def canonical(path: str) -> str:
-    for short, full in ALIASES.items():
+    for short, full in aliases().items():
         if path.startswith(short):
             return full + path[len(short):]
     return path
@@ -165,6 +171,8 @@ class Sweep:
         self.axes: dict[str, tuple[Dist, tuple[int, ...]]] = {}
         for raw, dist in spec.axes.items():
             path = canonical(raw)
+            if path not in shapes and path.startswith(gain_tables()):
+                raise ConfigError(f"{source}: axes.{raw}: has no effect on any rollout: none of the sweep's controllers ({', '.join(spec.controllers)}) reads it")
             if path not in shapes:
                 near = difflib.get_close_matches(path, list(shapes), n=2)
                 hint = f" (did you mean {' or '.join(near)}?)" if near else ""
@@ -265,12 +273,6 @@ class Sweep:
         return self.run.sim_config(trace_every=trace_every, **self.features())
 
 
-# which tables of gains each law family reads (a swept gain no listed controller reads is refused)
-FAMILY_READS = {
-    "adaptive": ("controller.gains.",), "adaptive_full": ("controller.gains.", "controller.adaptive_full."),
-    "pid": ("controller.pid.", "controller.gains.k_p_att", "controller.gains.k_v_att"), "geometric": ("controller.geometric.",),
-}  # fmt: skip
-GAIN_TABLES = ("controller.gains.", "controller.adaptive_full.", "controller.pid.", "controller.geometric.")
 # the reference fields each kind reads (yaw and yaw_mode: every kind)
 REFERENCE_READS = {
     "step": ("position",), "min_jerk": ("position", "start_position", "start_yaw", "duration"),
@@ -299,10 +301,12 @@ def _inert_reason(sw: "Sweep", path: str) -> str | None:
         return "the base config has no rotor fault (actuator.fault_time = inf): set actuator.fault_time"
     if path == "actuator.fault_time" and not swept("actuator.effectiveness") and np.all(base("actuator.effectiveness") == 1):
         return "the base config's actuator.effectiveness is 1 for every rotor: set it below 1"
-    if path.startswith(GAIN_TABLES):
-        families = {controllers_family(c) for c in sw.spec.controllers}
-        if not any(path.startswith(FAMILY_READS[f]) for f in families):
-            return f"none of the sweep's controllers ({', '.join(sw.spec.controllers)}) reads it"
+    laws = [spec_of(c) for c in sw.spec.controllers]
+    if path.startswith(gain_tables()) and not any(path.startswith(law.read_prefixes()) for law in laws):
+        return f"none of the sweep's controllers ({', '.join(sw.spec.controllers)}) reads it"
+    needed = {NEEDS[n] for law in laws for n in law.needs}
+    if path in NEEDS.values() and path not in needed:
+        return f"none of the sweep's controllers ({', '.join(sw.spec.controllers)}) reads it (it is part of the vehicle estimate a law declares it needs)"
     if path.startswith("reference."):
         field, kind = path.removeprefix("reference."), sw.run.reference.kind
         if field not in ("yaw",) + REFERENCE_READS[kind]:
@@ -310,10 +314,9 @@ def _inert_reason(sw: "Sweep", path: str) -> str | None:
     return None
 
 
-def controllers_family(name: str) -> str:
-    from qjax.controllers import family_of
-
-    return family_of(name)
+def gain_tables() -> tuple[str, ...]:
+    """The params prefix of every registered law's gains tables."""
+    return tuple(law.table_path(t) + "." for t, (law, _) in registry().tables().items())
 
 
 def _check_effect(sw: "Sweep") -> None:

@@ -1,0 +1,148 @@
+"""Laws from outside qjax: the public interface, the three ways to register one, and the
+out-of-tree L1 example treated exactly like a built-in law (draws, report rows, gradients)."""
+
+import dataclasses
+import json
+import os
+import shutil
+import subprocess
+import sys
+import textwrap
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from qjax import config, controllers, tune
+from qjax.errors import ConfigError
+from qjax.rollout import rollout
+from qjax.study import sampling, sweep
+
+ROOT = Path(__file__).resolve().parent.parent
+EXAMPLE = ROOT / "examples" / "qjax-l1quad"
+BASE = ROOT / "configs" / "paper.toml"
+REF = "qjax_l1quad:LAW"
+
+
+@pytest.fixture(scope="module")
+def l1():
+    """The example importable by its module path (as after ``pip install``), registered by the
+    ``"package.module:NAME"`` form of a config."""
+    sys.path.insert(0, str(EXAMPLE / "src"))
+    spec, _ = controllers.registry().lookup(REF)
+    yield spec
+    sys.path.remove(str(EXAMPLE / "src"))
+
+
+def _sweep(tmp_path, names, body="", n=6, horizon=3.0):
+    path = tmp_path / "s.toml"
+    path.write_text(f'base = "{BASE}"\nn = {n}\nhorizon = {horizon}\nkeep_traces = 1\ncontrollers = {json.dumps(names)}\n' + textwrap.dedent(body))
+    return path
+
+
+def test_the_gains_table_is_validated_from_the_laws_own_schema(l1, tmp_path):
+    spec = config.validate({"sim": {"controllers": [REF]}, "l1": {"a_v": 2.5}})
+    assert spec.l1.a_v == 2.5 and float(config.to_params(spec, REF).controller.plugins.l1.a_v) == 2.5
+    for table, why in (({"a_v": -1.0}, "l1.a_v: Input should be greater than 0"), ({"a_x": 1.0}, "l1.a_x: not a gain of this controller; allowed: a_v"),
+                       ({"a_v": float("nan")}, "l1.a_v: Input should be a finite number")):  # fmt: skip
+        with pytest.raises(ConfigError, match="^c.toml: " + why.replace("(", r"\(")):
+            config.validate({"sim": {"controllers": [REF]}, "l1": table}, "c.toml")
+    with pytest.raises(ConfigError, match=r"sim.controllers.0: unknown 'nope' \(allowed adaptive, non_adaptive, .* or \"package.module:NAME\"\)$"):
+        config.validate({"sim": {"controllers": ["nope"]}})
+    with pytest.raises(ConfigError, match=r"cannot be imported \(ModuleNotFoundError"):
+        config.validate({"sim": {"controllers": ["no_such_pkg:LAW"]}})
+    assert [g["name"] for g in l1.tables["l1"].describe()] == ["a_v", "a_w", "cutoff_thrust", "cutoff_moment"]
+    assert l1.tables["l1"].describe()[0]["unit"] == "1/s" and l1.tables["l1"].describe()[0]["bounds"] == {"gt": 0}
+
+
+def test_a_swept_plugin_gain_draws_like_a_builtin_one_and_lands_in_the_table(l1, tmp_path):
+    body = '[axes."l1.a_v"]\ndist = "uniform"\nlow = 2.0\nhigh = 8.0\n[axes."wind.force"]\ndist = "horizontal"\nmagnitude = { dist = "uniform", low = 0.0, high = 1.0 }\n'
+    sw = sampling.load(_sweep(tmp_path, ["geometric", REF], body))
+    res = sweep.run(sw, tmp_path / "out", quiet=True)
+    t = res.table
+    geo, plug = t[t.controller == "geometric"].reset_index(drop=True), t[t.controller == REF].reset_index(drop=True)
+    assert len(plug) == 6 and np.array_equal(geo["wind.force.x"], plug["wind.force.x"])  # one set of draws for both
+    assert "controller.plugins.l1.a_v" in t.columns and t["controller.plugins.l1.a_v"].between(2, 8).all()
+    # a gain no listed law reads is refused as having no effect
+    with pytest.raises(ConfigError, match="axes.l1.a_v: has no effect on any rollout: none of the sweep's controllers"):
+        sampling.load(_sweep(tmp_path, ["geometric"], body))
+
+
+def test_l1_removes_the_vertical_error_of_a_wrong_mass_estimate(l1):
+    """A 15 % low mass estimate leaves the geometric law (no integral) a steady altitude error
+    of about dm g / k_x,z; the L1 loop estimates the missing thrust along b3 and cancels it."""
+
+    spec = config.validate({"sim": {"controllers": ["geometric", REF], "horizon": 16.0, "trace_every": 0}, "controller": {"mass_estimate": 1.275},
+                            "wind": {"force": [0.0, 0.0, 0.0]}, "vehicle": {"com": [0.0, 0.0, 0.0]}})  # fmt: skip
+    cfg = spec.sim_config()
+    out = {}
+    for name in ("geometric", REF):
+        res = jax.jit(rollout, static_argnums=1)(config.to_params(spec, name), dataclasses.replace(cfg, controller=controllers.family_of(name)))
+        out[name] = (float(res.final_position_error), float(res.gamma_z))
+    dz = 0.225 * 9.81 / (3.3 + 1 / 0.3)
+    assert out["geometric"][0] == pytest.approx(dz, rel=0.01) and out[REF][0] < 0.01 * dz
+    assert out[REF][1] == pytest.approx(1.5 * 9.81, rel=2e-3)  # its estimate of the force the thrust must supply: the true m g
+
+
+def test_tune_differentiates_through_a_plugin_gain(l1):
+    """jax.grad of the loss with respect to an L1 gain matches central differences (with the
+    rotor clip's exact derivative; straight-through is 1e-4 off here)."""
+
+    spec = config.validate({"sim": {"controllers": [REF], "horizon": 1.0, "trace_every": 0, "dtype": "float64"}, "controller": {"mass_estimate": 1.3}})
+    p = config.stack([config.to_params(spec, REF)] * 2)
+    cfg = dataclasses.replace(spec.sim_config(), controller="l1_geometric", clip_grad="exact")  # rotors clip in the first steps
+    loss = tune.LossSpec()
+    theta = {"a_v": jnp.log(jnp.float64(5.0)), "cutoff_thrust": jnp.log(jnp.float64(35.0))}
+    g = jax.grad(tune.batch_loss)(theta, p, cfg, loss)
+    for k in theta:
+        h = 1e-4
+        f = lambda d: float(tune.batch_loss({**theta, k: theta[k] + d}, p, cfg, loss))  # noqa: E731
+        fd = (f(h) - f(-h)) / (2 * h)
+        assert float(g[k]) == pytest.approx(fd, rel=1e-6), k
+    assert tune.tunable(REF) == ("k_x", "k_v", "k_r", "k_w", "a_v", "cutoff_thrust")
+    assert tune.section_of("a_v", "l1_geometric") == "l1" and tune.section_of("k_x", "l1_geometric") == "geometric"
+
+
+def test_register_controller_refuses_a_clash_and_non_specs():
+    with pytest.raises(ConfigError, match="registered already"):
+        controllers.register_controller(controllers.LawSpec("pid", *[None] * 4, tables={}, variants={"x": controllers.Variant()}))
+    with pytest.raises(ConfigError, match="expected a qjax.LawSpec"):
+        controllers.register_controller(object())
+
+
+@pytest.fixture(scope="module")
+def installed(tmp_path_factory):
+    """``pip install`` of the example into a target folder: its entry point is what makes
+    ``l1_geometric`` known to a fresh qjax process."""
+    target, source = tmp_path_factory.mktemp("site"), tmp_path_factory.mktemp("src") / "pkg"
+    shutil.copytree(EXAMPLE, source, ignore=shutil.ignore_patterns("build", "*.egg-info", "__pycache__"))  # pip builds in the tree it is given
+    subprocess.run([sys.executable, "-m", "pip", "install", "-q", "--no-deps", "--target", str(target), str(source)],
+                   check=True, capture_output=True)  # fmt: skip
+    return {**os.environ, "PYTHONPATH": os.pathsep.join([str(target), str(ROOT)]), "QJAX_NO_CACHE": "1"}
+
+
+def _qjax(env, *args, cwd):
+    return subprocess.run([sys.executable, "-m", "qjax", *args], env=env, cwd=cwd, capture_output=True, text=True, timeout=900)
+
+
+def test_an_installed_law_runs_through_sweep_tune_and_worst_from_the_cli(installed, tmp_path):
+    body = '[axes."wind.force"]\ndist = "horizontal"\nmagnitude = { dist = "uniform", low = 0.0, high = 1.0 }\n[axes."vehicle.mass"]\ndist = "relative"\nspread = 0.1\n'
+    sw = _sweep(tmp_path, ["geometric", "l1_geometric"], body, n=8, horizon=2.0)
+    r = _qjax(installed, "sweep", str(sw), "--out", str(tmp_path / "sweep"), cwd=tmp_path)
+    assert r.returncode == 0, r.stderr[-2000:]
+    import pandas as pd
+
+    t = pd.read_parquet(tmp_path / "sweep" / "results.parquet")
+    assert sorted(t.controller.unique()) == ["geometric", "l1_geometric"] and len(t) == 16
+    assert "l1_geometric" in (tmp_path / "sweep" / "report.html").read_text()
+    tune_file = tmp_path / "t.toml"
+    tune_file.write_text(f'sweep = "{sw}"\ncontroller = "l1_geometric"\ngains = ["a_v", "k_x"]\nhorizon = 1.0\nn_train = 4\nn_val = 4\nsteps = 2\n'
+                         "eval_every = 1\ncheckpoint_every = 0\nholdout_n = 4\nholdout_horizon = 1.0\n")  # fmt: skip
+    r = _qjax(installed, "tune", str(tune_file), "--out", str(tmp_path / "tune"), cwd=tmp_path)
+    assert r.returncode == 0, r.stderr[-2000:]
+    assert "[l1]" in (tmp_path / "tune" / "tuned_gains.toml").read_text()
+    r = _qjax(installed, "worst", str(sw), "--out", str(tmp_path / "worst"), "--controller", "l1_geometric", "--budget", "64", "--starts", "1", cwd=tmp_path)
+    assert r.returncode == 0, r.stderr[-2000:]
+    assert json.loads((tmp_path / "worst" / "worst.json").read_text())["controller"] == "l1_geometric"
