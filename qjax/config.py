@@ -20,7 +20,7 @@ import jax.numpy as jnp
 import numpy as np
 from pydantic import AfterValidator, Field, ValidationError, create_model, model_validator
 
-from qjax import controllers
+from qjax import controllers, vehicles
 from qjax.errors import ConfigError, PrecisionError  # noqa: F401  (re-exported: qjax.config.ConfigError)
 from qjax.rollout import SimConfig, n_steps_for
 from qjax.schema import (  # noqa: F401  (re-exported: the value types of config tables)
@@ -82,15 +82,73 @@ def check_controllers(names) -> None:
 _Section = Section
 
 
+Spin = Literal[-1, 1]
+
+
 class VehicleSpec(_Section):
+    """The true vehicle (Table I by default). ``preset`` fills the table from a named airframe
+    (:mod:`qjax.vehicles`); keys given beside it override the preset's."""
+
+    preset: Literal[tuple(vehicles.PRESETS)] | None = None
     mass: Positive = 1.5  # kg
     inertia: PosVec3 | tuple[Vec3, Vec3, Vec3] = (0.025, 0.025, 0.025)  # kg m^2 about O_b
-    arm_length: Positive = 0.30  # m
-    thrust_coeff: Positive = 1.0  # b
-    drag_coeff: Positive = 1.0  # d
+    arm_length: Positive = 0.30  # m (a custom layout: its farthest rotor's distance, derived)
+    thrust_coeff: Positive = 1.0  # b, N/(rad/s)^2
+    drag_coeff: Positive = 1.0  # d, N m/(rad/s)^2
     com: Vec3 = (0.05, 0.0, 0.0)  # m, body frame
     max_rotor_speed_sq: PositiveOrInf = math.inf
     min_rotor_speed_sq: NonNegative = 0.0
+    layout: Literal["+", "x", "custom"] = "+"  # "+": the paper's; "custom": rotor_positions
+    rotor_positions: tuple[Vec2, Vec2, Vec2, Vec2] | None = None  # m, body x-y from O_b (layout = "custom")
+    rotor_spin: tuple[Spin, Spin, Spin, Spin] | None = None  # sign of each drag moment along z_b (default: -1, 1, -1, 1)
+    rotor_drag: NonNegative = 0.0  # k_d, N/(rad/s m/s): the H-force (RotorPy's model; 0: off)
+    induced_inflow: NonNegative = 0.0  # k_z, N/(rad/s m/s)
+    translational_lift: NonNegative = 0.0  # k_h, N/(m/s)^2
+    flapping: NonNegative = 0.0  # k_flap, N m/(rad/s m/s)
+    parasitic_drag: NonNegVec3 = (0.0, 0.0, 0.0)  # c_D, N/(m/s)^2, body axes, at the CoM
+
+    @model_validator(mode="before")
+    @classmethod
+    def _preset(cls, data):
+        if not isinstance(data, dict):
+            return data
+        given = set(data)
+        if isinstance(data.get("preset"), str) and data["preset"] in vehicles.PRESETS:
+            data = {**vehicles.PRESETS[data["preset"]], **data}
+        if data.get("layout") == "custom" and data.get("rotor_positions") is not None:
+            if "arm_length" in given:
+                raise ValueError("arm_length: a custom layout's arm length is its farthest rotor's distance (from rotor_positions); remove it")
+            try:
+                pos = np.asarray(data["rotor_positions"], float)
+                data = {**data, "arm_length": float(np.max(np.hypot(pos[:, 0], pos[:, 1])))}
+            except (TypeError, ValueError, IndexError):
+                pass  # the field's own validation names what is wrong
+        return data
+
+    @model_validator(mode="after")
+    def _layout(self):
+        if (self.layout == "custom") != (self.rotor_positions is not None):
+            raise ValueError('rotor_positions: needed with layout = "custom", and only then' if self.layout == "custom" else
+                             f'rotor_positions: given with layout = "{self.layout}"; set layout = "custom" to use them')
+        if self.layout == "custom":
+            r = np.hypot(*np.asarray(self.rotor_positions, float).T)
+            if r.min() <= 0:
+                raise ValueError("rotor_positions: a rotor at O_b has no moment arm")
+        return self
+
+    def geometry(self):
+        """``(arm_length, rotor_dir (4, 2), rotor_spin (4,))`` (:func:`qjax.vehicles.geometry`)."""
+        return vehicles.geometry(self.layout, self.arm_length, self.rotor_positions, self.rotor_spin)
+
+    @property
+    def aero(self) -> bool:
+        return any((self.rotor_drag, self.induced_inflow, self.translational_lift, self.flapping, *self.parasitic_drag))
+
+    @property
+    def rotors(self) -> str:
+        """``"plus"``: the paper's layout by its closed forms; ``"general"``: any other."""
+        plus = self.layout == "+" and (self.rotor_spin is None or tuple(self.rotor_spin) == vehicles.LAYOUTS["+"][1])
+        return "plus" if plus and not self.aero else "general"
 
     @model_validator(mode="after")
     def _rotor_window(self):
@@ -187,8 +245,6 @@ class WindSpec(_Section):
     def _needs_air(self):
         if self.model == "force" and (self.turbulence.on or self.gust.peak != 0 or any(self.air_velocity)):
             raise ValueError("model: turbulence, gusts and air_velocity act through drag: set model = \"air\" or \"auto\"")
-        if self.air and not any(self.drag_linear) and not any(self.drag_quadratic):
-            raise ValueError("drag_linear: the air model needs some drag (drag_linear or drag_quadratic > 0)")
         return self
 
 
@@ -252,6 +308,9 @@ class ControllerSpec(_Section):
     assumed_drag_coeff: Positive | None = None  # d
     assumed_arm_length: Positive | None = None  # l
     inertia_estimate: PosVec3 | None = None  # kg m^2, diagonal (default: the vehicle's diagonal)
+    # true: the gains tables' defaults rescaled from the paper's vehicle to this one, so that
+    # every loop keeps the paper's bandwidths (qjax.vehicles.scaled_gains); keys given in a table win
+    scale_gains: Annotated[bool, Field(strict=True)] = False
 
 
 class ReferenceSpec(_Section):
@@ -323,6 +382,33 @@ class RunSpec(_Section):
     actuator: ActuatorSpec = ActuatorSpec()
     sim: SimSpec = SimSpec()
 
+    @model_validator(mode="before")
+    @classmethod
+    def _scale_gains(cls, data):
+        ctrl = data.get("controller") if isinstance(data, dict) else None
+        if not (isinstance(ctrl, dict) and ctrl.get("scale_gains") is True):
+            return data
+        try:
+            v = VehicleSpec.model_validate(data.get("vehicle", {}))
+        except ValidationError:
+            return data  # the vehicle's own error is reported by its field
+        out = dict(data)
+        for table, gains in vehicles.scaled_gains(v.mass, np.diag(v.inertia_matrix())).items():
+            if isinstance(out.get(table, {}), dict):
+                out[table] = {**gains, **out.get(table, {})}
+        return out
+
+    @model_validator(mode="after")
+    def _airframe(self):
+        w = self.wind
+        if w.air and not any(w.drag_linear) and not any(w.drag_quadratic) and not self.vehicle.aero:
+            raise ValueError("wind.drag_linear: the air model needs some drag (wind.drag_linear or drag_quadratic > 0, or the vehicle's rotor aerodynamics)")
+        if self.vehicle.rotors == "general" and (self.sim.plant != "physical" or self.sim.allocation != "exact"):
+            key = "sim.plant" if self.sim.plant != "physical" else "sim.allocation"
+            raise ValueError(f'{key}: "paper" is the paper\'s "+" model; this vehicle (layout "{self.vehicle.layout}", rotor aerodynamics '
+                             f'{"on" if self.vehicle.aero else "off"}) needs "{"physical" if key == "sim.plant" else "exact"}"')
+        return self
+
     @model_validator(mode="after")
     def _events(self):
         h = self.sim.horizon
@@ -360,6 +446,8 @@ class RunSpec(_Section):
             "rotor_fault": self.actuator.fault,
             "max_delay": self.actuator.delay_steps,
             "max_measurement_delay": self.sensors.delay_steps,
+            "rotors": self.vehicle.rotors,
+            "rotor_aero": self.vehicle.aero,
         }
 
     def sim_config(self, trace_every: int | None = None, **features) -> SimConfig:
@@ -633,7 +721,7 @@ def to_params(spec: RunSpec, controller: str = "adaptive") -> Params:
     noise_std, bias, walk = spec.sensors.arrays()
     typed, plugins = _tables(spec, a)
     return Params(
-        vehicle=_leaves(Vehicle, v, a, inertia=v.inertia_matrix()),
+        vehicle=_leaves(Vehicle, v, a, inertia=v.inertia_matrix(), arm_length=v.geometry()[0], rotor_dir=v.geometry()[1], rotor_spin=v.geometry()[2]),
         wind=_leaves(Wind, w, a, turbulence=_leaves(Turbulence, w.turbulence, a, sigma=sig, length=length), gust=_leaves(Gust, w.gust, a)),
         controller=_leaves(
             Controller, c, a, adapt_z=az, adapt_xy=axy, adapt_com=acom,

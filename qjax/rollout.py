@@ -56,6 +56,8 @@ class SimConfig:
     turbulence: bool = False  # Dryden turbulence in the air velocity
     gust: bool = False  # "1 - cos" gust in the air velocity
     payload: str = "none"  # "none" | "attach" | "release"
+    rotors: str = "plus"  # "plus": the closed forms of the paper's "+" layout; "general": any four rotors (Vehicle.rotor_dir, rotor_spin)
+    rotor_aero: bool = False  # rotor aerodynamics (H-force, induced inflow, translational lift, flapping, parasitic drag); needs rotors = "general"
     clip_grad: str = "straight_through"  # the rotor clip's derivative: "straight_through" (identity) or "exact" (0 while clipped)
     payload_velocity: str = "rest"  # an attached payload's velocity before the capture: "rest" | "vehicle"
     sensors: bool = False  # noisy, biased, possibly held measurements
@@ -115,6 +117,7 @@ class Model(NamedTuple):
     key_sensors: Any = None
     air: scenarios.AirModel | None = None
     effectiveness: tuple | None = None  # 4 scalars
+    mixer: tuple | None = None  # 16 scalars: the allocation's B_0^-1 for the general geometry (SimConfig.rotors)
     sensors: tuple | None = None  # (noise std, bias walk * sqrt(T)): 12 scalars each
 
 
@@ -188,8 +191,12 @@ def _scalars(a) -> tuple:
 
 def model(p: Params, cfg: SimConfig | None = None) -> Model:
     cfg = cfg or SimConfig()
-    md = Model(plant.body(p.vehicle), plant.disturbance(p.wind), controllers.family(cfg.controller).law(p.controller))
+    body = lambda v: plant.body(v, cfg.rotors, cfg.rotor_aero)  # noqa: E731
+    md = Model(body(p.vehicle), plant.disturbance(p.wind), controllers.family(cfg.controller).law(p.controller))
     flat = _scalars
+    if cfg.rotors == "general":
+        c = p.controller  # the allocation assumes the controller's b, d and l on the vehicle's layout
+        md = md._replace(mixer=flat(allocation.mixer_inverse(p.vehicle.rotor_dir, p.vehicle.rotor_spin, c.thrust_coeff, c.drag_coeff, c.arm_length)))
     if cfg.air:
         md = md._replace(dist=md.dist._replace(drag_linear=V3.of(p.wind.drag_linear), drag_quadratic=V3.of(p.wind.drag_quadratic) if cfg.quadratic_drag else None),
                          air=scenarios.air_model(p))  # fmt: skip
@@ -197,7 +204,7 @@ def model(p: Params, cfg: SimConfig | None = None) -> Model:
         md = md._replace(effectiveness=flat(p.actuator.effectiveness))
     if cfg.payload != "none":
         with_p = scenarios.with_payload(p.vehicle, p.payload)
-        before, after = (md.body, plant.body(with_p)) if cfg.payload == "attach" else (plant.body(with_p), md.body)
+        before, after = (md.body, body(with_p)) if cfg.payload == "attach" else (body(with_p), md.body)
         md = md._replace(body=before, body_after=after)
         if cfg.payload == "attach" and cfg.payload_velocity == "rest":
             md = md._replace(attach_jump=flat(scenarios.attach_jump(p.vehicle, p.payload)))
@@ -407,6 +414,15 @@ def _metrics(cfg: SimConfig, m: Metrics, k, t, e, yaw_err, rot, u, u_cmd, clippe
     return metrics
 
 
+def _allocate(cfg: SimConfig, p: Params, md: Model, cmd, est):
+    """Rotor commands ``w^2`` for the law's wrench about its CoM estimate, with the rotor
+    constants the controller assumes."""
+    if cfg.rotors == "general":
+        return allocation.allocate_general(md.mixer, cmd.z, cmd.k, cmd.m, cmd.n, est.com_x, est.com_y)
+    c = p.controller
+    return allocation.allocate(cfg.allocation, cmd.z, cmd.k, cmd.m, cmd.n, est.com_x, est.com_y, c.thrust_coeff, c.drag_coeff, c.arm_length)
+
+
 def step(cfg: SimConfig, p: Params, md: Model, carry: Carry):
     """One control period. Returns ``(next carry, trace sample of the current state)``."""
     ps, bd = carry.plant, md.body
@@ -421,8 +437,7 @@ def step(cfg: SimConfig, p: Params, md: Model, carry: Carry):
     ref_at = lambda s: reference.evaluate(cfg.reference, p.reference, s, cfg.yaw_mode)  # noqa: E731
     cmd, ctrl_next = law_mod.control(carry.ctrl, lw, ref, meas, cfg.dt, ref_at, t)
     est = law_mod.estimates(carry.ctrl, lw)
-    c = p.controller  # the rotor constants the allocation assumes
-    u_cmd = allocation.allocate(cfg.allocation, cmd.z, cmd.k, cmd.m, cmd.n, est.com_x, est.com_y, c.thrust_coeff, c.drag_coeff, c.arm_length)
+    u_cmd = _allocate(cfg, p, md, cmd, est)
     u, u_act, clipped, ex = _actuate(cfg, p, md, ex, t, u_cmd, bd)
     ps, bd, dist, ex = _surroundings(cfg, p, md, ex, t, carry.k, ps, bd)
     ps_next, comp = plant.rk4_step(ps, u_act, bd, dist, cfg.plant, cfg.dt, cfg.substeps, carry.position_comp)

@@ -10,7 +10,7 @@ import sys
 
 ROOT = pathlib.Path(__file__).resolve().parent.parent / "qjax"
 # each layer may import only from the layers before it (qjax.errors, qjax.version, qjax.xla and qjax.schema: anyone)
-LAYERS = ["qjax.sim", "qjax.controllers", "qjax.rollout", "qjax.numpy_twin", "qjax.config", "qjax.study", "qjax.tune", "qjax.bench", "qjax.cli"]
+LAYERS = ["qjax.sim", "qjax.controllers", "qjax.rollout", "qjax.numpy_twin", "qjax.vehicles", "qjax.config", "qjax.study", "qjax.tune", "qjax.bench", "qjax.cli"]
 ANYONE = ("qjax.errors", "qjax.version", "qjax.xla", "qjax.schema")
 # functions longer than MAX_LINES, each with the reason it stays one function
 LONG = {}

@@ -32,7 +32,8 @@ def test_paper_case_is_bit_identical_with_every_scenario_off(dtype):
     gold = json.load(open(os.path.join(HERE, "data", "paper_golden.json")))[dtype]
     spec = config.load(PAPER, ["sim.horizon=3.0", f"sim.dtype='{dtype}'", "sim.trace_every=0"])
     feats = spec.features()
-    assert not any(v for k, v in feats.items() if k not in ("sensor_period", "sensor_draws", "payload", "payload_velocity")) and feats["payload"] == "none"
+    assert not any(v for k, v in feats.items() if k not in ("sensor_period", "sensor_draws", "payload", "payload_velocity", "rotors")) and feats["payload"] == "none"
+    assert feats["rotors"] == "plus" and not feats["rotor_aero"]  # the "+" closed forms
     assert not any(feats["sensor_draws"])
     cfg = spec.sim_config()
     res = jax.device_get(rollout_batch(config.stack([config.to_params(spec, c) for c in spec.sim.controllers]), cfg))

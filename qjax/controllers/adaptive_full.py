@@ -152,8 +152,8 @@ def euler_body_rates(att, d_eta: V3) -> V3:
 class FullGainsTable(GainTable):
     """adaptive_full's mass adaptation (it reads the Table II gains of ``[gains]`` too)."""
 
-    k_mass_z: Positive = gain(100.0, "m^2/(kg s^3)", doc="vertical mass adaptation")
-    k_mass_xy: Positive = gain(5.0, "m^2/(kg s^3)", doc="horizontal (0.5 diverged at 2 m/s on the circle: the adaptation outran the attitude loop)")
+    k_mass_z: Positive = gain(100.0, "m^2/(kg s^2)", doc="vertical mass adaptation")
+    k_mass_xy: Positive = gain(5.0, "m^2/(kg s^2)", doc="horizontal (0.5 diverged at 2 m/s on the circle: the adaptation outran the attitude loop)")
 
 
 LAW = LawSpec(

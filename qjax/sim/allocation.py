@@ -63,3 +63,22 @@ def allocate(kind: str, zc, kc, mc, nc, rx, ry, b, d, l):  # noqa: E741
     d24 = (kc / b + ry * s24) / l  # u2 - u4
     d31 = (mc / b - rx * s13) / l  # u3 - u1
     return (0.5 * (s13 - d31), 0.5 * (s24 + d24), 0.5 * (s13 + d31), 0.5 * (s24 - d24))
+
+
+def mixer_inverse(rotor_dir, rotor_spin, b, d, l):  # noqa: E741
+    """``B_0^-1`` (4, 4) of four rotors at ``l * rotor_dir`` (body x-y, from O_b) with drag-moment
+    signs ``rotor_spin``: ``B_0`` has rows ``Z = b sum u``, ``K = b sum y_i u_i``,
+    ``M = -b sum x_i u_i``, ``N = d sum spin_i u_i`` (moments about O_b). Built once per rollout."""
+    x, y = rotor_dir[:, 0] * l, rotor_dir[:, 1] * l
+    ones = jnp.ones_like(x)
+    b0 = jnp.stack([b * ones, b * y, -b * x, d * rotor_spin])
+    return jnp.linalg.inv(b0)
+
+
+def allocate_general(mixer: tuple, zc, kc, mc, nc, rx, ry):
+    """u = B(r)^-1 [Z, K, M, N] for the general geometry: moments about a CoM at ``r`` are those
+    about O_b less ``r x Z e_z``, so ``B(r) = T(r) B_0`` with ``T(r)^-1 [Z, K, M, N] =
+    [Z, K + r_y Z, M - r_x Z, N]`` (the ``exact`` rule of the "+" closed form, for any layout).
+    ``mixer``: the 16 entries of :func:`mixer_inverse`, row-major."""
+    v = (zc, kc + ry * zc, mc - rx * zc, nc)
+    return tuple(sum(mixer[4 * i + j] * v[j] for j in range(4)) for i in range(4))

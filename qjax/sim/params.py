@@ -24,6 +24,16 @@ class Vehicle:
     com: jnp.ndarray  # (3,) m, r_C: centre of mass in the body frame, from O_b
     max_rotor_speed_sq: jnp.ndarray  # () rad^2/s^2, upper clip of w^2 (inf: none)
     min_rotor_speed_sq: jnp.ndarray  # () rad^2/s^2, lower clip of w^2 (0: none)
+    # the rotors (SimConfig.rotors = "general"; the "+" closed form reads only arm_length)
+    rotor_dir: jnp.ndarray  # (4, 2) hub positions in the body x-y plane from O_b, divided by arm_length
+    rotor_spin: jnp.ndarray  # (4,) +1: the rotor's drag moment is along +z_b, -1: along -z_b
+    # rotor aerodynamics as RotorPy models them (SimConfig.rotor_aero), w = sqrt(u) in rad/s and
+    # v_i the air-relative velocity of hub i in body axes
+    rotor_drag: jnp.ndarray  # () k_d, N/(rad/s m/s): H-force -w k_d (v_ix, v_iy)
+    induced_inflow: jnp.ndarray  # () k_z, N/(rad/s m/s): -w k_z v_iz along z_b
+    translational_lift: jnp.ndarray  # () k_h, N/(m/s)^2: k_h (v_ix^2 + v_iy^2) along z_b
+    flapping: jnp.ndarray  # () k_flap, N m/(rad/s m/s): moment -k_flap w (v_i x e_z)
+    parasitic_drag: jnp.ndarray  # (3,) c_D, N/(m/s)^2: -|v_C| c_D * v_C at the CoM, body axes
 
 
 @pytree

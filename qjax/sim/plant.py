@@ -60,6 +60,8 @@ class Body(NamedTuple):
     d: Any
     l: Any  # noqa: E741
     u_max: Any
+    rotors: tuple | None = None  # ((x_i), (y_i), (spin_i)) of the four rotors, m (SimConfig.rotors = "general")
+    aero: tuple | None = None  # (k_d, k_z, k_h, k_flap, c_D (V3)) (SimConfig.rotor_aero)
 
 
 class Disturbance(NamedTuple):
@@ -70,10 +72,20 @@ class Disturbance(NamedTuple):
     drag_quadratic: V3 | None = None  # body-axis K_quad
 
 
-def body(vehicle: Vehicle) -> Body:
+def body(vehicle: Vehicle, rotors: str = "plus", aero: bool = False) -> Body:
     m, r = vehicle.mass, vehicle.com
     i_c = vehicle.inertia - m * (jnp.dot(r, r) * jnp.eye(3, dtype=r.dtype) - jnp.outer(r, r))
+    geometry = None
+    if rotors == "general":
+        pos = vehicle.rotor_dir * vehicle.arm_length
+        geometry = (tuple(pos[i, 0] for i in range(4)), tuple(pos[i, 1] for i in range(4)), tuple(vehicle.rotor_spin[i] for i in range(4)))
+    coeffs = None
+    if aero:
+        v = vehicle
+        coeffs = (v.rotor_drag, v.induced_inflow, v.translational_lift, v.flapping, V3.of(v.parasitic_drag))
     return Body(
+        rotors=geometry,
+        aero=coeffs,
         mass=m,
         inertia=M3.of(vehicle.inertia),
         inertia_com_inv=M3.of(jnp.linalg.inv(i_c)),
@@ -100,12 +112,21 @@ def mass_matrix(vehicle: Vehicle):
 def wrench(state: PlantState, u, bd: Body, dist: Disturbance, model: str, rot: M3 | None = None):
     """External force and moment about O_b in body axes, ``(V3, V3)``; ``u = (u1..u4) = w^2``."""
     rot = quat_to_rot(state.quat) if rot is None else rot
+    gravity_f = rot.r2 * (-bd.mass * GRAVITY)  # R^T (-m g e_z): the third row of R
+    airspeed = state.velocity if dist.air is None else state.velocity - rot.tmul(dist.air)  # of O_b, body axes
+    if bd.rotors is not None:
+        if model != "physical":
+            raise ValueError("sim.plant: the general rotor geometry has only the physical model")
+        f_r, m_r = rotor_wrench(u, state.omega, airspeed, bd)
+        force, moment = f_r + gravity_f - rot.tmul(dist.force), m_r + bd.com.cross(gravity_f)
+        if dist.air is not None:
+            force = force + drag_force(airspeed, dist.drag_linear, dist.drag_quadratic)
+        return force, moment - rot.tmul(dist.moment)
     u1, u2, u3, u4 = u
     zero = jnp.zeros_like(bd.mass)
-    gravity_f = rot.r2 * (-bd.mass * GRAVITY)  # R^T (-m g e_z): the third row of R
     force = V3(zero, zero, bd.b * (u1 + u2 + u3 + u4)) + gravity_f - rot.tmul(dist.force)
     if dist.air is not None:  # drag on the air-relative velocity of O_b (see qjax.sim.scenarios)
-        force = force + drag_force(state.velocity - rot.tmul(dist.air), dist.drag_linear, dist.drag_quadratic)
+        force = force + drag_force(airspeed, dist.drag_linear, dist.drag_quadratic)
     yaw = bd.d * (u2 + u4 - u1 - u3)
     if model == "physical":
         bl = bd.b * bd.l
@@ -120,6 +141,40 @@ def wrench(state: PlantState, u, bd: Body, dist: Disturbance, model: str, rot: M
     else:
         raise ValueError(f"sim.plant: unknown model {model!r}; allowed: {', '.join(MODELS)}")
     return force, moment - rot.tmul(dist.moment)
+
+
+def _speed(u):
+    """``w = sqrt(u)`` with a finite derivative at a stopped rotor (where the aerodynamic terms,
+    linear in w, vanish)."""
+    on = u > 0
+    return jnp.where(on, jnp.sqrt(jnp.where(on, u, 1.0)), 0.0)
+
+
+def rotor_wrench(u, omega: V3, airspeed: V3, bd: Body) -> tuple[V3, V3]:
+    """Force and moment about O_b (body axes) of four rotors at ``bd.rotors`` with commands
+    ``u = w^2``: thrust ``b u`` along z_b, drag moments ``spin d u``, and with ``bd.aero`` RotorPy's
+    rotor aerodynamics on each hub's air-relative velocity ``v_i = airspeed + omega x p_i``
+    (H-force, induced inflow, translational lift, flapping moment) and the parasitic drag at the CoM."""
+    xs, ys, spins = bd.rotors
+    zero = jnp.zeros_like(bd.mass)
+    force, moment = V3(zero, zero, zero), V3(zero, zero, zero)
+    for x, y, s, ui in zip(xs, ys, spins, u):
+        fz, fx, fy, mflap = bd.b * ui, zero, zero, V3(zero, zero, zero)
+        if bd.aero is not None:
+            k_d, k_z, k_h, k_flap, _ = bd.aero
+            v = airspeed + omega.cross(V3(x, y, zero))
+            w = _speed(ui)
+            fx, fy, fz = -w * k_d * v.x, -w * k_d * v.y, fz + k_h * (v.x * v.x + v.y * v.y) - w * k_z * v.z
+            mflap = V3(v.y, -v.x, zero) * (-k_flap * w)  # -k_flap w (v x e_z)
+        force = force + V3(fx, fy, fz)
+        moment = moment + V3(y * fz, -x * fz, x * fy - y * fx + s * bd.d * ui) + mflap
+    if bd.aero is not None:
+        c_d = bd.aero[4]
+        v_c = airspeed + omega.cross(bd.com)
+        speed = jnp.sqrt(v_c.dot(v_c))
+        drag = V3(c_d.x * v_c.x, c_d.y * v_c.y, c_d.z * v_c.z) * -speed
+        force, moment = force + drag, moment + bd.com.cross(drag)
+    return force, moment
 
 
 def rigid_body_derivative(state: PlantState, force: V3, moment: V3, bd: Body, rot: M3 | None = None):

@@ -71,13 +71,15 @@ from qjax.study.distributions import (  # noqa: F401
     redraw_value,
 )
 
-FROZEN = {"controller.adapt_z", "controller.adapt_xy", "controller.adapt_com", "noise.seed", "noise.sample",
+FROZEN = {"controller.adapt_z", "controller.adapt_xy", "controller.adapt_com", "noise.seed", "noise.sample", "vehicle.rotor_spin",
           "controller.geometric.lee_frame"}  # set by the sweep, or a choice of the config (geometric.desired_frame)
 # a swept path under one of these prefixes compiles its scenario in (see qjax.sim.scenarios)
 FEATURE_OF = {
     "wind.air_velocity": "air", "wind.drag_": "air", "wind.step_": "air", "wind.turbulence.": "turbulence",
     "wind.gust.": "gust", "sensors.": "sensors", "actuator.tau_m": "motor_lag", "actuator.effectiveness": "rotor_fault",
     "actuator.fault_time": "rotor_fault", "actuator.delay_steps": "max_delay", "sensors.delay_steps": "max_measurement_delay",
+    "vehicle.rotor_dir": "rotors", "vehicle.rotor_drag": "rotor_aero", "vehicle.induced_inflow": "rotor_aero",
+    "vehicle.translational_lift": "rotor_aero", "vehicle.flapping": "rotor_aero", "vehicle.parasitic_drag": "rotor_aero",
 }  # fmt: skip
 
 
@@ -259,6 +261,9 @@ class Sweep:
             if feat in ("max_delay", "max_measurement_delay"):
                 lo, hi = constraints.support(dist, shape, get_path(self.base_params, path))
                 feats[feat] = max(feats[feat], int(math.ceil(float(np.max(hi)))))
+            elif feat in ("rotors", "rotor_aero"):  # the general rotor model (which the aerodynamics need)
+                feats["rotors"] = "general"
+                feats["rotor_aero"] = feats["rotor_aero"] or feat == "rotor_aero"
             elif feat is not None:
                 feats[feat] = True
             if feat in ("turbulence", "gust"):
