@@ -10,6 +10,7 @@ nav:
   - Conventions: conventions.md
   - Controllers: controllers.md
   - Bring your own controller: byo-controller.md
+  - Airframes: airframes.md
   - Scenarios: scenarios.md
   - Scaling out: scaling.md
   - Performance: performance.md

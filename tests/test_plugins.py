@@ -146,3 +146,7 @@ def test_an_installed_law_runs_through_sweep_tune_and_worst_from_the_cli(install
     r = _qjax(installed, "worst", str(sw), "--out", str(tmp_path / "worst"), "--controller", "l1_geometric", "--budget", "64", "--starts", "1", cwd=tmp_path)
     assert r.returncode == 0, r.stderr[-2000:]
     assert json.loads((tmp_path / "worst" / "worst.json").read_text())["controller"] == "l1_geometric"
+    # the example's own sweep and tune files (docs/byo-controller.md) load once it is installed
+    check = f"from qjax import tune; from qjax.study import sampling; sampling.load({str(EXAMPLE / 'l1_vs_geometric.toml')!r}); tune.load({str(EXAMPLE / 'tune.toml')!r})"
+    r = subprocess.run([sys.executable, "-c", check], env=installed, capture_output=True, text=True, timeout=300)
+    assert r.returncode == 0, r.stderr[-2000:]
