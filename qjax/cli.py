@@ -236,6 +236,24 @@ def _report(args) -> int:
     return 0
 
 
+def _controllers(args) -> int:
+    """Every controller name known here (built-in, registered, installed), and its law's gains."""
+    from qjax import controllers
+
+    names = controllers.names() if args.name is None else (args.name,)
+    for name in names:
+        law, variant = controllers.registry().lookup(name)
+        print(f"{name}: family {law.family}, switches {variant.switches}; needs {', '.join(law.needs) or 'nothing'} of the vehicle estimate; {law.doc}")
+        if args.name is None:
+            continue
+        tunable = set(law.tunable(variant))
+        for gain, table in law.gain_sections().items():
+            info = next(g for g in controllers.registry().table_schema(table).describe() if g["name"] == gain)
+            bounds = ", ".join(f"{k} {v:g}" for k, v in info["bounds"].items()) or "-"
+            print(f"  [{table}] {gain} = {info['default']!r} {info['unit']} ({bounds}){' tunable' if gain in tunable else ''}")
+    return 0
+
+
 def _plan(args) -> int:
     from qjax.study import stats
 
@@ -457,6 +475,13 @@ def _parser_stress(sub) -> None:
     st.add_argument("--threshold", type=float, nargs="+", default=[0.5, 0.95], help="convergence rates to locate (default 0.5 0.95)")
 
 
+def _parser_controllers(sub) -> None:
+    c = _command(sub, "controllers", "the controller names known here and their gains",
+                 "List every controller name (built-in, registered, installed by entry point); with a name, its gains: "
+                 "table, default, unit, bounds and whether qjax tune changes it by default.", _controllers)  # fmt: skip
+    c.add_argument("name", nargs="?", help="one controller (also \"package.module:NAME\")")
+
+
 def _parser_bench(sub) -> None:
     b = _command(sub, "bench", "closed-loop env-steps/s vs N, dtype and devices, and vs the NumPy twin",
                  "Closed-loop throughput (env-steps/s) by batch size, dtype and device count, and the ratios to "
@@ -479,7 +504,7 @@ def build_parser() -> argparse.ArgumentParser:
     ap = argparse.ArgumentParser(prog="qjax", description="Robustness studies of adaptive quadrotor controllers in JAX.")
     ap.add_argument("--version", action="version", version=f"qjax {qjax.__version__}")
     sub = ap.add_subparsers(dest="command", required=True)
-    for add in (_parser_run, _parser_sweep, _parser_replay, _parser_tune, _parser_report, _parser_plan, _parser_worst, _parser_stress, _parser_bench):
+    for add in (_parser_run, _parser_sweep, _parser_replay, _parser_tune, _parser_report, _parser_plan, _parser_worst, _parser_stress, _parser_controllers, _parser_bench):
         add(sub)
     return ap
 

@@ -137,6 +137,10 @@ def test_an_installed_law_runs_through_sweep_tune_and_worst_from_the_cli(install
     t = pd.read_parquet(tmp_path / "sweep" / "results.parquet")
     assert sorted(t.controller.unique()) == ["geometric", "l1_geometric"] and len(t) == 16
     assert "l1_geometric" in (tmp_path / "sweep" / "report.html").read_text()
+    r = _qjax(installed, "replay", str(tmp_path / "sweep"), "--sample", "1", "--controller", "l1_geometric", cwd=tmp_path)
+    assert r.returncode == 0 and "l1_geometric" in r.stdout + r.stderr, r.stderr[-2000:]
+    r = _qjax(installed, "controllers", "l1_geometric", cwd=tmp_path)
+    assert r.returncode == 0 and "[l1] a_v = 5.0 1/s (gt 0) tunable" in r.stdout and "[geometric] k_x" in r.stdout, r.stdout
     tune_file = tmp_path / "t.toml"
     tune_file.write_text(f'sweep = "{sw}"\ncontroller = "l1_geometric"\ngains = ["a_v", "k_x"]\nhorizon = 1.0\nn_train = 4\nn_val = 4\nsteps = 2\n'
                          "eval_every = 1\ncheckpoint_every = 0\nholdout_n = 4\nholdout_horizon = 1.0\n")  # fmt: skip
