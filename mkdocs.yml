@@ -11,6 +11,7 @@ nav:
   - Controllers: controllers.md
   - Bring your own controller: byo-controller.md
   - Airframes: airframes.md
+  - Requirements: requirements.md
   - Scenarios: scenarios.md
   - Scaling out: scaling.md
   - Performance: performance.md

@@ -159,7 +159,7 @@ def _print_convergence(res, sw) -> None:
     if not len(table) or "converged" not in table:
         return
     tol = sw.run.sim.settle_tol
-    print(f"converged = {sweep.criterion_text(sw.spec.criterion, tol, sw.run.sim.final_window)}:")
+    print(f"converged = {sweep.criterion_text(sw.spec.criterion, tol, sw.run.sim.final_window, sw.formula_of_criterion())}:")
     for ctrl in res.manifest["controllers"]:
         df = table[table.controller == ctrl]
         ran = df[df.status != "rejected"]
@@ -325,7 +325,8 @@ def _bench(args) -> int:
 def _worst(args) -> int:
     from qjax.study import worst
 
-    r = worst.run(args.sweep, args.out, args.metric, args.budget, args.controller, starts=args.starts, log=_note)
+    metric = f"requirement:{args.requirement}" if args.requirement else args.metric
+    r = worst.run(args.sweep, args.out, metric, args.budget, args.controller, starts=args.starts, log=_note)
     out = Path(args.out)
     if (out / "results.parquet").is_file() and (out / "manifest.json").is_file():  # a sweep folder: its report gets the section
         from qjax.study import report
@@ -459,6 +460,7 @@ def _parser_worst(sub) -> None:
     w.add_argument("--budget", type=int, default=1024, help="rollouts to spend (a gradient counts at its measured cost; default 1024)")
     w.add_argument("--controller", help="controller of the sweep to attack (default: its first)")
     w.add_argument("--starts", type=int, default=4, help="gradient ascents from the worst Monte-Carlo draws (default 4)")
+    w.add_argument("--requirement", metavar="NAME", help="instead of --metric: falsify this [[requirement]] (minimise its robustness)")
 
 
 def _parser_stress(sub) -> None:

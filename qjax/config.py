@@ -339,6 +339,23 @@ class InitialSpec(_Section):
     omega: Vec3 = (0.0, 0.0, 0.0)  # body
 
 
+class RequirementSpec(_Section):
+    """A ``[[requirement]]``: a name and an STL formula over the rollout's signals
+    (:mod:`qjax.sim.stl`); ``temperature`` is the smooth robustness's beta (1 / the atoms' unit)."""
+
+    name: Annotated[str, Field(strict=True, pattern=r"^[A-Za-z_][A-Za-z0-9_]*$", max_length=64)]
+    formula: Annotated[str, Field(strict=True, min_length=1, max_length=2000)]
+    temperature: Positive = 10.0
+
+    def tree(self) -> tuple:
+        from qjax.sim import stl
+
+        try:
+            return stl.parse(self.formula, stl.SIGNALS)
+        except stl.FormulaError as e:
+            raise ValueError(f"formula: {e}") from None
+
+
 class SimSpec(_Section):
     dt: Positive = 1e-3  # s
     horizon: Positive = 60.0  # s
@@ -381,6 +398,27 @@ class RunSpec(_Section):
     sensors: SensorSpec = SensorSpec()
     actuator: ActuatorSpec = ActuatorSpec()
     sim: SimSpec = SimSpec()
+    requirement: tuple[RequirementSpec, ...] = ()
+
+    @model_validator(mode="after")
+    def _requirements(self):
+        from qjax.sim import stl
+
+        n = n_steps_for(self.sim.horizon, self.sim.dt)
+        seen = set()
+        for i, r in enumerate(self.requirement):
+            if r.name in seen:
+                raise ValueError(f"requirement.{i}.name: {r.name!r} is given twice")
+            seen.add(r.name)
+            try:
+                stl.windows(r.tree(), self.sim.dt, n)
+            except ValueError as e:  # a FormulaError, from parsing or from the windows
+                raise ValueError(f"requirement.{r.name}.formula: {str(e).removeprefix('formula: ')}") from None
+        return self
+
+    def requirements(self) -> tuple:
+        """``SimConfig.requirements``: ``((name, formula tree, beta), ...)``."""
+        return tuple((r.name, r.tree(), r.temperature) for r in self.requirement)
 
     @model_validator(mode="before")
     @classmethod
@@ -464,6 +502,7 @@ class RunSpec(_Section):
             settle_tol=s.settle_tol,
             diverge_position=s.diverge_position,
             window_steps=int(round(s.final_window / s.dt)),
+            requirements=self.requirements(),
             **{**self.features(), **features},
         )
 
@@ -645,12 +684,15 @@ def merge(raw: dict, other: dict) -> dict:
     return raw
 
 
-def load(path: str | Path, overrides: list[str] | tuple[str, ...] = (), files: list | tuple = ()) -> RunSpec:
+def load(path: str | Path, overrides: list[str] | tuple[str, ...] = (), files: list | tuple = (), requirements: list | tuple = ()) -> RunSpec:
     """Read, override and validate a run config: override ``files`` (TOML, e.g. the
-    ``tuned_gains.toml`` of ``qjax tune``) are merged first, then ``KEY=VALUE`` overrides."""
+    ``tuned_gains.toml`` of ``qjax tune``) are merged first, then ``KEY=VALUE`` overrides;
+    ``requirements`` (tables) are added to the config's ``[[requirement]]`` list."""
     raw = read_toml(path)
     for f in files:
         merge(raw, read_toml(f))
+    if requirements:
+        raw["requirement"] = [*raw.get("requirement", []), *requirements]
     for text in overrides:
         set_path(raw, *parse_override(text))
     return validate(raw, str(path))

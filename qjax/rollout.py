@@ -19,7 +19,7 @@ import numpy as np
 
 from qjax import controllers, xla
 from qjax.controllers.common import Measured
-from qjax.sim import allocation, plant, reference, scenarios
+from qjax.sim import allocation, plant, reference, scenarios, stl
 from qjax.sim.params import Params
 from qjax.sim.plant import PlantState
 from qjax.sim.pytrees import pytree
@@ -71,6 +71,7 @@ class SimConfig:
     max_measurement_delay: int = 0  # length of the measurement delay line (0: the controller reads the current measurement)
     window_steps: int = 0  # final window of the window metrics (0: none)
     soft_tilt: float = 0.0  # > 0: keep a log-sum-exp of beta (1 - cos tilt) with this beta (qjax worst)
+    requirements: tuple = ()  # ((name, formula tree, beta), ...): STL robustness at t = 0, streamed (qjax.sim.stl)
 
     @property
     def horizon(self) -> float:
@@ -130,6 +131,7 @@ class Extra(NamedTuple):
     motor: Any = None  # 4 rotor w^2 of the motors
     delay: Any = None  # max_delay 4-tuples of commands in flight, newest first
     measurement_delay: Any = None  # max_measurement_delay 12-tuples of measurements in flight, newest first
+    monitor: Any = None  # per requirement, a tuple of stl.Acc (one per temporal operator read at t = 0)
     # the normals of the current step, drawn one step ahead (see _draw_ahead)
     noise_turbulence: Any = None
     noise_sensors: Any = None
@@ -163,6 +165,7 @@ class Trace(NamedTuple):
     mass: jnp.ndarray  # () kg, the law's mass estimate (NaN: none)
     position_error: jnp.ndarray  # () m
     yaw_error: jnp.ndarray  # () rad
+    signals: dict | None = None  # the requirements' signals (SimConfig.requirements), by name
 
 
 class Result(NamedTuple):
@@ -181,6 +184,7 @@ class Result(NamedTuple):
     trace: Trace | None
     event_time: jnp.ndarray | None = None  # () s, the last scenario event (0: none)
     window_p95: jnp.ndarray | None = None  # () m, p95 of |e_p| over the final window (sampled)
+    requirements: tuple | None = None  # per requirement (exact, smooth) robustness at t = 0
 
 
 def _scalars(a) -> tuple:
@@ -239,6 +243,8 @@ def initial_carry(p: Params, cfg: SimConfig | None = None, md: Model | None = No
         extra = extra._replace(motor=(hover,) * 4)
     if cfg.max_delay > 0:
         extra = extra._replace(delay=((hover,) * 4,) * cfg.max_delay)
+    if cfg.requirements:
+        extra = extra._replace(monitor=tuple(tuple(stl.initial(w, z) for w in wins) for wins in _windows(cfg)))
     if cfg.max_measurement_delay > 0:  # before the first measurement arrives: the initial state's
         rot = quat_to_rot(q)
         att0 = attitude(rot)
@@ -423,6 +429,69 @@ def _allocate(cfg: SimConfig, p: Params, md: Model, cmd, est):
     return allocation.allocate(cfg.allocation, cmd.z, cmd.k, cmd.m, cmd.n, est.com_x, est.com_y, c.thrust_coeff, c.drag_coeff, c.arm_length)
 
 
+# ----------------------------------------------------------------------------- requirements (qjax.sim.stl)
+
+
+def _windows(cfg: SimConfig) -> list:
+    return [stl.windows(tree, cfg.dt, cfg.n_steps) for _, tree, _ in cfg.requirements]
+
+
+def _used_signals(cfg: SimConfig) -> set:
+    return set().union(*(stl.signals_of(tree) for _, tree, _ in cfg.requirements))
+
+
+def _signals(cfg: SimConfig, p: Params, t, ref, ps, rot, att, yaw_err, e, u_cmd, clipped, est) -> dict:
+    """The values of the signals the requirements name, at the start of this control period."""
+    deg = 180.0 / math.pi
+    err = ref.position - ps.position
+    sin2 = rot.r2.x * rot.r2.x + rot.r2.y * rot.r2.y  # sin^2 of the tilt (the third row of R)
+    v = rot @ ps.velocity
+    one, zero = jnp.ones_like(e), jnp.zeros_like(e)
+    table = {
+        "t": lambda: t, "pos_err": lambda: e, "err_x": lambda: err.x, "err_y": lambda: err.y, "err_z": lambda: err.z,
+        "x": lambda: ps.position.x, "y": lambda: ps.position.y, "altitude": lambda: ps.position.z,
+        "speed": lambda: v.norm(), "vx": lambda: v.x, "vy": lambda: v.y, "vz": lambda: v.z,
+        "tilt": lambda: deg * jnp.arctan2(jnp.where(sin2 > 0, jnp.sqrt(jnp.where(sin2 > 0, sin2, 1.0)), 0.0), rot.r2.z),
+        "roll": lambda: deg * att.phi, "pitch": lambda: deg * att.theta, "yaw_err": lambda: deg * yaw_err,
+        "p": lambda: deg * ps.omega.x, "q": lambda: deg * ps.omega.y, "r": lambda: deg * ps.omega.z, "rate": lambda: deg * ps.omega.norm(),
+        "rotor_max": lambda: jnp.maximum(jnp.maximum(u_cmd[0], u_cmd[1]), jnp.maximum(u_cmd[2], u_cmd[3])),
+        "rotor_min": lambda: jnp.minimum(jnp.minimum(u_cmd[0], u_cmd[1]), jnp.minimum(u_cmd[2], u_cmd[3])),
+        "saturated": lambda: jnp.where(clipped, one, zero), "gamma_x": lambda: est.gamma_x, "gamma_y": lambda: est.gamma_y,
+        "gamma_z": lambda: est.gamma_z, "com_x": lambda: est.com_x, "com_y": lambda: est.com_y, "mass_est": lambda: est.mass,
+        "attached": lambda: _attached(cfg, p, t, one, zero), "gust": lambda: _gusting(cfg, p, t, one, zero),
+        "since_gust": lambda: t - (p.wind.gust.onset + p.wind.gust.length) if cfg.gust else zero - 1e9,
+        "since_payload": lambda: t - p.payload.time if cfg.payload != "none" else zero - 1e9,
+    }  # fmt: skip
+    return {name: table[name]() for name in _used_signals(cfg)}
+
+
+def _attached(cfg, p, t, one, zero):
+    if cfg.payload == "none":
+        return zero
+    after = t >= p.payload.time
+    return jnp.where(after if cfg.payload == "attach" else ~after, one, zero)
+
+
+def _gusting(cfg, p, t, one, zero):
+    if not cfg.gust:
+        return zero
+    g = p.wind.gust
+    return jnp.where((t >= g.onset) & (t < g.onset + g.length), one, zero)
+
+
+def _monitor(cfg: SimConfig, monitor, k, sig: dict):
+    return tuple(tuple(stl.update(w, a, k, sig, beta) for w, a in zip(wins, accs))
+                 for wins, accs, (_, _, beta) in zip(_windows(cfg), monitor, cfg.requirements))  # fmt: skip
+
+
+def _robustness(cfg: SimConfig, monitor) -> tuple:
+    out = []
+    for wins, accs, (_, tree, beta) in zip(_windows(cfg), monitor, cfg.requirements):
+        pairs = [stl.final(w, a, beta) for w, a in zip(wins, accs)]
+        out.append((stl.combine(tree, [x for x, _ in pairs]), stl.combine(tree, [s for _, s in pairs], beta)))
+    return tuple(out)
+
+
 def step(cfg: SimConfig, p: Params, md: Model, carry: Carry):
     """One control period. Returns ``(next carry, trace sample of the current state)``."""
     ps, bd = carry.plant, md.body
@@ -442,12 +511,16 @@ def step(cfg: SimConfig, p: Params, md: Model, carry: Carry):
     ps, bd, dist, ex = _surroundings(cfg, p, md, ex, t, carry.k, ps, bd)
     ps_next, comp = plant.rk4_step(ps, u_act, bd, dist, cfg.plant, cfg.dt, cfg.substeps, carry.position_comp)
     metrics = _metrics(cfg, carry.metrics, carry.k, t, e, yaw_err, rot, u, u_cmd, clipped, ps, ps_next)
+    sig = None
+    if cfg.requirements:
+        sig = _signals(cfg, p, t, ref, ps, rot, att, yaw_err, e, u_cmd, clipped, est)
+        ex = ex._replace(monitor=_monitor(cfg, ex.monitor, carry.k, sig))
     nxt = Carry(ps_next, ctrl_next, metrics, carry.k + 1, comp, _draw_ahead(cfg, md, ex, carry.k + 1, carried=True))
     sample = Trace(
         t=t, position=ps.position.array(), position_d=ref.position.array(), euler=jnp.stack([att.phi, att.theta, att.psi]),
         euler_d=jnp.stack([cmd.phi_d, cmd.theta_d, cmd.psi_d]), wrench=jnp.stack([cmd.z, cmd.k, cmd.m, cmd.n]), rotor=jnp.stack(u),
         gamma_z=est.gamma_z, gamma_xy=jnp.stack([est.gamma_x, est.gamma_y]), com=jnp.stack([est.com_x, est.com_y]), mass=est.mass,
-        position_error=e, yaw_error=yaw_err,
+        position_error=e, yaw_error=yaw_err, signals=sig,
     )  # fmt: skip
     return nxt, sample
 
@@ -552,6 +625,7 @@ def _result(p: Params, cfg: SimConfig, md: Model, carry: Carry, trace, window_e)
         trace=trace,
         event_time=event_time(p, cfg),
         window_p95=None if window_e is None else jnp.nanpercentile(window_e, 95.0),
+        requirements=_robustness(cfg, carry.extra.monitor) if cfg.requirements else None,
     )
 
 
@@ -704,6 +778,9 @@ def summarize(res: Result, cfg: SimConfig) -> dict:
         out["final_window_max_m"] = m.window_max
         if res.window_p95 is not None:
             out["final_window_p95_m"] = res.window_p95
+    for (name, _, _), (exact, smooth) in zip(cfg.requirements, res.requirements or ()):
+        out[f"req.{name}"] = exact  # robustness at t = 0: > 0 holds (in the atoms' units)
+        out[f"req.{name}.smooth"] = smooth
     return out
 
 

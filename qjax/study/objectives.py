@@ -28,8 +28,27 @@ NOT_DIFFERENTIABLE = {
 SOFT_TILT_BETA = 200.0
 
 
-def check_metric(metric: str) -> str:
+REQUIREMENT = "requirement:"  # metric "requirement:NAME": minus the requirement's robustness (> 0: violated)
+
+
+def column_of(metric: str) -> str:
+    """The results column a metric is read from (a requirement's: its robustness, negated by :func:`true_value`)."""
+    return "req." + metric.removeprefix(REQUIREMENT) if metric.startswith(REQUIREMENT) else METRICS[metric]
+
+
+def true_value(metric: str, summary: dict):
+    """The metric's value from a :func:`qjax.rollout.summarize` dict (higher is worse)."""
+    value = summary[column_of(metric)]
+    return -value if metric.startswith(REQUIREMENT) else value
+
+
+def check_metric(metric: str, requirements=()) -> str:
     if metric in METRICS:
+        return metric
+    if metric.startswith(REQUIREMENT):
+        name = metric.removeprefix(REQUIREMENT)
+        if name not in requirements:
+            raise ConfigError(f"--requirement: {name!r} is not a [[requirement]] of the sweep; its requirements: {', '.join(requirements) or '(none)'}")
         return metric
     why = NOT_DIFFERENTIABLE.get(metric.removesuffix("_s").removesuffix("_m"))
     head = f"--metric: {metric!r} is not differentiable ({why})" if why else f"--metric: unknown {metric!r}"
@@ -37,6 +56,9 @@ def check_metric(metric: str) -> str:
 
 
 def surrogate(res, cfg, metric: str):
+    if metric.startswith(REQUIREMENT):  # minus the smooth robustness: its ascent is a falsifier
+        names = [name for name, _, _ in cfg.requirements]
+        return -res.requirements[names.index(metric.removeprefix(REQUIREMENT))][1]
     m = res.metrics
     if metric == "final_position_error":
         return res.final_position_error

@@ -344,6 +344,44 @@ def fig_ecdf(table, path, horizon):
     return _save(fig, path)
 
 
+def requirement_names(table) -> list[str]:
+    return [c.removeprefix("req.") for c in table.columns if c.startswith("req.") and not c.endswith(".smooth")]
+
+
+def requirement_table(table) -> pd.DataFrame:
+    """Per requirement and law: the violations k of n (a rollout that did not run to the end
+    violates), the rate with its Wilson 95 % interval, and the median robustness."""
+    rows = []
+    ran = table.status.isin(["ok", "not_settled"])
+    for name in requirement_names(table):
+        holds = ran & (table[f"req.{name}"] > 0)
+        for ctrl, idx in table.groupby("controller", sort=False).groups.items():
+            n, k = len(idx), int((~holds.loc[idx]).sum())
+            lo, hi = stats.wilson(k, n)
+            rows.append({"requirement": name, "controller": ctrl, "n": n, "violations": k, "rate": k / n if n else math.nan,
+                         "ci_low": lo, "ci_high": hi, "median_robustness": float(table.loc[idx, f"req.{name}"].median())})  # fmt: skip
+    return pd.DataFrame(rows)
+
+
+def fig_requirements(table, path):
+    """ECDF of each requirement's robustness per law, with the violation line at 0."""
+    names = requirement_names(table)
+    if not names:
+        return None
+    fig, axes = plt.subplots(1, len(names), figsize=(5 * len(names), 3.8), squeeze=False)
+    for ax, name in zip(axes[0], names):
+        for i, (ctrl, df) in enumerate(table.groupby("controller", sort=False)):
+            x = np.sort(df[f"req.{name}"].to_numpy(float))
+            x = x[np.isfinite(x)]
+            y = np.arange(1, x.size + 1) / max(len(df), 1)
+            ax.step(np.concatenate([x[:1], x]), np.concatenate([[0.0], y]), where="post", color=_color(ctrl, i), ls=_ls(ctrl, i), lw=1.6, label=ctrl)
+        ax.axvline(0.0, color="k", lw=1, ls=":", label="violation line (robustness 0)")
+        ax.set(xlabel=f"robustness of {name}", ylabel="fraction of rollouts", title=f"{name}: ECDF of robustness", ylim=(-0.02, 1.02))
+        ax.grid(alpha=0.3)
+    axes[0][0].legend(fontsize=8)
+    return _save(fig, path)
+
+
 def fig_hist(table, path):
     fig, ax = plt.subplots(figsize=(7, 4))
     x_all = table.final_position_error_m.to_numpy(float)
@@ -609,10 +647,12 @@ def build(out_dir: str | Path, k_worst: int = 10, formats: tuple[str, ...] = ())
     figs["estimates"] = fig_estimates(table, out / "estimates.png")
     figs["grid"] = fig_grid(table, manifest, out / "grid.png", shown=axes if len(axes) == 2 else ())
     figs["estimate"] = fig_estimate_convergence(table, manifest, out / "estimate_convergence.png")
+    figs["requirements"] = fig_requirements(table, out / "requirements.png")
     figs = {k: v for k, v in figs.items() if v}
 
     sens = sensitivity_tables(table, manifest, out)
     tables = {"convergence": conv, "quantiles": quant, "worst": worst_df, "sensitivity_spearman": sens["spearman"]}
+    tables.update({"requirements": req_df} if len(req_df := requirement_table(table)) else {})
     for key in ("sobol", "levels"):
         if key in sens and len(sens[key]):
             tables[f"sensitivity_{key}"] = sens[key]
@@ -648,7 +688,8 @@ def build(out_dir: str | Path, k_worst: int = 10, formats: tuple[str, ...] = ())
         rule_of_three=bool(conv.failure_upper_rule_of_three.notna().any()),
         baseline_note=BASELINE_NOTE if "non_adaptive" in ctrls else None, n_rejected=int((table.status == "rejected").sum()),
         n_redraws=int(table["redraws"].sum() // max(len(ctrls), 1)) if "redraws" in table else None,
-        has_baseline="non_adaptive" in ctrls,
+        has_baseline="non_adaptive" in ctrls, requirements=req_df.to_dict("records"),
+        formulas={r["name"]: r["formula"] for r in manifest.get("run_config", {}).get("requirement", [])},
     )  # fmt: skip
     page = out / "report.html"
     storage.write_text(html, page)

@@ -93,7 +93,9 @@ class SweepSpec(BaseModel):
     horizon: Positive | None = None  # s, overrides sim.horizon
     settle_tol: Positive | None = None  # m, overrides sim.settle_tol
     final_window: Positive | None = None  # s, overrides sim.final_window (window metrics)
-    criterion: Literal["settled", "bounded"] = "settled"  # convergence: settled at the end, or final-window max |e| <= tol
+    # convergence: settled at the end, final-window max |e| <= tol, or a [[requirement]]'s robustness > 0
+    criterion: Annotated[str, Field(strict=True, pattern=r"^(settled|bounded|requirement:[A-Za-z_][A-Za-z0-9_]*)$")] = "settled"
+    requirement: tuple[dict, ...] = ()  # [[requirement]] tables added to the base config's (name, formula, temperature)
     controllers: tuple[config.ControllerName, ...] = ("adaptive", "non_adaptive")
     reference_controller: config.ControllerName | None = None  # the report's paired differences are against it (default: the first)
     keep_traces: Annotated[int, Field(strict=True, ge=0)] = 8  # rollouts per controller with traces
@@ -202,6 +204,9 @@ class Sweep:
         n_steps = run.sim_config().n_steps
         if spec.criterion == "bounded" and run.sim.final_window <= 0:
             raise ConfigError(f"{source}: criterion: \"bounded\" needs a final window (final_window = seconds, > 0)")
+        names = [r.name for r in run.requirement]
+        if spec.criterion.startswith("requirement:") and spec.criterion.removeprefix("requirement:") not in names:
+            raise ConfigError(f"{source}: criterion: {spec.criterion!r} names no [[requirement]]; the requirements: {', '.join(names) or '(none)'}")
         if spec.keep_traces > 0 and spec.trace_every > n_steps:
             raise ConfigError(f"{source}: trace_every: must be at most the number of steps ({n_steps}) when keep_traces > 0, got {spec.trace_every}")
         if spec.on_invalid == "error":
@@ -273,6 +278,11 @@ class Sweep:
             if path.startswith("payload.") and feats["payload"] == "none":
                 raise ConfigError(f"{self.source}: axes.{path}: set payload.mode = \"attach\" or \"release\" (and a payload.mass > 0) in the base config to sweep the payload")
         return feats
+
+    def formula_of_criterion(self) -> str:
+        """The formula the criterion names ("" for settled / bounded)."""
+        name = self.spec.criterion.removeprefix("requirement:")
+        return next((r.formula for r in self.run.requirement if r.name == name), "")
 
     def sim_config(self, trace_every: int = 0):
         return self.run.sim_config(trace_every=trace_every, **self.features())
@@ -410,7 +420,7 @@ def load(path: str | Path, overrides: dict | None = None, files: list | tuple = 
         sets.append(f"sim.final_window={spec.final_window}")
     sets.append(f"sim.controllers={json.dumps(list(spec.controllers))}")
     try:
-        run = config.load(base, sets, files)
+        run = config.load(base, sets, files, spec.requirement)
     except ConfigError as e:  # the sweep's own keys (horizon, set, controllers) are checked here too
         raise ConfigError(f"{path}: {e}") from None
     return Sweep(spec, run, str(path), text)

@@ -180,7 +180,7 @@ def _profile_ci(data, c: float, lev: float, slope: float, crit: float) -> tuple[
 def _converged(sw, res, cfg) -> np.ndarray:
     s = summarize(res, cfg)
     names = np.asarray(STATUS_NAMES, dtype=object)[np.asarray(s["status"])]
-    return sweep_mod.converged_mask(sw.spec.criterion, names, s.get("final_window_max_m"), cfg.settle_tol)
+    return sweep_mod.converged_mask(sw.spec.criterion, names, s, cfg.settle_tol)
 
 
 def stress(sw: sampling.Sweep, axis: str, low: float | None = None, high: float | None = None, levels: int = 8, n: int = 32,

@@ -801,7 +801,7 @@ def _frame(sweep, res, cfg, host, idx, values, cell, shapes, controllers, reject
     }
     for name, col in sampling.sample_columns(values, shapes).items():
         cols[name] = np.repeat(col, c)
-    df.insert(1, "converged", converged_mask(sweep.spec.criterion, df.status.to_numpy(), df.get("final_window_max_m"), cfg.settle_tol))
+    df.insert(1, "converged", converged_mask(sweep.spec.criterion, df.status.to_numpy(), df, cfg.settle_tol))
     return pd.concat([pd.DataFrame(cols), df], axis=1)
 
 
@@ -809,19 +809,26 @@ STATUS_TEXT = {"ok": "inside settle_tol at the end", "not_settled": "ran to the 
                "diverged": "left the diverge_position bound", "non_finite": "a NaN or inf in the state"}  # fmt: skip
 
 
-def criterion_text(criterion: str, tol: float, window: float) -> str:
+def criterion_text(criterion: str, tol: float, window: float, formula: str = "") -> str:
     """The convergence criterion in words, as the report and the console name it."""
+    if criterion.startswith("requirement:"):
+        return f"criterion {criterion}: ran to the end and {formula} holds (robustness > 0)"
     if criterion == "bounded":
         return f"criterion bounded: ran to the end and the largest |e_p| over the final {window:g} s <= {tol:g} m"
     return f"criterion settled: status ok (|e_p| <= {tol:g} m at the end, never diverged)"
 
 
-def converged_mask(criterion: str, status, window_max, tol: float) -> np.ndarray:
-    """The sweep's convergence criterion on status names: ``settled`` = ok at the end;
-    ``bounded`` = ran to the end (ok or not_settled) with the final-window max |e| <= tol."""
+def converged_mask(criterion: str, status, columns, tol: float) -> np.ndarray:
+    """The sweep's convergence criterion on status names and the table's ``columns``:
+    ``settled`` = ok at the end; ``bounded`` = ran to the end (ok or not_settled) with the
+    final-window max |e| <= tol; ``requirement:NAME`` = ran to the end with the requirement's
+    robustness > 0."""
     status = np.asarray(status, dtype=object)
+    ran = np.isin(status, ["ok", "not_settled"])
+    if criterion.startswith("requirement:"):
+        return ran & (np.asarray(columns.get("req." + criterion.removeprefix("requirement:")), float) > 0)
     if criterion == "bounded":
-        return np.isin(status, ["ok", "not_settled"]) & (np.asarray(window_max, float) <= tol)
+        return ran & (np.asarray(columns.get("final_window_max_m"), float) <= tol)
     return status == "ok"
 
 

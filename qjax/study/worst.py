@@ -178,12 +178,12 @@ def _problem(sw: sampling.Sweep, metric: str, controller: str | None, sigmas: fl
     sup = supports(sw, sigmas)
     if not sup:
         raise ConfigError(f"{sw.source}: no continuous axis to search (grid, choice and fixed axes are held)")
-    column = objectives.METRICS[metric]
+    column = objectives.column_of(metric)
 
     def forward(batch):
         res = jax.vmap(rollout, in_axes=(0, None))(batch, cfg)
         s = summarize(res, cfg)
-        return objectives.surrogate(res, cfg, metric), s[column], s["status"]
+        return objectives.surrogate(res, cfg, metric), objectives.true_value(metric, s), s["status"]
 
     return sw, controller, cfg, sup, column, forward
 
@@ -224,7 +224,7 @@ def _ascend(vg, objective, u, batch, sup, scales, iterations: int, learning_rate
 def search(sw: sampling.Sweep, metric: str = "final_position_error", budget: int = 1024, controller: str | None = None,
            starts: int = 4, sigmas: float = 3.0, learning_rate: float = 0.25, checkpoint_every: int = 25, log=print) -> dict:  # fmt: skip
     """Projected gradient ascent of ``metric`` over the supports of ``sw`` (see the module doc)."""
-    metric = objectives.check_metric(metric)
+    metric = objectives.check_metric(metric, [r.name for r in sw.run.requirement])
     check_budget(budget, starts)
     sw, controller, cfg, sup, column, forward = _problem(sw, metric, controller, sigmas, checkpoint_every)
     # 1. Monte-Carlo phase: the sweep's first draws, the worst become the starts
@@ -237,7 +237,7 @@ def search(sw: sampling.Sweep, metric: str = "final_position_error", budget: int
     diverged = divergence(sw, controller, sel, values, status_mc, "monte-carlo phase")
     if diverged is not None:  # the worst case there is: report it, no ascent needed
         log(f"worst: {diverged['count']} of {n_mc} Monte-Carlo draws diverged inside the supports (first: sample {diverged['sample']})")
-        return {**base, **_diverged_result(diverged, n_mc, 0, None, [{"used": n_mc, "best": math.inf}], monte_carlo(sw, cfg, column, budget))}
+        return {**base, **_diverged_result(diverged, n_mc, 0, None, [{"used": n_mc, "best": math.inf}], monte_carlo(sw, cfg, metric, budget))}
     # 2. the gradient's cost relative to a forward pass, measured on the starts' batch
     batch, scales = jax.tree.map(jnp.asarray, host), {p: jnp.asarray(s.scale) for p, s in sup.items()}
 
@@ -274,7 +274,7 @@ def search(sw: sampling.Sweep, metric: str = "final_position_error", budget: int
 
     u, hit = _ascend(vg, objective, u, batch, sup, scales, iterations, learning_rate, on_step)
     log(f"worst: plain Monte-Carlo with the same budget, {budget} draws")
-    mc = monte_carlo(sw, cfg, column, budget)
+    mc = monte_carlo(sw, cfg, metric, budget)
     if hit is not None:
         steps = min(len(history), iterations)
         used = n_mc + steps * step_cost + (starts if steps == iterations else 0)
@@ -336,10 +336,10 @@ def _diverged_result(hit: dict, used: float, iterations: int, ratio, history: li
             "monte_carlo_same_budget": mc, "replay": hit["replay"]}  # fmt: skip
 
 
-def monte_carlo(sw: sampling.Sweep, cfg, column: str, n: int) -> dict:
-    """The largest true ``column`` over the sweep's first ``n`` draws, the running maximum, and
+def monte_carlo(sw: sampling.Sweep, cfg, metric: str, n: int) -> dict:
+    """The largest true ``metric`` over the sweep's first ``n`` draws, the running maximum, and
     how many diverged (a diverged draw counts as +inf: it is worse than any finite value)."""
-    run = xla.jit(lambda b: (lambda s: (s[column], s["status"]))(summarize(jax.vmap(rollout, in_axes=(0, None))(b, cfg), cfg)))
+    run = xla.jit(lambda b: (lambda s: (objectives.true_value(metric, s), s["status"]))(summarize(jax.vmap(rollout, in_axes=(0, None))(b, cfg), cfg)))
     v, status, _ = _phase(sw, run, n)
     bad = np.isin(status, BAD)
     v = np.where(bad, np.inf, v)
@@ -388,7 +388,9 @@ def figure(result: dict, path: Path) -> str:
     ax.plot([e["used"] for e in h], [e["best"] for e in h], color="#0072B2", marker="o", ms=3,
             label=f"Monte-Carlo phase, then projected gradient ascent ({result['starts']} starts)")  # fmt: skip
     ax.axhline(result["value"], color="gray", lw=1, ls=":", label=f"found: {result['value']:.4g}")
-    ax.set(xlabel="budget used [rollouts; a gradient counted at its measured cost]", ylabel=f"worst {result['column']}",
+    req = result["metric"].removeprefix("requirement:")
+    ylabel = f"minus the robustness of {req} (> 0: violated)" if req != result["metric"] else f"worst {result['column']}"
+    ax.set(xlabel="budget used [rollouts; a gradient counted at its measured cost]", ylabel=ylabel,
            title=f"Worst case of {result['controller']}: gradient search vs Monte-Carlo")  # fmt: skip
     ax.set_xscale("log")
     ax.grid(alpha=0.3)
@@ -400,9 +402,9 @@ def run(sweep_path: str, out_dir: str, metric: str = "final_position_error", bud
         starts: int = 4, log=print) -> dict:  # fmt: skip
     from qjax.study import storage
 
-    objectives.check_metric(metric)
     check_budget(budget, starts)
     sw = sampling.load(sweep_path)
+    objectives.check_metric(metric, [r.name for r in sw.run.requirement])
     with storage.nothing_left_on_refusal(out_dir):
         out = storage.check_writable(out_dir)
         result = search(sw, metric, budget, controller, starts=starts, log=log)

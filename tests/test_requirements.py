@@ -1,0 +1,200 @@
+"""Requirements in STL: the robustness streamed in the scan against rtamt's offline
+discrete-time monitor on the same rollout's recorded signals, the smooth robustness's gradient
+against central differences, negation, and the one-line errors."""
+
+import dataclasses
+import warnings
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from qjax import config
+from qjax.errors import ConfigError
+from qjax.rollout import rollout, summarize
+
+with warnings.catch_warnings():  # antlr4 (rtamt's parser runtime) imports the deprecated typing.io
+    warnings.simplefilter("ignore", DeprecationWarning)
+    import rtamt  # the test extra's independent monitor
+
+DT, HORIZON = 0.001, 0.3  # 300 samples: the paper's step, its fast transient (rtamt's offline monitor is O(samples x window))
+# each signal's thresholds drawn across the range it sweeps in these 0.3 s (so atoms flip inside windows)
+SIGNALS = {"pos_err": (1.67, 1.74), "tilt": (0.0, 10.0), "altitude": (0.0, 0.09), "err_x": (0.989, 1.0), "speed": (0.0, 0.57), "rate": (0.0, 88.0)}
+
+
+def _random_state(rng, depth):
+    if depth == 0 or rng.random() < 0.4:
+        s = rng.choice(list(SIGNALS))
+        lo, hi = SIGNALS[s]
+        op = rng.choice(["<", "<=", ">", ">="])
+        c = round(float(rng.uniform(lo, hi)), 4)
+        return f"{s} {op} {c}", f"({s} {op} {c})"
+    return _combine(rng, lambda: _random_state(rng, depth - 1), [("&", "and"), ("|", "or")])
+
+
+def _combine(rng, child, ops):
+    """``!`` of one random child, or a random binary operator of ``ops`` on two (qjax's and rtamt's text)."""
+    (a, ra), (b, rb) = child(), child()
+    kind = rng.integers(len(ops) + 1)
+    if kind == 0:
+        return f"!({a})", f"(not {ra})"
+    op, rop = ops[kind - 1]
+    return f"({a}) {op} ({b})", f"({ra} {rop} {rb})"
+
+
+def _random_formula(rng, depth=3):
+    """qjax's text and rtamt's for one random formula of the supported fragment: boolean
+    combinations (depth <= 3) of state formulas and of G / F / U over state formulas."""
+    if depth == 0 or rng.random() < 0.3:
+        n = int(HORIZON / DT)
+        a = int(rng.integers(0, n - 1))
+        b = int(rng.integers(a, n))
+        kind = rng.choice(["G", "F", "U", "state"])
+        f, rf = _random_state(rng, 2)
+        if kind == "state":
+            return f, rf
+        ta, tb = f"{a * DT:.3f}", f"{b * DT:.3f}"
+        if kind == "U":
+            g, rg = _random_state(rng, 1)
+            return f"({f}) U[{ta},{tb}] ({g})", f"({rf} until[{a},{b}] {rg})"
+        word = {"G": "always", "F": "eventually"}[kind]
+        return f"{kind}[{ta},{tb}] ({f})", f"({word}[{a},{b}] {rf})"
+    return _combine(rng, lambda: _random_formula(rng, depth - 1), [("&", "and"), ("|", "or"), ("->", "implies")])
+
+
+def _run(formulas, beta=10.0, overrides=None):
+    raw = {"sim": {"dtype": "float64", "horizon": HORIZON, "trace_every": 1, "controllers": ["adaptive"]},
+           "requirement": [{"name": f"r{i}", "formula": f, "temperature": beta} for i, f in enumerate(formulas)], **(overrides or {})}  # fmt: skip
+    spec = config.validate(raw)
+    cfg = spec.sim_config()
+    res = jax.jit(rollout, static_argnums=1)(config.to_params(spec, "adaptive"), cfg)
+    return res, cfg
+
+
+def _rtamt(text: str, signals: dict) -> float:
+    spec = rtamt.StlDiscreteTimeSpecification()
+    for name in signals:
+        spec.declare_var(name, "float")
+    spec.spec = text
+    spec.parse()
+    data = {"time": list(range(len(next(iter(signals.values())))))}
+    data.update({k: [float(x) for x in v] for k, v in signals.items()})
+    return float(spec.evaluate(data)[0][1])
+
+
+def test_streamed_robustness_equals_rtamt_on_300_random_formulas():
+    rng = np.random.default_rng(2026)
+    pairs = [_random_formula(rng) for _ in range(300)]
+    checked = 0
+    for start in range(0, len(pairs), 100):  # one compile per hundred requirements
+        chunk = pairs[start:start + 100]
+        res, cfg = _run([f for f, _ in chunk])
+        signals = {k: np.asarray(v) for k, v in res.trace.signals.items()}
+        s = summarize(res, cfg)
+        for i, (text, rtext) in enumerate(chunk):
+            used = {k: v for k, v in signals.items() if k in rtext}
+            want = _rtamt(rtext, used)
+            assert float(s[f"req.r{i}"]) == pytest.approx(want, abs=1e-12), (text, rtext)
+            checked += 1
+    assert checked == 300
+
+
+def test_a_formula_and_its_negation_have_opposite_robustness():
+    rng = np.random.default_rng(5)
+    texts = [_random_formula(rng)[0] for _ in range(40)]
+    res, cfg = _run(texts + [f"!({t})" for t in texts])
+    s = summarize(res, cfg)
+    for i in range(40):
+        assert float(s[f"req.r{i}"]) == -float(s[f"req.r{i + 40}"])
+        assert float(s[f"req.r{i}.smooth"]) == pytest.approx(-float(s[f"req.r{i + 40}.smooth"]), rel=1e-12, abs=1e-12)
+
+
+def test_smooth_robustness_gradient_matches_central_differences():
+    """d(smooth robustness)/d(mass estimate, wind) by jax.grad through the whole rollout."""
+    formula = "G[0.1,0.299](pos_err < 1.72) & F[0,0.25](tilt > 5) | (altitude > 0.01) U[0.05,0.25] (speed > 0.4)"
+    spec = config.validate({"sim": {"dtype": "float64", "horizon": HORIZON, "trace_every": 0, "controllers": ["adaptive"]},
+                            "requirement": [{"name": "r", "formula": formula, "temperature": 5.0}]})  # fmt: skip
+    cfg = dataclasses.replace(spec.sim_config(), clip_grad="exact")  # the step's first commands clip the rotors
+    p0 = config.to_params(spec, "adaptive")
+
+    def smooth(x):
+        c = dataclasses.replace(p0.controller, gamma_z0=x[0])
+        w = dataclasses.replace(p0.wind, force=p0.wind.force.at[0].set(x[1]))
+        return rollout(dataclasses.replace(p0, controller=c, wind=w), cfg).requirements[0][1]
+
+    x0 = jnp.array([float(p0.controller.gamma_z0), 0.5])
+    g = jax.jit(jax.grad(smooth))(x0)
+    f = jax.jit(smooth)
+    for j, h in ((0, 1e-4), (1, 1e-4)):
+        e = jnp.zeros(2).at[j].set(h)
+        fd = (f(x0 + e) - f(x0 - e)) / (2 * h)
+        assert float(g[j]) == pytest.approx(float(fd), rel=1e-5, abs=1e-9)
+    assert float(jnp.abs(g).max()) > 0
+
+
+@pytest.mark.parametrize(
+    "formula, needle",
+    [
+        ("G[0,0.5](pos_er < 1)", "requirement.r.formula: column 10: unknown signal 'pos_er'"),
+        ("G[0,0.5] F[0,0.1] (pos_err < 1)", "requirement.r.formula: column 10: F inside another temporal operator"),
+        ("G[0,2](pos_err < 1)", "requirement.r.formula: column 1: interval [0, 2] s reaches past the horizon (0.299 s)"),
+        ("G[0,0.0005](pos_err < 1)", "requirement.r.formula: column 1: 0.0005 s is not a whole number of control periods"),
+        ("(pos_err < 1", "requirement.r.formula: column 13: expected ')' at the end"),
+        ("pos_err = 1", "requirement.r.formula: column 9: unexpected character '='"),
+    ],
+)
+def test_bad_formulas_are_one_line_naming_the_requirement_and_column(formula, needle):
+    with pytest.raises(ConfigError) as e:
+        config.validate({"sim": {"horizon": HORIZON}, "requirement": [{"name": "r", "formula": formula}]}, "c.toml")
+    assert str(e.value).startswith("c.toml: " + needle) and "\n" not in str(e.value)
+
+
+def test_no_requirement_compiles_nothing_in():
+    spec = config.validate({"sim": {"horizon": HORIZON}})
+    assert spec.sim_config().requirements == ()
+
+
+def test_a_requirement_is_a_sweeps_criterion_and_gets_its_report_section(tmp_path):
+    from qjax.study import report, sampling, sweep
+
+    path = tmp_path / "s.toml"
+    path.write_text(f'base = "{config.Path(__file__).resolve().parent.parent / "configs" / "paper.toml"}"\nn = 6\nhorizon = 3.0\n'
+                    'criterion = "requirement:close"\ncontrollers = ["adaptive", "non_adaptive"]\nkeep_traces = 1\n'
+                    '[[requirement]]\nname = "close"\nformula = "G[2,2.999](pos_err < 0.6) & G(tilt < 40)"\n'
+                    '[axes."wind.force"]\ndist = "horizontal"\nmagnitude = { dist = "uniform", low = 0.0, high = 1.5 }\n')  # fmt: skip
+    sw = sampling.load(path)
+    t = sweep.run(sw, tmp_path / "out", quiet=True).table
+    ran = t.status.isin(["ok", "not_settled"])
+    assert (t.converged == (ran & (t["req.close"] > 0))).all() and 0 < t.converged.sum() < len(t)  # both verdicts occur
+    report.build(tmp_path / "out")
+    req = config.Path(tmp_path / "out" / "requirements.csv").read_text()
+    assert "close,adaptive,6," in req and "Requirements" in (tmp_path / "out" / "report.html").read_text()
+    with pytest.raises(ConfigError, match="criterion: 'requirement:nope' names no \\[\\[requirement\\]\\]; the requirements: close"):
+        sampling.load(path.write_text(path.read_text().replace("requirement:close", "requirement:nope")) and path)
+
+
+def test_worst_refuses_an_unknown_requirement_in_one_line():
+    from qjax.study import objectives
+
+    with pytest.raises(ConfigError, match=r"^--requirement: 'nope' is not a \[\[requirement\]\] of the sweep; its requirements: track$"):
+        objectives.check_metric("requirement:nope", ["track"])
+    assert objectives.column_of("requirement:track") == "req.track" and objectives.true_value("requirement:track", {"req.track": 0.25}) == -0.25
+
+
+def test_worst_compares_a_requirement_with_monte_carlo_on_the_same_sign(tmp_path):
+    """Regression: the same-budget Monte-Carlo of ``qjax worst --requirement`` took the largest
+    robustness (the safest draw) for the worst; it must take the smallest, as the ascent does."""
+    from qjax.study import batch, sampling, worst
+
+    path = tmp_path / "s.toml"
+    path.write_text(f'base = "{config.Path(__file__).resolve().parent.parent / "configs" / "paper.toml"}"\nn = 16\nhorizon = 2.0\n'
+                    'controllers = ["non_adaptive"]\n[[requirement]]\nname = "near"\nformula = "G[1,1.999](pos_err < 1.0)"\n'
+                    '[axes."wind.force"]\ndist = "horizontal"\nmagnitude = { dist = "uniform", low = 0.0, high = 1.5 }\n')  # fmt: skip
+    sw = sampling.load(path)
+    cfg = dataclasses.replace(sw.sim_config(), controller="adaptive")
+    mc = worst.monte_carlo(sw, cfg, "requirement:near", 16)
+    _, host, _ = batch.draw_batch(sw, np.arange(16))
+    res = jax.vmap(rollout, in_axes=(0, None))(jax.tree.map(jnp.asarray, host), cfg)
+    robustness = np.asarray(summarize(res, cfg)["req.near"])
+    assert mc["max"] == pytest.approx(-robustness.min()) and mc["sample"] == int(robustness.argmin())
