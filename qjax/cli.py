@@ -351,7 +351,7 @@ def _stress(args) -> int:
     from qjax.study import stress
 
     low, high = args.range if args.range else (None, None)
-    r = stress.run(args.sweep, args.axis, args.out, low, high, args.levels, args.n, args.rounds, tuple(args.threshold), log=_note)
+    r = stress.run(args.sweep, args.axis, args.out, low, high, args.levels, args.n, args.rounds, tuple(args.threshold), log=_note, requirement=args.requirement)
     for c, e in r["controllers"].items():
         parts = []
         for q, b in e["boundaries"].items():
@@ -475,6 +475,7 @@ def _parser_stress(sub) -> None:
     st.add_argument("--n", type=int, default=32, help="draws per level (default 32)")
     st.add_argument("--rounds", type=int, default=2, help="rounds that add levels at the boundaries (default 2)")
     st.add_argument("--threshold", type=float, nargs="+", default=[0.5, 0.95], help="convergence rates to locate (default 0.5 0.95)")
+    st.add_argument("--requirement", metavar="NAME", help="locate the rate at which this [[requirement]] holds instead of the sweep's criterion")
 
 
 def _parser_controllers(sub) -> None:

@@ -69,6 +69,10 @@ class LossSpec(BaseModel):
     aggregate: Literal["mean", "cvar"] = "mean"
     alpha: Annotated[float, Field(strict=True, gt=0, lt=1)] = 0.9
     diverged_penalty: Positive = 1e6  # loss of a rollout that diverged or went non-finite
+    # a [[requirement]] of the sweep: requirement_weight * max(0, requirement_margin - its smooth robustness) per rollout
+    requirement: str | None = None
+    requirement_margin: Annotated[float, Field(strict=True, allow_inf_nan=False)] = 0.0
+    requirement_weight: NonNegative = 1.0
 
 
 RESTART_RISE = 1.5  # a validation loss this many times the best sends the optimiser back to the best gains
@@ -112,15 +116,18 @@ class TuneSpec(BaseModel):
 # ----------------------------------------------------------------------------- the loss
 
 
-def sample_loss(metrics, loss: LossSpec, horizon: float):
-    """Per-rollout loss from the scan's metrics (works on batched metrics too). A rollout that
-    diverged or went non-finite scores ``loss.diverged_penalty``: its frozen partial metrics
+def sample_loss(metrics, loss: LossSpec, horizon: float, robustness=None):
+    """Per-rollout loss from the scan's metrics (works on batched metrics too), plus the hinge
+    on ``robustness`` (the smooth robustness of ``loss.requirement``) below its margin. A rollout
+    that diverged or went non-finite scores ``loss.diverged_penalty``: its frozen partial metrics
     would otherwise make blowing up look cheap."""
     if loss.error == "squared":
         pos = metrics.itse_position if loss.time_weighted else metrics.ise_position
     else:
         pos = metrics.itae_position if loss.time_weighted else metrics.iae_position
     value = loss.position * pos + loss.yaw * metrics.ise_yaw + loss.effort * metrics.effort / horizon + loss.tilt * metrics.tilt_excess
+    if robustness is not None:
+        value = value + loss.requirement_weight * jnp.maximum(loss.requirement_margin - robustness, 0.0)
     bad = metrics.diverged | metrics.non_finite | ~jnp.isfinite(value)
     return jnp.where(bad, jnp.asarray(loss.diverged_penalty, value.dtype), value)
 
@@ -163,7 +170,15 @@ def with_gains(batch: Params, theta: dict, family: str = "adaptive") -> Params:
 
 def batch_loss(theta: dict, batch: Params, cfg: SimConfig, loss: LossSpec):
     res = jax.vmap(rollout, in_axes=(0, None))(with_gains(batch, theta, cfg.controller), cfg)
-    return aggregate(sample_loss(res.metrics, loss, cfg.horizon), loss)
+    return aggregate(sample_loss(res.metrics, loss, cfg.horizon, smooth_robustness(res, cfg, loss)), loss)
+
+
+def smooth_robustness(res, cfg: SimConfig, loss: LossSpec):
+    """The smooth robustness of ``loss.requirement`` per rollout (None without one)."""
+    if loss.requirement is None:
+        return None
+    names = [name for name, _, _ in cfg.requirements]
+    return res.requirements[names.index(loss.requirement)][1]
 
 
 def initial_theta(p: Params, names=GAINS, family: str = "adaptive") -> dict:
@@ -218,6 +233,9 @@ def load(path: str | Path) -> TuneSpec:
 def problem(spec: TuneSpec, dtype: str | None = None) -> Problem:
     over = {"controllers": [spec.controller], "horizon": spec.horizon}
     sw = sampling.load(spec.sweep, over)
+    names = [r.name for r in sw.run.requirement]
+    if spec.loss.requirement is not None and spec.loss.requirement not in names:
+        raise ConfigError(f"{spec.sweep}: loss.requirement: {spec.loss.requirement!r} is not a [[requirement]] of the sweep; its requirements: {', '.join(names) or '(none)'}")
     if dtype is not None:
         sw = sw.with_sim(dtype=dtype)
     cfg = dataclasses.replace(
@@ -242,7 +260,7 @@ def evaluate(theta: dict, batch: Params, cfg: SimConfig, loss: LossSpec, accept_
     m = res.metrics
     accept = cfg.tilt_bound if accept_tilt is None else accept_tilt
     bad = m.diverged | m.non_finite | (m.min_cos_tilt < jnp.cos(accept)) | ~jnp.isfinite(res.final_position_error)
-    return aggregate(sample_loss(m, loss, cfg.horizon), loss), jnp.sum(bad)
+    return aggregate(sample_loss(m, loss, cfg.horizon, smooth_robustness(res, cfg, loss)), loss), jnp.sum(bad)
 
 
 def optimize(pb: Problem, log=print) -> dict:

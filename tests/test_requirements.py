@@ -43,24 +43,24 @@ def _combine(rng, child, ops):
     return f"({a}) {op} ({b})", f"({ra} {rop} {rb})"
 
 
-def _random_formula(rng, depth=3):
-    """qjax's text and rtamt's for one random formula of the supported fragment: boolean
-    combinations (depth <= 3) of state formulas and of G / F / U over state formulas."""
-    if depth == 0 or rng.random() < 0.3:
-        n = int(HORIZON / DT)
-        a = int(rng.integers(0, n - 1))
-        b = int(rng.integers(a, n))
-        kind = rng.choice(["G", "F", "U", "state"])
-        f, rf = _random_state(rng, 2)
-        if kind == "state":
-            return f, rf
-        ta, tb = f"{a * DT:.3f}", f"{b * DT:.3f}"
-        if kind == "U":
-            g, rg = _random_state(rng, 1)
-            return f"({f}) U[{ta},{tb}] ({g})", f"({rf} until[{a},{b}] {rg})"
-        word = {"G": "always", "F": "eventually"}[kind]
-        return f"{kind}[{ta},{tb}] ({f})", f"({word}[{a},{b}] {rf})"
-    return _combine(rng, lambda: _random_formula(rng, depth - 1), [("&", "and"), ("|", "or"), ("->", "implies")])
+def _random_formula(rng, depth=3, budget=None):
+    """qjax's text and rtamt's for one random formula: boolean combinations and G / F / U
+    nested up to ``depth`` levels, random intervals whose look-ahead fits in ``budget`` samples."""
+    budget = int(HORIZON / DT) - 1 if budget is None else budget
+    if depth == 0 or budget < 2 or rng.random() < 0.25:
+        return _random_state(rng, 2)
+    if rng.random() < 0.35:
+        return _combine(rng, lambda: _random_formula(rng, depth - 1, budget), [("&", "and"), ("|", "or"), ("->", "implies")])
+    b = int(rng.integers(1, budget + 1)) if depth == 1 else int(rng.integers(1, max(2, budget // 2)))
+    a = int(rng.integers(0, b + 1))
+    kind = rng.choice(["G", "F", "U"])
+    f, rf = _random_formula(rng, depth - 1, budget - b)
+    ta, tb = f"{a * DT:.3f}", f"{b * DT:.3f}"
+    if kind == "U":
+        g, rg = _random_formula(rng, depth - 1, budget - b)
+        return f"({f}) U[{ta},{tb}] ({g})", f"({rf} until[{a},{b}] {rg})"
+    word = {"G": "always", "F": "eventually"}[kind]
+    return f"{kind}[{ta},{tb}] ({f})", f"({word}[{a},{b}] {rf})"
 
 
 def _run(formulas, beta=10.0, overrides=None):
@@ -84,6 +84,7 @@ def _rtamt(text: str, signals: dict) -> float:
 
 
 def test_streamed_robustness_equals_rtamt_on_300_random_formulas():
+    """About half of the formulas nest temporal operators (G[a,b] F[0,c] ..., up to three levels)."""
     rng = np.random.default_rng(2026)
     pairs = [_random_formula(rng) for _ in range(300)]
     checked = 0
@@ -102,17 +103,19 @@ def test_streamed_robustness_equals_rtamt_on_300_random_formulas():
 
 def test_a_formula_and_its_negation_have_opposite_robustness():
     rng = np.random.default_rng(5)
-    texts = [_random_formula(rng)[0] for _ in range(40)]
+    texts = [_random_formula(rng)[0] for _ in range(16)]
     res, cfg = _run(texts + [f"!({t})" for t in texts])
     s = summarize(res, cfg)
-    for i in range(40):
-        assert float(s[f"req.r{i}"]) == -float(s[f"req.r{i + 40}"])
-        assert float(s[f"req.r{i}.smooth"]) == pytest.approx(-float(s[f"req.r{i + 40}.smooth"]), rel=1e-12, abs=1e-12)
+    for i in range(16):
+        assert float(s[f"req.r{i}"]) == -float(s[f"req.r{i + 16}"])
+        assert float(s[f"req.r{i}.smooth"]) == pytest.approx(-float(s[f"req.r{i + 16}.smooth"]), rel=1e-12, abs=1e-12)
 
 
 def test_smooth_robustness_gradient_matches_central_differences():
-    """d(smooth robustness)/d(mass estimate, wind) by jax.grad through the whole rollout."""
-    formula = "G[0.1,0.299](pos_err < 1.72) & F[0,0.25](tilt > 5) | (altitude > 0.01) U[0.05,0.25] (speed > 0.4)"
+    """d(smooth robustness)/d(mass estimate, wind) by jax.grad through the whole rollout, with
+    nested operators (rings) and a top-level until."""
+    formula = ("G[0.1,0.2] (F[0,0.09] (pos_err < 1.72)) & F[0,0.25](tilt > 5) | (altitude > 0.01) U[0.05,0.25] (speed > 0.4)"
+               " | G[0,0.1] ((tilt > 1) U[0,0.05] (rate > 30))")
     spec = config.validate({"sim": {"dtype": "float64", "horizon": HORIZON, "trace_every": 0, "controllers": ["adaptive"]},
                             "requirement": [{"name": "r", "formula": formula, "temperature": 5.0}]})  # fmt: skip
     cfg = dataclasses.replace(spec.sim_config(), clip_grad="exact")  # the step's first commands clip the rotors
@@ -137,7 +140,7 @@ def test_smooth_robustness_gradient_matches_central_differences():
     "formula, needle",
     [
         ("G[0,0.5](pos_er < 1)", "requirement.r.formula: column 10: unknown signal 'pos_er'"),
-        ("G[0,0.5] F[0,0.1] (pos_err < 1)", "requirement.r.formula: column 10: F inside another temporal operator"),
+        ("G[0,0.2] F (pos_err < 1)", "requirement.r.formula: column 10: F inside another operator needs an interval"),
         ("G[0,2](pos_err < 1)", "requirement.r.formula: column 1: interval [0, 2] s reaches past the horizon (0.299 s)"),
         ("G[0,0.0005](pos_err < 1)", "requirement.r.formula: column 1: 0.0005 s is not a whole number of control periods"),
         ("(pos_err < 1", "requirement.r.formula: column 13: expected ')' at the end"),
@@ -198,3 +201,50 @@ def test_worst_compares_a_requirement_with_monte_carlo_on_the_same_sign(tmp_path
     res = jax.vmap(rollout, in_axes=(0, None))(jax.tree.map(jnp.asarray, host), cfg)
     robustness = np.asarray(summarize(res, cfg)["req.near"])
     assert mc["max"] == pytest.approx(-robustness.min()) and mc["sample"] == int(robustness.argmin())
+
+
+def test_tunes_loss_takes_a_hinge_on_a_requirements_smooth_robustness():
+    from qjax import tune
+
+    spec = config.validate({"sim": {"dtype": "float64", "horizon": HORIZON, "trace_every": 0, "controllers": ["adaptive"]},
+                            "requirement": [{"name": "near", "formula": "G[0.1,0.299](pos_err < 1.72)"}]})  # fmt: skip
+    cfg = spec.sim_config()
+    batch = config.stack([config.to_params(spec, "adaptive")] * 2)
+    theta = {"k_pxy": jnp.log(jnp.float64(2.0))}
+    plain = tune.LossSpec()
+    hinged = tune.LossSpec(requirement="near", requirement_margin=0.5, requirement_weight=3.0)
+    res = jax.vmap(rollout, in_axes=(0, None))(tune.with_gains(batch, theta, "adaptive"), cfg)
+    smooth = res.requirements[0][1]
+    want = float(tune.batch_loss(theta, batch, cfg, plain)) + 3.0 * float(jnp.mean(jnp.maximum(0.5 - smooth, 0.0)))
+    assert float(tune.batch_loss(theta, batch, cfg, hinged)) == pytest.approx(want, rel=1e-12) and float(jnp.max(0.5 - smooth)) > 0
+    g = jax.grad(tune.batch_loss)(theta, batch, cfg, hinged)["k_pxy"]
+    assert np.isfinite(float(g)) and float(g) != float(jax.grad(tune.batch_loss)(theta, batch, cfg, plain)["k_pxy"])
+
+
+def test_stress_refuses_an_unknown_requirement_before_computing(tmp_path):
+    from qjax.study import stress
+
+    path = tmp_path / "s.toml"
+    path.write_text(f'base = "{config.Path(__file__).resolve().parent.parent / "configs" / "paper.toml"}"\nn = 4\nhorizon = 1.0\n'
+                    '[axes."wind.force"]\ndist = "horizontal"\nmagnitude = { dist = "uniform", low = 0.0, high = 1.5 }\n')  # fmt: skip
+    with pytest.raises(ConfigError, match="criterion: 'requirement:nope' names no \\[\\[requirement\\]\\]; the requirements: \\(none\\)"):
+        stress.run(str(path), "wind.force", str(tmp_path / "out"), requirement="nope")
+    assert not (tmp_path / "out").exists()
+
+
+def test_memory_per_rollout_is_the_nested_windows_not_the_horizon():
+    """stl.memory counts what the carry holds: 6 scalars per top-level operator plus 2 per
+    sample of each nested window, the same for any horizon."""
+    from qjax.rollout import start
+    from qjax.sim import stl
+
+    formula = "G[0,0.2] (F[0,0.03] (pos_err < 1.7)) & (tilt < 9) U[0,0.1] (G[0.01,0.02] (speed > 0.1))"
+    sizes = []
+    for horizon in (0.3, 0.6):
+        spec = config.validate({"sim": {"dtype": "float64", "horizon": horizon, "trace_every": 0}, "requirement": [{"name": "r", "formula": formula}]})
+        cfg = spec.sim_config()
+        carry = start(config.to_params(spec, "adaptive"), cfg)
+        held = sum(int(np.size(x)) for x in jax.tree.leaves(carry.extra.monitor))
+        assert held == stl.memory(spec.requirements()[0][1], cfg.dt, cfg.n_steps)
+        sizes.append(held)
+    assert sizes[0] == sizes[1] == 6 + 2 * 31 + 6 + 2 * 11 + 2 * 20  # G and U at the top; F's ring, G's ring, the delay of U's left side

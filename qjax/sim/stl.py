@@ -20,11 +20,13 @@ Maler 2010) on the samples ``t_k = k T``: ``s < c`` and ``s <= c`` give ``c - s`
 (rtamt's discrete-time semantics, against which it is tested). A requirement holds when its
 robustness at t = 0 is positive.
 
-Streaming: a requirement is evaluated at t = 0 only, so each temporal operator whose operand is
-a state formula (no temporal operator inside) reduces to a running min or max over its window,
-one or two scalars in the carry whatever the horizon. Temporal operators nested inside another
-(``G[a,b] F[0,c] f``) need a sliding window over the inner operator's values and are refused for
-now, with that message.
+Streaming: a requirement is evaluated at t = 0 only, so each temporal operator at the top (not
+inside another) reduces to a running min or max over its window, 6 scalars in the carry
+whatever the horizon. A nested operator (the ``F[0,c]`` of ``G[a,b] F[0,c] f``) is a *stream*:
+its value at sample j needs samples up to ``j + c``, so it comes out ``c`` steps late, from a ring
+of its operand's last values as long as its window; ``&`` and ``|`` delay the faster side to the
+slower. Memory per rollout is bounded by the nested windows' lengths, never by the horizon
+(:func:`memory`).
 
 The smooth robustness replaces every min and max over n terms (the samples of a window, or the
 two sides of ``&`` / ``|``) by the log-mean-exp with temperature ``beta``,
@@ -39,6 +41,7 @@ from __future__ import annotations
 import re
 from typing import Any, NamedTuple
 
+import jax
 import jax.numpy as jnp
 
 _TOKEN = re.compile(r"\s*(?:(?P<num>[-+]?(?:\d+\.?\d*|\.\d+)(?:[eE][-+]?\d+)?)|(?P<op><=|>=|->|[<>!&|()\[\],])|(?P<name>[A-Za-z_][A-Za-z0-9_]*))")
@@ -158,22 +161,7 @@ def parse(text: str, signals) -> tuple:
     p = _Parser(text, signals)
     tree = p.formula()
     p.take(kind="end")
-    _check_nesting(tree, inside=False)
     return tree
-
-
-def _check_nesting(node, inside: bool) -> None:
-    kind = node[0]
-    if kind in ("G", "F", "U"):
-        if inside:
-            raise FormulaError(node[-1], f"{kind} inside another temporal operator (e.g. G[a,b] F[0,c] f) is not supported yet")
-        for child in (node[3], node[4]) if kind == "U" else (node[3],):
-            _check_nesting(child, True)
-    elif kind in ("and", "or"):
-        _check_nesting(node[1], inside)
-        _check_nesting(node[2], inside)
-    elif kind == "not":
-        _check_nesting(node[1], inside)
 
 
 def signals_of(node) -> set[str]:
@@ -196,13 +184,15 @@ def horizon_of(node) -> float:
 
 
 class Window(NamedTuple):
-    """One temporal operator at t = 0 (or a state formula: F[0, 0]), in control steps."""
+    """One temporal operator read at t = 0 (or a state formula: F[0, 0]), in control steps,
+    over operand streams (:class:`Stream`) that lag the samples by ``delay`` steps."""
 
     kind: str  # "G", "F" or "U"
     first: int
     last: int
-    operand: tuple  # the state formula (U: the left one)
-    right: tuple | None = None  # U: the right one
+    operand: "Stream"  # U: the left operand
+    right: "Stream | None" = None  # U: the right one
+    delay: int = 0  # the operands' common lag (the faster one is delayed to it)
 
 
 def windows(node, dt: float, n_steps: int) -> tuple[Window, ...]:
@@ -215,10 +205,169 @@ def windows(node, dt: float, n_steps: int) -> tuple[Window, ...]:
     if kind in ("G", "F", "U"):
         a, b = (0.0, (n_steps - 1) * dt) if node[1] is None else (node[1], node[2])
         first, last = _steps(a, dt, node[-1]), _steps(b, dt, node[-1])
-        if last > n_steps - 1:
-            raise FormulaError(node[-1], f"interval [{a:g}, {b:g}] s reaches past the horizon ({(n_steps - 1) * dt:g} s)")
-        return (Window(kind, first, last, node[3], node[4] if kind == "U" else None),)
-    return (Window("F", 0, 0, node),)
+        ops = (stream(node[3], dt),) + ((stream(node[4], dt),) if kind == "U" else ())
+        delay = max(o.delay for o in ops)
+        ops = tuple(_delayed(o, delay) for o in ops)
+        if last + delay > n_steps - 1:
+            reach = (last + delay) * dt
+            raise FormulaError(node[-1], f"interval [{a:g}, {b:g}] s reaches past the horizon ({(n_steps - 1) * dt:g} s)"
+                               + (f": with the operators inside it, to {reach:g} s" if delay else ""))  # fmt: skip
+        return (Window(kind, first, last, ops[0], ops[1] if kind == "U" else None, delay),)
+    return (Window("F", 0, 0, _State(node)),)
+
+
+def memory(node, dt: float, n_steps: int) -> int:
+    """Scalars per rollout that a formula's monitor carries: 6 per operator read at t = 0 plus
+    its operand streams' rings (a ring per nested operator, as long as its window)."""
+    return sum(6 + w.operand.size + (w.right.size if w.right is not None else 0) for w in windows(node, dt, n_steps))
+
+
+# ----------------------------------------------------------------------------- streams (nested operators)
+
+
+def _temporal(node) -> bool:
+    return node[0] in ("G", "F", "U") or (node[0] in ("not", "and", "or") and any(_temporal(c) for c in node[1:] if isinstance(c, tuple)))
+
+
+def stream(node, dt: float) -> "Stream":
+    """A sub-formula as a stream of its robustness: the value at sample ``j`` comes out at step
+    ``j + delay`` (a nested operator looks ``b`` steps ahead, so it lags by ``b``)."""
+    if not _temporal(node):
+        return _State(node)
+    kind = node[0]
+    if kind == "not":
+        return _Neg(stream(node[1], dt))
+    if kind in ("and", "or"):
+        l, r = stream(node[1], dt), stream(node[2], dt)
+        d = max(l.delay, r.delay)
+        return _Bool(kind == "and", _delayed(l, d), _delayed(r, d))
+    if node[1] is None:
+        raise FormulaError(node[-1], f"{kind} inside another operator needs an interval ({kind}[a,b])")
+    a, b = _steps(node[1], dt, node[-1]), _steps(node[2], dt, node[-1])
+    if kind == "U":
+        l, r = stream(node[3], dt), stream(node[4], dt)
+        d = max(l.delay, r.delay)
+        return _Until(a, b, _delayed(l, d), _delayed(r, d))
+    return _Win(kind == "G", a, b, stream(node[3], dt))
+
+
+def _lme(x, s, axis=-1):
+    """log-mean-exp: ``log(mean exp(s x)) / s`` (s = -beta: the smooth min, +beta: the max)."""
+    m = jnp.max(s * x, axis=axis, keepdims=True)
+    return (jnp.squeeze(m, axis) + jnp.log(jnp.mean(jnp.exp(s * x - m), axis=axis))) / s
+
+
+def _push(ring, x):
+    return jnp.concatenate([ring[1:], x[None]])
+
+
+class _State:
+    """A state formula: its robustness at the current sample (no lag, no memory)."""
+
+    delay, size = 0, 0
+
+    def __init__(self, f):
+        self.f = f
+
+    def init(self, zero):
+        return ()
+
+    def step(self, st, sig, beta):
+        return (), state_robustness(self.f, sig), state_robustness(self.f, sig, beta)
+
+
+class _Neg:
+    def __init__(self, child):
+        self.child, self.delay, self.size = child, child.delay, child.size
+
+    def init(self, zero):
+        return self.child.init(zero)
+
+    def step(self, st, sig, beta):
+        st, x, xs = self.child.step(st, sig, beta)
+        return st, -x, -xs
+
+
+class _Delay:
+    """A stream held back ``d`` steps by a ring of its last values."""
+
+    def __init__(self, child, d):
+        self.child, self.d, self.delay, self.size = child, d, child.delay + d, child.size + 2 * d
+
+    def init(self, zero):
+        ring = jnp.zeros((self.d,), zero.dtype) + zero
+        return (self.child.init(zero), ring, ring)
+
+    def step(self, st, sig, beta):
+        inner, ring, ring_s = st
+        inner, x, xs = self.child.step(inner, sig, beta)
+        return (inner, _push(ring, x), _push(ring_s, xs)), ring[0], ring_s[0]
+
+
+def _delayed(s, d):
+    return s if d == s.delay else _Delay(s, d - s.delay)
+
+
+class _Bool:
+    def __init__(self, is_min, l, r):  # noqa: E741
+        self.is_min, self.l, self.r, self.delay, self.size = is_min, l, r, l.delay, l.size + r.size
+
+    def init(self, zero):
+        return (self.l.init(zero), self.r.init(zero))
+
+    def step(self, st, sig, beta):
+        sl, x, xs = self.l.step(st[0], sig, beta)
+        sr, y, ys = self.r.step(st[1], sig, beta)
+        return (sl, sr), _pair(self.is_min, x, y, None), _pair(self.is_min, xs, ys, beta)
+
+
+class _Win:
+    """``G[a,b]`` / ``F[a,b]`` inside another operator: the min / max over a ring of the
+    operand's last ``b - a + 1`` values (they are ``j + a .. j + b`` for ``j`` = now - delay)."""
+
+    def __init__(self, is_min, a, b, child):
+        self.is_min, self.a, self.b, self.child = is_min, a, b, child
+        self.delay, self.size = child.delay + b, child.size + 2 * (b - a + 1)
+
+    def init(self, zero):
+        ring = jnp.zeros((self.b - self.a + 1,), zero.dtype) + zero
+        return (self.child.init(zero), ring, ring)
+
+    def step(self, st, sig, beta):
+        inner, ring, ring_s = st
+        inner, x, xs = self.child.step(inner, sig, beta)
+        ring, ring_s = _push(ring, x), _push(ring_s, xs)
+        value = jnp.min(ring) if self.is_min else jnp.max(ring)
+        return (inner, ring, ring_s), value, _lme(ring_s, -beta if self.is_min else beta)
+
+
+class _Until:
+    """``l U[a,b] r`` inside another operator, over rings of both operands' last ``b + 1``
+    values (``j .. j + b``): ``max over p in [a, b] of min(r_p, min over q < p of l_q)``."""
+
+    def __init__(self, a, b, l, r):  # noqa: E741
+        self.a, self.b, self.l, self.r = a, b, l, r
+        self.delay, self.size = l.delay + b, l.size + r.size + 4 * (b + 1)
+
+    def init(self, zero):
+        ring = jnp.zeros((self.b + 1,), zero.dtype) + zero
+        return (self.l.init(zero), self.r.init(zero), ring, ring, ring, ring)
+
+    def step(self, st, sig, beta):
+        sl, sr, lr, lrs, rr, rrs = st
+        sl, x, xs = self.l.step(sl, sig, beta)
+        sr, y, ys = self.r.step(sr, sig, beta)
+        lr, lrs, rr, rrs = _push(lr, x), _push(lrs, xs), _push(rr, y), _push(rrs, ys)
+        inf = jnp.full((1,), jnp.inf, x.dtype)
+        prefix = jnp.concatenate([inf, jax.lax.cummin(lr)[:-1]])  # min over q < p
+        value = jnp.max(jnp.minimum(rr, prefix)[self.a:])
+        # the smooth prefix min over q < p: a cumulative log-mean-exp (p = 0: none, the right operand alone)
+        c = jax.lax.cumlogsumexp(-beta * lrs)[:-1] - jnp.log(jnp.arange(1, self.b + 1, dtype=x.dtype))
+        cand_s = jnp.concatenate([rrs[:1], _pair(True, rrs[1:], -c / beta, beta)])
+        return (sl, sr, lr, lrs, rr, rrs), value, _lme(cand_s[self.a:], beta)
+
+
+Stream = _State | _Neg | _Delay | _Bool | _Win | _Until
 
 
 def _steps(x: float, dt: float, col: int) -> int:
@@ -250,7 +399,8 @@ def _pair(is_min: bool, a, b, beta):
 
 class Acc(NamedTuple):
     """A window's running values: exact ``value`` (and ``prefix``: U's running min of its left
-    operand), smooth as log-sum-exp pairs ``(max, sum)`` of ``sign * beta * x``."""
+    operand), smooth as log-sum-exp pairs ``(max, sum)`` of ``sign * beta * x``, and the
+    operand streams' states."""
 
     value: Any
     prefix: Any
@@ -258,6 +408,7 @@ class Acc(NamedTuple):
     s_sum: Any
     p_max: Any
     p_sum: Any
+    streams: tuple = ()
 
 
 FLOOR = -1e30  # a log-sum-exp's running max before its first term (finite: no NaN in its gradient)
@@ -265,7 +416,8 @@ FLOOR = -1e30  # a log-sum-exp's running max before its first term (finite: no N
 
 def initial(win: Window, zero) -> Acc:
     inf = zero + jnp.inf
-    return Acc(inf if win.kind == "G" else -inf, inf, zero + FLOOR, zero, zero + FLOOR, zero)
+    streams = (win.operand.init(zero),) + ((win.right.init(zero),) if win.right is not None else ())
+    return Acc(inf if win.kind == "G" else -inf, inf, zero + FLOOR, zero, zero + FLOOR, zero, streams)
 
 
 def _lse_add(m, s, x):
@@ -274,26 +426,28 @@ def _lse_add(m, s, x):
 
 
 def update(win: Window, acc: Acc, k, sig: dict, beta) -> Acc:
-    """One sample ``k``: fold it into the window if ``first <= k <= last``."""
-    inside = (k >= win.first) & (k <= win.last)
-    x = state_robustness(win.operand, sig)
-    xs = state_robustness(win.operand, sig, beta)
+    """One step ``k``: the operands' value at sample ``i = k - delay``, folded into the window
+    if ``first <= i <= last``."""
+    i = k - win.delay
+    inside = (i >= win.first) & (i <= win.last)
+    sl, x, xs = win.operand.step(acc.streams[0], sig, beta)
     if win.kind == "U":
-        y, ys = state_robustness(win.right, sig), state_robustness(win.right, sig, beta)
-        cand = jnp.minimum(y, acc.prefix)  # the prefix covers t'' < t' (k not yet in it)
-        count = jnp.maximum(k, 1).astype(x.dtype)  # samples 0 .. k-1 in the prefix
+        sr, y, ys = win.right.step(acc.streams[1], sig, beta)
+        cand = jnp.minimum(y, acc.prefix)  # the prefix covers t'' < t' (i not yet in it)
+        count = jnp.maximum(i, 1).astype(x.dtype)  # samples 0 .. i-1 in the prefix
         p_soft = jnp.where(acc.p_sum > 0, -(acc.p_max + jnp.log(jnp.where(acc.p_sum > 0, acc.p_sum, 1.0) / count)) / beta, jnp.inf)
         cand_s = jnp.where(jnp.isfinite(p_soft), _pair(True, ys, jnp.where(jnp.isfinite(p_soft), p_soft, 0.0), beta), ys)
         sm, ss = _lse_add(acc.s_max, acc.s_sum, beta * cand_s)
         pm, ps = _lse_add(acc.p_max, acc.p_sum, -beta * xs)
-        before = k < win.first  # the prefix runs from 0
-        return Acc(jnp.where(inside, jnp.maximum(acc.value, cand), acc.value), jnp.minimum(acc.prefix, x),
+        prefix_on = (i >= 0) & (i <= win.last)  # the prefix runs from sample 0
+        return Acc(jnp.where(inside, jnp.maximum(acc.value, cand), acc.value), jnp.where(prefix_on, jnp.minimum(acc.prefix, x), acc.prefix),
                    jnp.where(inside, sm, acc.s_max), jnp.where(inside, ss, acc.s_sum),
-                   jnp.where(inside | before, pm, acc.p_max), jnp.where(inside | before, ps, acc.p_sum))  # fmt: skip
+                   jnp.where(prefix_on, pm, acc.p_max), jnp.where(prefix_on, ps, acc.p_sum), (sl, sr))  # fmt: skip
     sign = -1.0 if win.kind == "G" else 1.0
     sm, ss = _lse_add(acc.s_max, acc.s_sum, sign * beta * xs)
     value = jnp.minimum(acc.value, x) if win.kind == "G" else jnp.maximum(acc.value, x)
-    return acc._replace(value=jnp.where(inside, value, acc.value), s_max=jnp.where(inside, sm, acc.s_max), s_sum=jnp.where(inside, ss, acc.s_sum))
+    return Acc(jnp.where(inside, value, acc.value), acc.prefix, jnp.where(inside, sm, acc.s_max), jnp.where(inside, ss, acc.s_sum),
+               acc.p_max, acc.p_sum, (sl,))  # fmt: skip
 
 
 def final(win: Window, acc: Acc, beta) -> tuple:

@@ -315,12 +315,16 @@ def figure(result: dict, path: Path) -> str:
 
 
 def run(sweep_path: str, axis: str, out_dir: str, low=None, high=None, levels: int = 8, n: int = 32, rounds: int = 2,
-        thresholds=(0.5, 0.95), log=print) -> dict:  # fmt: skip
+        thresholds=(0.5, 0.95), log=print, requirement: str | None = None) -> dict:  # fmt: skip
+    """``requirement``: the rate located is that of this [[requirement]] holding (the sweep's
+    criterion becomes ``requirement:NAME``)."""
     import pandas as pd
 
     from qjax.study import storage
 
     sw = sampling.load(sweep_path)
+    if requirement is not None:
+        sw = sampling.Sweep(sw.spec.model_copy(update={"criterion": f"requirement:{requirement}"}), sw.run, sw.source, sw.text)
     with storage.nothing_left_on_refusal(out_dir):
         out = storage.check_writable(out_dir)
         result = stress(sw, axis, low, high, levels, n, rounds, thresholds, log=log)
