@@ -63,13 +63,18 @@ def _random_formula(rng, depth=3, budget=None):
     return f"{kind}[{ta},{tb}] ({f})", f"({word}[{a},{b}] {rf})"
 
 
+# a program of a hundred random requirements runs 300 steps: XLA's cheapest optimisation
+# compiles it a third faster (the monitor and the recorded signals come from the same program)
+QUICK = {"xla_backend_optimization_level": 0, "xla_llvm_disable_expensive_passes": True}
+
+
 def _run(formulas, beta=10.0, overrides=None):
     raw = {"sim": {"dtype": "float64", "horizon": HORIZON, "trace_every": 1, "controllers": ["adaptive"]},
            "requirement": [{"name": f"r{i}", "formula": f, "temperature": beta} for i, f in enumerate(formulas)], **(overrides or {})}  # fmt: skip
     spec = config.validate(raw)
     cfg = spec.sim_config()
-    res = jax.jit(rollout, static_argnums=1)(config.to_params(spec, "adaptive"), cfg)
-    return res, cfg
+    p = config.to_params(spec, "adaptive")
+    return jax.jit(rollout, static_argnums=1).lower(p, cfg).compile(QUICK)(p), cfg
 
 
 def _rtamt(text: str, signals: dict) -> float:
