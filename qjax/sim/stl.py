@@ -171,15 +171,6 @@ def signals_of(node) -> set[str]:
     return set().union(*(signals_of(c) for c in children))
 
 
-def horizon_of(node) -> float:
-    """How far into the future (s) the formula reads; ``G`` without an interval: 0 (the whole horizon)."""
-    if node[0] == "atom":
-        return 0.0
-    if node[0] in ("G", "F", "U"):
-        return node[2] or 0.0
-    return max(horizon_of(c) for c in node[1:] if isinstance(c, tuple))
-
-
 # ----------------------------------------------------------------------------- the monitor
 
 
