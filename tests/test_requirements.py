@@ -253,3 +253,22 @@ def test_memory_per_rollout_is_the_nested_windows_not_the_horizon():
         assert held == stl.memory(spec.requirements()[0][1], cfg.dt, cfg.n_steps)
         sizes.append(held)
     assert sizes[0] == sizes[1] == 6 + 2 * 31 + 6 + 2 * 11 + 2 * 20  # G and U at the top; F's ring, G's ring, the delay of U's left side
+
+
+def test_worst_falsifies_a_requirement_that_monte_carlo_with_the_same_budget_satisfies():
+    """sweeps/falsify.toml: the adaptive law's error after 4 s stays under 0.335 m in 1024 plain
+    Monte-Carlo draws, but not in the corner of the supports the falsifier ascends to. The point
+    found is re-flown with a full trace and checked without the STL monitor."""
+    from qjax.study import batch, sampling, worst
+
+    sw = sampling.load("sweeps/falsify.toml")
+    r = worst.search(sw, "requirement:settled_after_4s", budget=1024, log=lambda *_: None)
+    assert r["found_by"] == "gradient ascent" and r["value"] > 0 > r["monte_carlo_same_budget"]["max"]
+    assert r["used"] <= r["budget"] == r["monte_carlo_same_budget"]["n"]
+    _, host, _ = batch.draw_batch_at(sw, np.array([r["start_sample"]]))
+    p = batch.insert(jax.tree.map(jnp.asarray, host), {k: jnp.asarray([v], jnp.float32) for k, v in r["params"].items()})
+    cfg = dataclasses.replace(sw.sim_config(trace_every=1), controller="adaptive")
+    tr = jax.vmap(rollout, in_axes=(0, None))(p, cfg).trace
+    t, err = np.asarray(tr.t[0]), np.asarray(tr.position_error[0])
+    window = (t >= 4.0 - 1e-6) & (t <= 9.9 + 1e-6)
+    assert err[window].max() - 0.335 == pytest.approx(r["value"], abs=1e-5)
