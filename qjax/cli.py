@@ -363,6 +363,27 @@ def _stress(args) -> int:
     return 0
 
 
+def _reliability(args) -> int:
+    from qjax.study import rare, reliability, report
+
+    if (args.requirement is None) == (args.metric is None):
+        raise ConfigError("--requirement / --metric: give exactly one (a [[requirement]] of the sweep, or a metric with --threshold)")
+    metric = f"requirement:{args.requirement}" if args.requirement else args.metric
+    methods = tuple(m.strip() for m in args.method.split(",") if m.strip())
+    r = reliability.run(args.sweep, args.out, metric, args.threshold, methods, args.target_cov, args.budget, args.controller, args.seed,
+                        args.starts, args.level_size, args.kernel, args.noise_sample, log=_note)  # fmt: skip
+    out = Path(args.out)
+    page = report.build(out) if (out / "results.parquet").is_file() and (out / "manifest.json").is_file() else report.reliability_page(out)
+    print(f"failure: {r['failure']} ({r['controller']})")
+    for key, e in r["estimates"].items():
+        ci = f"[{e['ci'][0]:.3g}, {e['ci'][1]:.3g}]" if e.get("ci") else "no CI"
+        print(f"{rare.METHOD_NAMES[key]:>30}: P = {e['p']:.4g} {ci}, {e['rollouts']:.0f} rollouts, {e['wall_s']:.1f} s")
+    for d in r["estimates"].get("form", {}).get("design_points", []):
+        print(f"design point beta = {d['beta']:.4f}: replay: {d['replay']}")
+    print(f"wrote {out / 'reliability.json'} and {page}")
+    return 0
+
+
 def _command(sub, name: str, summary: str, description: str, func):
     p = sub.add_parser(name, help=summary, description=description)
     p.set_defaults(func=func)
@@ -478,6 +499,27 @@ def _parser_stress(sub) -> None:
     st.add_argument("--requirement", metavar="NAME", help="locate the rate at which this [[requirement]] holds instead of the sweep's criterion")
 
 
+def _parser_reliability(sub) -> None:
+    r = _command(sub, "reliability", "how likely a rare failure is: FORM/SORM, importance sampling, subset simulation, Monte-Carlo",
+                 "Estimate the probability that a requirement is violated (or a metric reaches a threshold) over the sweep's "
+                 "continuous axes, mapped to standard normals: the most likely failures (design points, by HL-RF with exact "
+                 "gradients), FORM/SORM, and sampling estimators with confidence intervals and their cost in rollouts.", _reliability)  # fmt: skip
+    r.add_argument("sweep", help="sweep file (TOML)")
+    r.add_argument("--out", required=True, help="output folder (reliability.json, .png, .html; a sweep folder gets a section in its report)")
+    r.add_argument("--requirement", metavar="NAME", help="failure: this [[requirement]] of the sweep is violated (robustness <= 0)")
+    r.add_argument("--metric", help="failure: this metric >= --threshold (final_position_error, ise, final_window_rms, peak_tilt)")
+    r.add_argument("--threshold", type=float, help="with --metric: the failure threshold, in the metric's units")
+    r.add_argument("--method", default="form,sorm,is,subset", help="comma-separated: form, sorm, is, subset, mc (default form,sorm,is,subset)")
+    r.add_argument("--target-cov", type=float, default=0.1, help="sampling estimators stop at this coefficient of variation (default 0.1)")
+    r.add_argument("--budget", type=int, default=100_000, help="rollouts per sampling estimator at most (default 100000)")
+    r.add_argument("--controller", help="controller of the sweep (default: its first)")
+    r.add_argument("--seed", type=int, help="seed of the estimators' draws (default: the sweep's)")
+    r.add_argument("--starts", type=int, default=4, help="FORM starts (default 4)")
+    r.add_argument("--level-size", type=int, default=1000, help="subset simulation's samples per level in its first run (default 1000)")
+    r.add_argument("--kernel", default="mma", help="subset simulation's MCMC: mma (modified Metropolis, default) or acs (adaptive conditional)")
+    r.add_argument("--noise-sample", type=int, default=0, help="the sample whose noise key every rollout uses (default 0)")
+
+
 def _parser_controllers(sub) -> None:
     c = _command(sub, "controllers", "the controller names known here and their gains",
                  "List every controller name (built-in, registered, installed by entry point); with a name, its gains: "
@@ -507,7 +549,9 @@ def build_parser() -> argparse.ArgumentParser:
     ap = argparse.ArgumentParser(prog="qjax", description="Robustness studies of adaptive quadrotor controllers in JAX.")
     ap.add_argument("--version", action="version", version=f"qjax {qjax.__version__}")
     sub = ap.add_subparsers(dest="command", required=True)
-    for add in (_parser_run, _parser_sweep, _parser_replay, _parser_tune, _parser_report, _parser_plan, _parser_worst, _parser_stress, _parser_controllers, _parser_bench):
+    verbs = (_parser_run, _parser_sweep, _parser_replay, _parser_tune, _parser_report, _parser_plan, _parser_worst, _parser_stress, _parser_reliability,
+             _parser_controllers, _parser_bench)  # fmt: skip
+    for add in verbs:
         add(sub)
     return ap
 

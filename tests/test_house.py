@@ -122,8 +122,8 @@ def test_every_import_points_down_the_layers():
 
 def test_the_study_layer_imports_in_its_stated_order():
     """draws -> batch -> sweep -> analyses -> report (a module imports only from before it)."""
-    order = ["stats", "storage", "labels", "figures", "distributions", "constraints", "design", "sampling", "objectives", "batch", "sweep",
-             "worst", "stress", "sensitivity", "simulate", "report"]  # fmt: skip
+    order = ["stats", "storage", "labels", "figures", "distributions", "standard", "constraints", "design", "sampling", "objectives", "batch",
+             "sweep", "worst", "stress", "sensitivity", "rare", "reliability", "simulate", "report"]  # fmt: skip
     study = {f"qjax.study.{m}": i for i, m in enumerate(order)}
     assert set(study) == {m for m in MODULES if m.startswith("qjax.study.")}
     up = [f"{n} -> {d}" for n, deps in GRAPH.items() if n in study for d in deps if d in study and study[d] > study[n]]

@@ -21,7 +21,7 @@ import numpy as np  # noqa: E402
 import pandas as pd  # noqa: E402
 
 from qjax.errors import ConfigError  # noqa: E402
-from qjax.study import stats, storage  # noqa: E402
+from qjax.study import rare, stats, storage  # noqa: E402
 from qjax.study.figures import color_of, linestyle_of
 from qjax.study.figures import save as _save_fig  # noqa: E402
 from qjax.study.labels import UNITS, axis_label  # noqa: E402,F401
@@ -618,7 +618,6 @@ def ensure_sensitivity(out: Path, manifest: dict) -> None:
 def build(out_dir: str | Path, k_worst: int = 10, formats: tuple[str, ...] = ()) -> Path:
     """Write ``report.html`` (and its PNGs and CSVs) into a finished sweep folder; ``formats``
     (``"svg"``, ``"pdf"``) adds vector copies of the figures."""
-    from jinja2 import Environment, PackageLoader, select_autoescape
 
     global _FORMATS
     _FORMATS = tuple(formats)
@@ -657,6 +656,7 @@ def build(out_dir: str | Path, k_worst: int = 10, formats: tuple[str, ...] = ())
         if key in sens and len(sens[key]):
             tables[f"sensitivity_{key}"] = sens[key]
     worst_case = storage.read_json(out / "worst.json") if (out / "worst.json").is_file() else None
+    rel = storage.read_json(out / "reliability.json") if (out / "reliability.json").is_file() else None
     if pair_df is not None:
         tables.update(paired=pair_df, pairwise=pw, ranking=rank_df)
     for name, df in tables.items():
@@ -670,8 +670,7 @@ def build(out_dir: str | Path, k_worst: int = 10, formats: tuple[str, ...] = ())
     except ValueError:
         n_needed = None
     plan = {"half_width": worst_hw, "target": target, "n_needed": n_needed, "p": p_worst}
-    env = Environment(loader=PackageLoader("qjax", "templates"), autoescape=select_autoescape(["html"]))
-    env.filters["num"] = _num
+    env = _environment()
     env.filters["plog"] = p_html
     env.filters["pval"] = pvalue_html
     env.filters["metric"] = metric_label
@@ -690,8 +689,27 @@ def build(out_dir: str | Path, k_worst: int = 10, formats: tuple[str, ...] = ())
         n_redraws=int(table["redraws"].sum() // max(len(ctrls), 1)) if "redraws" in table else None,
         has_baseline="non_adaptive" in ctrls, requirements=req_df.to_dict("records"),
         formulas={r["name"]: r["formula"] for r in manifest.get("run_config", {}).get("requirement", [])},
+        rel=rel, method_names=rare.METHOD_NAMES, method_notes=rare.METHOD_NOTES,
     )  # fmt: skip
     page = out / "report.html"
+    storage.write_text(html, page)
+    return page
+
+
+def _environment():
+    from jinja2 import Environment, PackageLoader, select_autoescape
+
+    env = Environment(loader=PackageLoader("qjax", "templates"), autoescape=select_autoescape(["html"]))
+    env.filters["num"] = _num
+    return env
+
+
+def reliability_page(out_dir: str | Path) -> Path:
+    """``reliability.html`` beside a ``reliability.json`` (its section of a sweep's report, alone)."""
+    out = Path(out_dir)
+    rel = storage.read_json(out / "reliability.json")
+    html = _environment().get_template("reliability.html").render(rel=rel, method_names=rare.METHOD_NAMES, method_notes=rare.METHOD_NOTES)
+    page = out / "reliability.html"
     storage.write_text(html, page)
     return page
 

@@ -1,0 +1,298 @@
+"""``qjax reliability``: how likely is a failure, when it is rare?
+
+The limit state is ``g(u)``, ``u`` standard normal (:mod:`qjax.study.standard` maps it to the
+sweep's continuous axes): a requirement's exact robustness, or ``threshold - metric``; failure
+is ``g <= 0``, and a diverged rollout is a failure (``g = -inf``). What is held:
+
+* one controller (``--controller``, default the sweep's first);
+* discrete axes (grid, list, choice) are refused: condition on a value (make the axis fixed);
+* the scenario's noise keys (turbulence, sensor noise) are conditioned on: every rollout uses
+  the key of sample ``noise_sample`` of the sweep, so the probability is over the continuous
+  axes for that one realisation of the noise.
+
+The estimators (:mod:`qjax.study.rare`): ``form`` (design points by improved HL-RF with the
+exact ``jax`` gradient of the whole rollout, several starts), ``sorm`` (curvatures at each
+design point), ``is`` (importance sampling at the design points), ``subset`` (subset
+simulation), ``mc`` (plain Monte-Carlo). ``is`` needs ``form``'s design points and runs it first.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import time
+import zlib
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from qjax import xla
+from qjax.controllers import family_of
+from qjax.errors import ConfigError
+from qjax.rollout import BAD_STATUSES, STATUS_NAMES, rollout, summarize
+from qjax.study import batch as batching
+from qjax.study import objectives, rare, sampling, standard, worst
+
+METHODS = ("form", "sorm", "is", "subset", "mc")
+CHUNK = 4096  # rollouts per call at most
+BAD = tuple(STATUS_NAMES.index(s) for s in BAD_STATUSES)
+MAX_BUDGET = 10_000_000
+
+
+@dataclasses.dataclass
+class Problem:
+    sw: sampling.Sweep
+    controller: str
+    metric: str
+    threshold: float | None
+    transform: standard.Transform
+    noise_sample: int
+    cfg: object
+    template: object  # host params of one row
+
+    def describe(self) -> str:
+        if self.metric.startswith(objectives.REQUIREMENT):
+            name = self.metric.removeprefix(objectives.REQUIREMENT)
+            formula = next(r.formula for r in self.sw.run.requirement if r.name == name)
+            return f"requirement {name} violated: robustness of {formula} <= 0"
+        return f"{objectives.column_of(self.metric)} >= {self.threshold:g}"
+
+
+def check_args(methods, target_cov, budget, threshold, metric) -> tuple[str, ...]:
+    methods = tuple(methods)
+    bad = [m for m in methods if m not in METHODS]
+    if bad or not methods:
+        raise ConfigError(f"--method: unknown {', '.join(bad) or '(none)'}; allowed: {', '.join(METHODS)} (comma-separated)")
+    if not (isinstance(target_cov, float) and math.isfinite(target_cov) and 0 < target_cov < 1):
+        raise ConfigError(f"--target-cov: must be in (0, 1), got {target_cov}")
+    if not isinstance(budget, int) or not 16 <= budget <= MAX_BUDGET:
+        raise ConfigError(f"--budget: must be a whole number of rollouts in [16, {MAX_BUDGET}] per method, got {budget}")
+    if not metric.startswith(objectives.REQUIREMENT) and (threshold is None or not math.isfinite(threshold)):
+        raise ConfigError(f"--threshold: --metric {metric} needs a finite threshold (failure: the metric >= it), got {threshold}")
+    return methods
+
+
+def problem(sw: sampling.Sweep, metric: str, threshold: float | None, controller: str | None = None, noise_sample: int = 0,
+            checkpoint_every: int = 25) -> Problem:  # fmt: skip
+    objectives.check_metric(metric, [r.name for r in sw.run.requirement])
+    if sw.spec.on_invalid != "error" or sw.spec.sampling != "random":
+        raise ConfigError(f"{sw.source}: reliability needs on_invalid = \"error\" and sampling = \"random\" (a rejection or a design changes the distribution)")
+    if not isinstance(noise_sample, int) or not 0 <= noise_sample < sw.n_samples:
+        raise ConfigError(f"--noise-sample: must be a sample of the sweep in [0, {sw.n_samples - 1}], got {noise_sample}")
+    sw, controller = batching.one_controller(sw, controller)
+    bases = {p: sampling.get_path(sw.base_params, p) for p in sw.axes}
+    transform = standard.Transform(sw.axes, bases, sw.source)
+    cfg = dataclasses.replace(sw.sim_config(), controller=family_of(controller), checkpoint_every=checkpoint_every,
+                              soft_tilt=objectives.SOFT_TILT_BETA if metric == "peak_tilt" else 0.0)  # fmt: skip
+    _, template, _ = batching.draw_batch_at(sw, np.array([noise_sample]))
+    return Problem(sw, controller, metric, threshold, transform, noise_sample, cfg, template)
+
+
+def _g(pb: Problem, summary: dict):
+    value = objectives.true_value(pb.metric, summary)  # higher is worse
+    g = -value if pb.metric.startswith(objectives.REQUIREMENT) else pb.threshold - value
+    return jnp.where(jnp.isin(summary["status"], jnp.asarray(BAD)), -jnp.inf, g)
+
+
+def _size(n: int) -> int:
+    return min(CHUNK, max(8, 1 << (int(n) - 1).bit_length()))
+
+
+def limit_state(pb: Problem) -> rare.LimitState:
+    """The batched limit state and its gradient (programs compiled once per padded batch size)."""
+    dtype = np.dtype(pb.sw.run.sim.dtype)
+    fwd, grad = {}, {}
+
+    def batch(xs: dict, n: int):
+        rows = jax.tree.map(lambda a: np.repeat(a[:1], n, axis=0), pb.template)
+        pad = {p: np.concatenate([v, np.repeat(v[-1:], n - len(v), 0)]).astype(dtype) for p, v in xs.items()}
+        return jax.tree.map(jnp.asarray, rows), {p: jnp.asarray(v) for p, v in pad.items()}
+
+    def run(b, xs):
+        res = jax.vmap(rollout, in_axes=(0, None))(batching.insert(b, xs), pb.cfg)
+        return _g(pb, summarize(res, pb.cfg))
+
+    def value_fn(u):
+        out = []
+        for s in range(0, len(u), CHUNK):
+            part = u[s : s + CHUNK]
+            m = _size(len(part))
+            fn = fwd.setdefault(m, xla.jit(run))
+            out.append(np.asarray(fn(*batch(pb.transform.forward(part)[0], m)), float)[: len(part)])
+        return np.concatenate(out) if out else np.zeros(0)
+
+    def objective(x, b):
+        g = run(b, x)
+        return jnp.sum(jnp.where(jnp.isfinite(g), g, 0.0)), g
+
+    def grad_fn(u):
+        m = _size(len(u))
+        if len(u) > m:
+            parts = [grad_fn(u[s : s + CHUNK]) for s in range(0, len(u), CHUNK)]
+            return np.concatenate([p[0] for p in parts]), np.concatenate([p[1] for p in parts])
+        xs, jacs = pb.transform.forward(u)
+        fn = grad.setdefault(m, xla.jit(jax.value_and_grad(objective, has_aux=True)))
+        (_, g), dx = fn(*reversed(batch(xs, m)))
+        g = np.asarray(g, float)[: len(u)]
+        dg = pb.transform.pullback(jacs, {p: np.asarray(v, float)[: len(u)] for p, v in dx.items()})
+        return g, np.where(np.isfinite(g)[:, None], dg, np.nan)
+
+    return rare.LimitState(value_fn, pb.transform.dim, grad_fn)
+
+
+def gradient_cost(ls: rare.LimitState, u: np.ndarray) -> float:
+    """A gradient row's time over a forward row's, both compiled first, on the same rows (>= 1)."""
+    ls.value_fn(u), ls.grad_fn(u)
+    t0 = time.perf_counter()
+    ls.value_fn(u)
+    t_fwd = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    ls.grad_fn(u)
+    return max(1.0, (time.perf_counter() - t0) / max(t_fwd, 1e-9))
+
+
+def form_starts(ls: rare.LimitState, rng, k: int, n: int) -> np.ndarray:
+    """``k`` FORM starts: of ``n`` standard-normal draws, the lowest ``g`` in distinct directions."""
+    u = rng.standard_normal((n, ls.dim))
+    g = ls.value(u)
+    order = np.argsort(np.where(np.isfinite(g), g, -np.inf), kind="stable")
+    picked = []
+    for i in order:
+        d = u[i] / max(np.linalg.norm(u[i]), 1e-12)
+        if all(d @ (u[j] / max(np.linalg.norm(u[j]), 1e-12)) < 0.9 for j in picked):
+            picked.append(i)
+        if len(picked) == k:
+            break
+    return u[picked]
+
+
+def _rng(seed: int, method: str):
+    return np.random.default_rng([seed, zlib.crc32(method.encode())])
+
+
+def design_point_record(pb: Problem, point: dict) -> dict:
+    """A design point in physical units, its coordinates' importance and a replay command."""
+    xs, _ = pb.transform.forward(np.asarray(point["u"], float)[None])
+    values = {p: np.asarray(v[0], float).tolist() for p, v in xs.items()}
+    alpha = np.asarray(point["alpha"], float)
+    importance = dict(sorted(zip(pb.transform.names, (alpha * alpha).tolist()), key=lambda kv: -kv[1]))
+    return {**point, "params": values, "importance": importance, "replay": worst.replay_command(pb.sw, pb.controller, values, pb.noise_sample)}
+
+
+def estimate(pb: Problem, methods=METHODS, target_cov: float = 0.1, budget: int = 100_000, seed: int = 0, starts: int = 4,
+             level_size: int = 1000, kernel: str = "mma", log=print) -> tuple[dict, tuple]:  # fmt: skip
+    """Every requested estimator on one limit state; the FORM design points first where needed."""
+    ls = limit_state(pb)
+    ls.record = 20_000
+    out = {"failure": pb.describe(), "controller": pb.controller, "coordinates": pb.transform.names, "noise_sample": pb.noise_sample,
+           "conditioned_on": f"the noise key of sample {pb.noise_sample} (turbulence, sensor noise: one realisation for every rollout)",
+           "target_cov": target_cov, "budget_per_method": budget, "seed": seed, "estimates": {}}  # fmt: skip
+    if any(m in methods for m in ("form", "sorm", "is")):
+        log(f"reliability: FORM from {starts} starts ({pb.transform.dim} standard-normal coordinates; compiling the gradient)")
+        spent0 = ls.spent
+        u0 = form_starts(ls, _rng(seed, "starts"), starts, max(64, 16 * starts))
+        ls.grad_cost = gradient_cost(ls, u0)
+        ls.spent += 2 * len(u0) * (1 + ls.grad_cost)  # the timing runs
+        fr = rare.form(ls, u0)
+        fr["rollouts"] = ls.spent - spent0  # with the starts' draws and the timing
+        fr["design_points"] = [design_point_record(pb, p) for p in fr["design_points"]]
+        fr["gradient_cost_rollouts"] = ls.grad_cost
+        out["estimates"]["form"] = fr
+        if not fr["design_points"]:
+            log("reliability: FORM found no converged design point")
+    if "sorm" in methods and out["estimates"]["form"]["design_points"]:
+        log("reliability: SORM (Hessians by central differences of the gradient)")
+        out["estimates"]["sorm"] = rare.sorm_all(ls, out["estimates"]["form"])
+    if "is" in methods and out["estimates"]["form"]["design_points"]:
+        log(f"reliability: importance sampling at {len(out['estimates']['form']['design_points'])} design point(s)")
+        out["estimates"]["is"] = rare.importance(ls, out["estimates"]["form"]["design_points"], _rng(seed, "is"), target_cov, budget)
+    if "subset" in methods:
+        log(f"reliability: subset simulation ({level_size} per level, {kernel} kernel)")
+        out["estimates"]["subset"] = rare.subset(ls, _rng(seed, "subset"), level_size, 0.1, target_cov, budget, kernel)
+    if "mc" in methods:
+        log(f"reliability: plain Monte-Carlo (up to {budget} rollouts)")
+        out["estimates"]["mc"] = rare.monte_carlo(ls, _rng(seed, "mc"), target_cov, budget)
+    return out, ls.seen()
+
+
+def figure(result: dict, seen: tuple, path: Path) -> str | None:
+    """The failure domain in the two most important coordinates of the first design point: the
+    points evaluated (failed or not), the design points, FORM's hyperplane and the beta circle."""
+    form = result["estimates"].get("form", {})
+    points = form.get("design_points") or []
+    u, g = seen
+    if not len(u):
+        return None
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from qjax.study.figures import save
+
+    names = result["coordinates"]
+    order = [names.index(k) for k in points[0]["importance"]][:2] if points else list(range(min(2, len(names))))
+    i, j = (order + [None])[:2]
+    fig, ax = plt.subplots(figsize=(6.5, 5))
+    fail = g <= 0
+    y = u[:, j] if j is not None else np.zeros(len(u))
+    ax.scatter(u[~fail, i], y[~fail], s=3, color="#0072B2", alpha=0.35, lw=0, label="evaluated, safe")
+    ax.scatter(u[fail, i], y[fail], s=4, color="#D55E00", alpha=0.6, lw=0, label="evaluated, failed")
+    span = 1.2 * max([float(np.percentile(np.abs(u[:, [i] + ([j] if j is not None else [])]), 99.5))] + [abs(pt["beta"]) for pt in points])
+    for k, pt in enumerate(points):
+        ux, a = np.asarray(pt["u"]), np.asarray(pt["alpha"])
+        ax.plot(ux[i], ux[j] if j is not None else 0, "k*", ms=12, label="design points" if k == 0 else None)
+        if j is not None and np.hypot(a[i], a[j]) > 1e-9:  # alpha . u = beta through u*, in the plane of i and j
+            v = np.array([-a[j], a[i]]) / np.hypot(a[i], a[j])
+            t = np.linspace(-2 * span, 2 * span, 2)
+            ax.plot(ux[i] + t * v[0], ux[j] + t * v[1], "k--", lw=0.8, label="FORM hyperplane" if k == 0 else None)
+    if points:
+        t = np.linspace(0, 2 * np.pi, 200)
+        ax.plot(points[0]["beta"] * np.cos(t), points[0]["beta"] * np.sin(t), color="gray", lw=0.8, label=f"|u| = beta = {points[0]['beta']:.3f}")
+    ax.set_xlim(-span, span)
+    if j is not None:
+        ax.set_ylim(-span, span)
+    ax.set(xlabel=f"u: {names[i]}", ylabel=f"u: {names[j]}" if j is not None else "", aspect="equal" if j is not None else "auto",
+           title=f"Failure domain of {result['controller']} (standard-normal space)")  # fmt: skip
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=7, loc="best")
+    return save(fig, path).name
+
+
+def run(sweep_path: str, out_dir: str, metric: str, threshold: float | None = None, methods=METHODS, target_cov: float = 0.1,
+        budget: int = 100_000, controller: str | None = None, seed: int | None = None, starts: int = 4, level_size: int = 1000,
+        kernel: str = "mma", noise_sample: int = 0, log=print) -> dict:  # fmt: skip
+    """Validate, estimate, write ``reliability.json`` and ``reliability.png`` in ``out_dir``."""
+    from qjax.study import storage
+
+    methods = check_args(methods, target_cov, budget, threshold, metric)
+    if kernel not in ("mma", "acs"):
+        raise ConfigError(f"--kernel: must be mma (modified Metropolis) or acs (adaptive conditional sampling), got {kernel!r}")
+    if not isinstance(starts, int) or not 1 <= starts <= 64 or not isinstance(level_size, int) or not 100 <= level_size <= 1_000_000:
+        raise ConfigError(f"--starts: must be in [1, 64] and --level-size in [100, 1000000], got {starts} and {level_size}")
+    sw = sampling.load(sweep_path)
+    with storage.nothing_left_on_refusal(out_dir):
+        out = storage.check_writable(out_dir)
+        pb = problem(sw, metric, threshold, controller, noise_sample)
+        result, seen = estimate(pb, methods, target_cov, budget, sw.spec.seed if seed is None else seed, starts, level_size, kernel, log)
+    result.update(sweep_file=str(sweep_path), metric=metric, threshold=threshold, methods=list(methods), figure=None)
+    storage.write_json(_plain(result), out / "reliability.json")  # the estimates first: a figure is no reason to lose them
+    result["figure"] = figure(result, seen, out / "reliability.png")
+    storage.write_json(_plain(result), out / "reliability.json")
+    return result
+
+
+def _plain(obj):
+    """JSON-ready: NumPy scalars and arrays as Python numbers and lists."""
+    if isinstance(obj, dict):
+        return {k: _plain(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [_plain(v) for v in obj]
+    if isinstance(obj, np.ndarray):
+        return obj.tolist()
+    if isinstance(obj, np.generic):
+        return obj.item()
+    return obj
+

@@ -1,0 +1,209 @@
+"""Failure probabilities: the standard-normal map, the rare-event estimators on limit states with
+a known answer and against OpenTURNS, and qjax's own limit state against its closed form."""
+
+import json
+import math
+import warnings
+
+import numpy as np
+import pytest
+from scipy.special import ndtr
+
+from qjax import cli
+from qjax.errors import ConfigError
+from qjax.study import distributions as s
+from qjax.study import rare, standard
+
+with warnings.catch_warnings():
+    warnings.simplefilter("ignore")
+    import openturns as ot
+
+ot.Log.Show(ot.Log.NONE)
+
+AXES = {
+    "box": (s.Uniform(dist="uniform", low=[0.0, 1.0], high=[2.0, 3.0]), (2,)),
+    "normal": (s.Normal(dist="normal", mean=1.0, std=0.5), ()),
+    "cut": (s.Normal(dist="normal", mean=1.0, std=0.5, low=0.2, high=1.5), ()),
+    "spread": (s.Relative(dist="relative", spread=0.1), ()),
+    "rel_std": (s.Relative(dist="relative", std=0.1), ()),
+    "wind": (s.Horizontal(dist="horizontal", magnitude={"dist": "uniform", "low": 0.5, "high": 1.5}), (3,)),
+    "disk": (s.Disk(dist="disk", radius=0.05), (3,)),
+    "ball": (s.Disk(dist="ball", radius=0.05), (3,)),
+    "heading": (s.Horizontal(dist="horizontal", magnitude={"dist": "fixed", "value": 1.0}), (3,)),
+    "flat": (s.Normal(dist="normal", mean=[0.0, 0.0, 0.0], std=[0.3, 0.0, 0.3]), (3,)),
+}
+BASES = {"box": [0, 0], "normal": 0, "cut": 0, "spread": 1.5, "rel_std": 1.5, "wind": [0, 0, 0.3], "disk": [0, 0, 0.01], "ball": [0, 0, 0],
+         "heading": [0, 0, 0], "flat": [0, 0, 0]}  # fmt: skip
+
+
+def test_the_standard_normal_map_round_trips_and_its_jacobian_is_its_derivative():
+    t = standard.Transform(AXES, BASES)
+    assert t.dim == 16 and "flat[1]" not in t.names  # a zero-width component has no coordinate
+    u = np.random.default_rng(0).standard_normal((300, t.dim))
+    x, jac = t.forward(u)
+    assert np.abs(t.inverse(x) - u).max() < 1e-9
+    h = 1e-6
+    for path, sl in t.slices.items():
+        for j in range(sl.start, sl.stop):
+            up, um = u.copy(), u.copy()
+            up[:, j] += h
+            um[:, j] -= h
+            fd = (t.forward(up)[0][path] - t.forward(um)[0][path]).reshape(len(u), -1) / (2 * h)
+            assert np.abs(fd - jac[path][:, :, j - sl.start]).max() < 1e-6 * max(1.0, np.abs(fd).max()), (path, j)
+
+
+def test_standard_normals_map_to_the_sweeps_own_laws_and_to_openturns_rosenblatt():
+    from scipy.stats import ks_2samp
+
+    t = standard.Transform(AXES, BASES)
+    rng = np.random.default_rng(1)
+    x, _ = t.forward(rng.standard_normal((20_000, t.dim)))
+    for path, (dist, shape) in AXES.items():
+        drawn = s.draw_values(np.random.default_rng(2), dist, shape, np.asarray(BASES[path], float), 20_000).reshape(20_000, -1)
+        mapped = x[path].reshape(20_000, -1)
+        for k in range(mapped.shape[1]):
+            if np.std(drawn[:, k]) > 0:
+                assert ks_2samp(mapped[:, k], drawn[:, k]).pvalue > 1e-4, (path, k)
+    # the elementwise laws: u = Phi^-1(F(x)), as OpenTURNS's iso-probabilistic transformation has it
+    joint = ot.JointDistribution([ot.Uniform(0.0, 2.0), ot.Normal(1.0, 0.5), ot.TruncatedNormal(1.0, 0.5, 0.2, 1.5)])
+    pts = np.array(joint.getSample(200))
+    mine = standard.Transform({k: AXES[k] for k in ("normal", "cut")} | {"u": (s.Uniform(dist="uniform", low=0.0, high=2.0), ())},
+                              {"normal": 0, "cut": 0, "u": 0}).inverse({"u": pts[:, 0], "normal": pts[:, 1], "cut": pts[:, 2]})  # fmt: skip
+    theirs = np.array(joint.getIsoProbabilisticTransformation()(pts))
+    assert np.abs(mine[:, [2, 0, 1]] - theirs).max() < 1e-8
+
+
+def _linear(beta, a):
+    a = np.asarray(a, float) / np.linalg.norm(a)
+    return lambda: rare.LimitState(lambda u: beta - u @ a, len(a), lambda u: (beta - u @ a, -np.tile(a, (len(u), 1))))
+
+
+@pytest.mark.parametrize("beta", [3.0, 4.75, 6.0])
+def test_every_estimator_covers_a_linear_limit_state_in_90_percent_of_50_runs(beta):
+    """P = Phi(-beta) exactly. FORM is exact and SORM adds nothing (zero curvature); the 95 %
+    intervals of importance sampling and subset simulation (small sizes: 512 to 2048, and 500 per level)
+    and of Monte-Carlo (beta = 3) must cover the truth in at least 45 of 50 independent runs."""
+    truth = float(ndtr(-beta))
+    make = _linear(beta, [0.6, 0.8, 0.0])
+    hits = {"is": 0, "subset": 0, "mc": 0}
+    for run in range(50):
+        rng = np.random.default_rng(run)
+        ls = make()
+        f = rare.form(ls, rng.standard_normal((2, 3)))
+        assert f["p"] == pytest.approx(truth, rel=1e-9) and len(f["design_points"]) == 1
+        if run == 0:
+            so = rare.sorm_all(ls, f)
+            assert so["p"] == pytest.approx(truth, rel=1e-6) and np.abs(so["points"][0]["curvatures"]).max() < 1e-6
+        for name, est in (("is", lambda: rare.importance(ls, f["design_points"], rng, 0.1, 2048, batch=512)),
+                          ("subset", lambda: rare.subset(ls, rng, 500, 0.1, 0.3, 6000))):  # fmt: skip
+            e = est()
+            hits[name] += e["ci"][0] <= truth <= e["ci"][1]
+            assert 0 < e["rollouts"] <= (2048 if name == "is" else 6000)
+        if beta == 3.0:
+            e = rare.monte_carlo(ls, rng, 0.5, 20_000, batch=5000)
+            hits["mc"] += e["ci"][0] <= truth <= e["ci"][1]
+    assert hits["is"] >= 45 and hits["subset"] >= 45, hits
+    assert beta != 3.0 or hits["mc"] >= 45, hits
+
+
+def test_form_and_sorm_equal_openturns_on_a_curved_limit_state():
+    expr = "3.5 - (u0+u1)/sqrt(2) + 0.08*(u0-u1)^2 + 0.05*u2^2 - 0.03*u0*u2"
+    f = ot.SymbolicFunction(["u0", "u1", "u2"], [expr])
+    grad = ot.SymbolicFunction(["u0", "u1", "u2"], [expr]).getGradient()
+    value = lambda u: np.array(f(u)).ravel()  # noqa: E731
+    ls = rare.LimitState(value, 3, lambda u: (value(u), np.array([np.array(grad.gradient(p)).ravel() for p in u])))
+    mine = rare.form(ls, np.array([[0.1, 0.0, 0.0], [0.0, 0.2, 0.1]]), tol=1e-7)
+    so = rare.sorm_all(ls, mine, step=1e-4)
+    solver = ot.AbdoRackwitz()
+    solver.setStartingPoint([0.0, 0.0, 0.0])
+    for tol in (solver.setMaximumAbsoluteError, solver.setMaximumRelativeError, solver.setMaximumResidualError, solver.setMaximumConstraintError):
+        tol(1e-12)  # its defaults stop 2.6e-3 from the optimality condition
+    event = ot.ThresholdEvent(ot.CompositeRandomVector(f, ot.RandomVector(ot.Normal(3))), ot.LessOrEqual(), 0.0)
+    algo = ot.SORM(solver, event)
+    algo.run()
+    r = algo.getResult()
+    assert mine["beta"] == pytest.approx(r.getHasoferReliabilityIndex(), rel=1e-9)
+    assert np.allclose(mine["design_points"][0]["u"], np.array(r.getStandardSpaceDesignPoint()), atol=1e-6)
+    assert so["p"] == pytest.approx(r.getEventProbabilityBreitung(), rel=1e-4)
+    assert so["p_hohenbichler"] == pytest.approx(r.getEventProbabilityHohenbichler(), rel=1e-4)
+    assert sorted(so["points"][0]["curvatures"]) == pytest.approx(sorted(np.array(r.getSortedCurvatures())[1:]), abs=1e-5)
+
+
+def test_form_keeps_both_design_points_of_a_two_sided_failure():
+    value = lambda u: 3.0 - np.abs(u[:, 0])  # noqa: E731
+    ls = rare.LimitState(value, 2, lambda u: (value(u), np.stack([-np.sign(u[:, 0]), np.zeros(len(u))], 1)))
+    f = rare.form(ls, np.array([[1.0, 0.5], [-1.0, -0.2], [2.0, 0.0]]))
+    assert len(f["design_points"]) == 2 and f["p"] == pytest.approx(2 * ndtr(-3.0), rel=1e-9)
+    assert sorted(round(p["u"][0], 9) for p in f["design_points"]) == [-3.0, 3.0]
+
+
+@pytest.mark.parametrize("args, needle", [
+    (["--requirement", "x_within", "--method", "form,magic"], "--method: unknown magic; allowed: form, sorm, is, subset, mc"),
+    (["--requirement", "x_within", "--target-cov", "0"], "--target-cov: must be in (0, 1), got 0.0"),
+    (["--requirement", "x_within", "--budget", "3"], "--budget: must be a whole number of rollouts in [16, 10000000]"),
+    (["--metric", "final_position_error"], "--threshold: --metric final_position_error needs a finite threshold"),
+    (["--metric", "final_position_error", "--threshold", "nan"], "--threshold: --metric final_position_error needs a finite threshold"),
+    (["--requirement", "nope"], "--requirement: 'nope' is not a [[requirement]] of the sweep"),
+    (["--requirement", "x_within", "--metric", "ise"], "--requirement / --metric: give exactly one"),
+    (["--requirement", "x_within", "--noise-sample", "5000"], "--noise-sample: must be a sample of the sweep in [0, 1023]"),
+])  # fmt: skip
+def test_bad_reliability_input_is_one_line_and_leaves_nothing(tmp_path, capsys, args, needle):
+    out = tmp_path / "out"
+    assert cli.main(["reliability", "sweeps/reliability_offset.toml", "--out", str(out), *args]) == 2
+    err = capsys.readouterr().err.strip()
+    assert needle in err and len(err.splitlines()) == 1 and "Traceback" not in err
+    assert not out.exists()
+
+
+def test_a_discrete_axis_is_refused_naming_it(tmp_path):
+    with pytest.raises(ConfigError, match=r"axes.mass: a choice axis has no density to map to standard normals.*make it fixed"):
+        standard.Transform({"mass": (s.Choice(dist="choice", values=[1.0, 2.0]), ())}, {"mass": 1.0}, "s.toml")
+
+
+def test_the_offset_probability_equals_its_closed_form_from_the_cli(tmp_path):
+    """sweeps/reliability_offset.toml: P = 2 Phi(-0.45 k / 0.3) with k = w / e from
+    qjax.analysis.steady_state. FORM finds both design points at w_x = -+0.45 k; every sampling
+    estimator's CI covers the truth; the report page and figure are written."""
+    import dataclasses
+
+    import jax.numpy as jnp
+
+    from qjax import config
+    from qjax.sim import analysis
+
+    spec = config.load("configs/paper.toml", ["sim.dtype='float64'", "vehicle.com=[0.0,0.0,0.0]", "controller.mass_estimate=1.5"])
+    p = config.to_params(spec, "non_adaptive")
+    e = float(analysis.steady_state(dataclasses.replace(p, wind=dataclasses.replace(p.wind, force=jnp.asarray([1.0, 0.0, 0.0]))))["position_error"][0])
+    w_star = 0.45 / e
+    truth = 2 * ndtr(-w_star / 0.3)
+    out = tmp_path / "rel"
+    assert cli.main(["reliability", "sweeps/reliability_offset.toml", "--requirement", "x_within", "--method", "form,sorm,is,subset,mc",
+                     "--budget", "3000", "--target-cov", "0.2", "--level-size", "500", "--out", str(out)]) == 0  # fmt: skip
+    r = json.loads((out / "reliability.json").read_text())
+    est = r["estimates"]
+    assert est["form"]["p"] == pytest.approx(truth, rel=2e-3) and est["sorm"]["p"] == pytest.approx(truth, rel=2e-3)
+    points = sorted(d["params"]["wind.force"][0] for d in est["form"]["design_points"])
+    assert points == pytest.approx([-w_star, w_star], rel=1e-3) and len(points) == 2
+    for name in ("is", "subset", "mc"):
+        assert est[name]["ci"][0] <= truth <= est[name]["ci"][1], (name, est[name]["p"], est[name]["ci"])
+        assert est[name]["rollouts"] <= 3000 + 4096
+    html = (out / "reliability.html").read_text()
+    assert "How likely is a failure?" in html and "reliability.png" in html and (out / "reliability.png").stat().st_size > 10_000
+    assert math.isclose(est["form"]["design_points"][0]["importance"]["wind.force[0]"], 1.0, rel_tol=1e-6)
+
+
+def test_a_result_without_design_points_gets_its_figure_and_page(tmp_path):
+    """Regression: with Monte-Carlo alone (no FORM, so no design point) the figure raised a
+    TypeError after every rollout had run, and nothing was written."""
+    from qjax.study import reliability, report, storage
+
+    rng = np.random.default_rng(0)
+    u = rng.standard_normal((500, 3))
+    ls = rare.LimitState(lambda x: 2.0 - x[:, 0], 3)
+    result = {"failure": "x > 2", "controller": "adaptive", "coordinates": ["a[0]", "a[1]", "b[0]"], "conditioned_on": "nothing",
+              "sweep_file": "s.toml", "estimates": {"mc": rare.monte_carlo(ls, rng, 0.2, 4096)}}  # fmt: skip
+    result["figure"] = reliability.figure(result, (u, 2.0 - u[:, 0]), tmp_path / "reliability.png")
+    assert result["figure"] == "reliability.png" and (tmp_path / "reliability.png").stat().st_size > 10_000
+    storage.write_json(result, tmp_path / "reliability.json")
+    html = report.reliability_page(tmp_path).read_text()
+    assert "Monte-Carlo (Clopper-Pearson)" in html and "Design points" not in html
