@@ -12,6 +12,7 @@ nav:
   - Bring your own controller: byo-controller.md
   - Airframes: airframes.md
   - Requirements: requirements.md
+  - Rare failures: reliability.md
   - Scenarios: scenarios.md
   - Scaling out: scaling.md
   - Performance: performance.md

@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import math
 import os
 import platform
 import time
@@ -19,6 +20,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from qjax import xla
 from qjax.controllers import BUILTIN, family_of
 from qjax.numpy_twin import Twin
 from qjax.rollout import rollout_batch, summarize
@@ -78,6 +80,15 @@ def _interleaved(preps: dict, rounds: int, what: str, base: str, log) -> dict:
         if name != base:
             out[name][key] = out[name]["env_steps_per_s"] / out[base]["env_steps_per_s"]
             log(f"{name} vs {base}: {out[name][key]:.2f}x")
+    peak = machine_peak(preps[base]["per_call"], preps[base]["devices"])
+    log(f"machine: {peak['flops_per_s'] / 1e9:.1f} GFLOP/s float32 FMA on {peak['lanes']} lanes x {peak['devices']} devices, "
+        f"{peak['bytes_per_s'] / 1e9:.1f} GB/s triad")  # fmt: skip
+    for name in names:
+        out[name].update(fraction_of_peak(out[name], step_cost(preps[name]), peak))
+        r = out[name]
+        log(f"{what} {name:>18}: {r['flops_per_env_step']:.0f} FLOPs and {r['bytes_per_env_step']:.0f} bytes per env-step (XLA): "
+            f"{100 * r['fraction_of_peak_flops']:.1f} % of peak FLOP/s, {100 * r['fraction_of_peak_bandwidth']:.1f} % of peak bandwidth")  # fmt: skip
+    out["machine_peak"] = peak
     return out
 
 
@@ -240,6 +251,64 @@ def run(sizes=(1, 1024, 4096, 16384), horizon: float = 10.0, numpy_horizon: floa
         "numpy_twin": np_res,
         "ratios": ratios,
     }
+
+
+# ----------------------------------------------------------------------------- the limit
+
+
+def step_cost(prep: dict) -> dict:
+    """FLOPs and bytes of one env-step, from XLA's cost analysis of one control period compiled
+    for the prepared batch (the plant model precomputed, as in the scan), per rollout."""
+    from qjax.rollout import model, start, step
+
+    cfg, batch = prep["cfg"], prep["batches"][0]
+    md = jax.vmap(model, in_axes=(0, None))(batch, cfg)
+    carry = jax.vmap(start, in_axes=(0, None))(batch, cfg)
+    fn = xla.jit(jax.vmap(lambda p, m, c: step(cfg, p, m, c)[0]))
+    cost = fn.lower(batch, md, carry).compile().cost_analysis()
+    cost = cost[0] if isinstance(cost, (list, tuple)) else cost
+    rows = prep["per_call"]
+    return {"flops_per_env_step": float(cost.get("flops", math.nan)) / rows, "bytes_per_env_step": float(cost.get("bytes accessed", math.nan)) / rows}
+
+
+def machine_peak(n: int = 4096, n_devices: int | None = None, iters: int = 2000, rounds: int = 3) -> dict:
+    """The elementwise limit of the same cores with the same shapes: float32 FMAs on ``n`` lanes
+    sharded like a rollout batch (8 independent chains per lane, so latency is hidden), and the
+    memory bandwidth of a triad over 64 MB per device. Medians of ``rounds``."""
+    nd = n_devices or len(jax.devices())
+    sh = batching.sharding(nd)
+    k = 8
+
+    def fma(x):
+        a, b = jnp.float32(0.999), jnp.float32(1e-3)
+        return jax.lax.fori_loop(0, iters, lambda _, v: v * a + b, x)
+
+    x = jax.device_put(jnp.ones((n, k), jnp.float32), sh)
+    f = xla.jit(fma)
+    jax.block_until_ready(f(x))
+    t = _median_time(lambda: f(x), rounds)
+    big = jax.device_put(jnp.ones((nd * (16 << 20),), jnp.float32), sh)  # 64 MB per device
+    triad = xla.jit(lambda a, b: a + jnp.float32(1.5) * b)
+    jax.block_until_ready(triad(big, big))
+    t_mem = _median_time(lambda: triad(big, big), rounds)
+    return {"flops_per_s": 2.0 * iters * n * k / t, "bytes_per_s": 3.0 * big.size * 4 / t_mem, "lanes": n, "devices": nd}
+
+
+def _median_time(fn, rounds: int) -> float:
+    times = []
+    for _ in range(rounds):
+        t0 = time.perf_counter()
+        jax.block_until_ready(fn())
+        times.append(time.perf_counter() - t0)
+    return float(np.median(times))
+
+
+def fraction_of_peak(res: dict, cost: dict, peak: dict) -> dict:
+    """What a measured rate means: achieved FLOP/s and bytes/s against the machine's."""
+    flops = res["env_steps_per_s"] * cost["flops_per_env_step"]
+    moved = res["env_steps_per_s"] * cost["bytes_per_env_step"]
+    return {**cost, "gflops_per_s": flops / 1e9, "fraction_of_peak_flops": flops / peak["flops_per_s"],
+            "fraction_of_peak_bandwidth": moved / peak["bytes_per_s"]}  # fmt: skip
 
 
 def write_json(report: dict, path: str) -> None:

@@ -509,7 +509,7 @@ def _parser_reliability(sub) -> None:
     r.add_argument("--requirement", metavar="NAME", help="failure: this [[requirement]] of the sweep is violated (robustness <= 0)")
     r.add_argument("--metric", help="failure: this metric >= --threshold (final_position_error, ise, final_window_rms, peak_tilt)")
     r.add_argument("--threshold", type=float, help="with --metric: the failure threshold, in the metric's units")
-    r.add_argument("--method", default="form,sorm,is,subset", help="comma-separated: form, sorm, is, subset, mc (default form,sorm,is,subset)")
+    r.add_argument("--method", default="form,sorm,is,subset", help="comma-separated: form, sorm, is, subset, nais (OpenTURNS), mc (default form,sorm,is,subset)")
     r.add_argument("--target-cov", type=float, default=0.1, help="sampling estimators stop at this coefficient of variation (default 0.1)")
     r.add_argument("--budget", type=int, default=100_000, help="rollouts per sampling estimator at most (default 100000)")
     r.add_argument("--controller", help="controller of the sweep (default: its first)")

@@ -129,6 +129,20 @@ def test_form_and_sorm_equal_openturns_on_a_curved_limit_state():
     assert sorted(so["points"][0]["curvatures"]) == pytest.approx(sorted(np.array(r.getSortedCurvatures())[1:]), abs=1e-5)
 
 
+@pytest.mark.parametrize("beta", [3.0, 4.75])
+def test_openturns_nais_on_the_batched_limit_state_finds_a_linear_limit_states_probability(beta):
+    from qjax.study import reliability
+
+    calls = []
+    ls = _linear(beta, [0.6, 0.8, 0.0])()
+    value = ls.value_fn
+    ls.value_fn = lambda u: calls.append(len(u)) or value(u)
+    e = reliability.nais(ls, 0, 0.1, 20_000)
+    truth = float(ndtr(-beta))
+    assert abs(e["p"] - truth) <= 3 * e["cov"] * truth and e["rollouts"] == sum(calls) <= 20_000
+    assert min(calls) == 2000  # one batch per adaptation level
+
+
 def test_form_keeps_both_design_points_of_a_two_sided_failure():
     value = lambda u: 3.0 - np.abs(u[:, 0])  # noqa: E731
     ls = rare.LimitState(value, 2, lambda u: (value(u), np.stack([-np.sign(u[:, 0]), np.zeros(len(u))], 1)))
@@ -138,7 +152,7 @@ def test_form_keeps_both_design_points_of_a_two_sided_failure():
 
 
 @pytest.mark.parametrize("args, needle", [
-    (["--requirement", "x_within", "--method", "form,magic"], "--method: unknown magic; allowed: form, sorm, is, subset, mc"),
+    (["--requirement", "x_within", "--method", "form,magic"], "--method: unknown magic; allowed: form, sorm, is, subset, nais, mc"),
     (["--requirement", "x_within", "--target-cov", "0"], "--target-cov: must be in (0, 1), got 0.0"),
     (["--requirement", "x_within", "--budget", "3"], "--budget: must be a whole number of rollouts in [16, 10000000]"),
     (["--metric", "final_position_error"], "--threshold: --metric final_position_error needs a finite threshold"),

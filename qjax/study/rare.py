@@ -12,7 +12,8 @@ on closed-form limit states (``tests/test_reliability.py``) and used on qjax's.
 * :func:`sorm`: the principal curvatures at a design point, from the Hessian by central
   differences of the exact gradient; Breitung's and Hohenbichler-Rackwitz's corrections.
 * :func:`importance`: importance sampling from the mixture ``sum_k w_k N(u*_k, I)``,
-  ``w_k ~ Phi(-beta_k)``; the CI is the normal one on the mean, with the effective sample size.
+  ``w_k ~ Phi(-beta_k)``, with a defensive 10 % of ``N(0, I)`` (every weight <= 10); at least four
+  batches; the CI is the normal one on the mean, with the effective sample size.
 * :func:`subset`: subset simulation (Au and Beck 2001), modified Metropolis with a unit normal
   proposal per coordinate, every level's chains one batch per step; the coefficient of
   variation from Au and Beck's chain-correlation factor, the CI log-normal on it. Independent
@@ -38,13 +39,14 @@ from qjax.study import stats
 Z = stats.Z95
 
 METHOD_NAMES = {"form": "FORM", "sorm": "SORM (Breitung)", "is": "importance sampling", "subset": "subset simulation",
-                "mc": "Monte-Carlo (Clopper-Pearson)"}  # fmt: skip
+                "nais": "NAIS (OpenTURNS)", "mc": "Monte-Carlo (Clopper-Pearson)"}  # fmt: skip
 # what each estimate assumes (the report's last column and docs/reliability.md)
 METHOD_NOTES = {
     "form": "g linear at each design point and the design points' domains disjoint; no error estimate",
     "sorm": "g quadratic at each design point (curvatures from central differences of the gradient); no error estimate",
-    "is": "every important failure region near a design point FORM found; CI normal on the mean",
+    "is": "every important failure region near a design point FORM found (a defensive 10 % of N(0, I) bounds the weights); CI normal on the mean",
     "subset": "chains mix inside each level; cov is Au and Beck's upper bound, CI log-normal",
+    "nais": "the adapted kernel density covers the failure domain; its cov is that of the last level's importance sampling (the adaptation is not counted), CI normal",
     "mc": "none (exact binomial interval); its stop at the target cov is sequential",
 }
 
@@ -86,7 +88,7 @@ def mc_equivalent(p: float, cov: float) -> float:
     return (1 - p) / (p * cov * cov) if p > 0 and cov > 0 else math.inf
 
 
-def _result(method: str, p: float, lo: float, hi: float, cov: float, ls: LimitState, spent0: float, t0: float, **extra) -> dict:
+def estimate_record(method: str, p: float, lo: float, hi: float, cov: float, ls: LimitState, spent0: float, t0: float, **extra) -> dict:
     spent = ls.spent - spent0
     return {"method": method, "p": p, "ci": [lo, hi], "cov": cov, "rollouts": spent, "wall_s": time.perf_counter() - t0,
             "mc_equivalent": mc_equivalent(p, cov), "beta_equivalent": float(-ndtri(p)) if 0 < p < 1 else math.nan, **extra}  # fmt: skip
@@ -218,12 +220,17 @@ def sorm_all(ls: LimitState, form_result: dict, step: float = 1e-2) -> dict:
 
 
 def importance(ls: LimitState, centres: list, rng, target_cov: float = 0.1, budget: float = 1e5, batch: int = 1024,
-               min_failures: int = 10) -> dict:  # fmt: skip
-    """Importance sampling from a mixture of unit normals at ``centres`` (dicts with u, beta)."""
+               min_failures: int = 10, defensive: float = 0.1, min_batches: int = 4) -> dict:  # fmt: skip
+    """Importance sampling from a mixture of unit normals at ``centres`` (dicts with u, beta);
+    ``defensive > 0`` adds the standard normal itself with that weight (Hesterberg 1995), which
+    bounds every weight by ``1 / defensive`` where the design points miss part of the domain."""
     t0, spent0 = time.perf_counter(), ls.spent
     mu = np.array([c["u"] for c in centres], float)
     logw = np.log(np.maximum(ndtr(-np.array([c["beta"] for c in centres], float)), 1e-300))
     logw -= logsumexp(logw)
+    if defensive > 0:
+        mu = np.vstack([mu, np.zeros(ls.dim)])
+        logw = np.append(logw + math.log1p(-defensive), math.log(defensive))
     s1 = s2 = 0.0
     n = k = 0
     w_fail = []
@@ -239,12 +246,12 @@ def importance(ls: LimitState, centres: list, rng, target_cov: float = 0.1, budg
         p = s1 / n
         var = max(s2 / n - p * p, 0.0) / n
         cov = math.sqrt(var) / p if p > 0 else math.inf
-        if (k >= min_failures and cov <= target_cov) or ls.spent - spent0 + batch > budget:
+        if (k >= min_failures and cov <= target_cov and n >= min_batches * batch) or ls.spent - spent0 + batch > budget:
             break
     wf = np.concatenate(w_fail)
     ess = float(wf.sum() ** 2 / (wf * wf).sum()) if wf.size else 0.0
     sd = math.sqrt(var)
-    return _result("is", p, max(p - Z * sd, 0.0), p + Z * sd, cov, ls, spent0, t0, samples=n, failures=k, ess=ess, centres=len(mu))
+    return estimate_record("is", p, max(p - Z * sd, 0.0), p + Z * sd, cov, ls, spent0, t0, samples=n, failures=k, ess=ess, centres=len(mu))
 
 
 def _gamma(ind: np.ndarray, p: float) -> float:
@@ -335,7 +342,7 @@ def subset(ls: LimitState, rng, n: int = 1000, p0: float = 0.1, target_cov: floa
     left = lambda: budget - (ls.spent - spent0)  # noqa: E731
     first = subset_run(ls, rng, n, p0, kernel=kernel, cap=left())
     if first is None:
-        return _result("subset", math.nan, math.nan, math.nan, math.inf, ls, spent0, t0, runs=0, level_sizes=[], p0=p0, kernel=kernel,
+        return estimate_record("subset", math.nan, math.nan, math.nan, math.inf, ls, spent0, t0, runs=0, level_sizes=[], p0=p0, kernel=kernel,
                        note=f"--budget: {budget} rollouts do not finish one run of {n} per level")  # fmt: skip
     runs, sizes = [first], [n]
     while len(runs) < max_runs:
@@ -355,7 +362,7 @@ def subset(ls: LimitState, rng, n: int = 1000, p0: float = 0.1, target_cov: floa
     p, cov = _pooled(runs, sizes)
     s_ln = math.sqrt(math.log1p(cov * cov)) if math.isfinite(cov) else math.inf
     lo, hi = (p * math.exp(-Z * s_ln), p * math.exp(Z * s_ln)) if p > 0 else (0.0, math.nan)
-    return _result("subset", p, lo, hi, cov, ls, spent0, t0, runs=len(runs), level_sizes=sizes, p0=p0, kernel=kernel,
+    return estimate_record("subset", p, lo, hi, cov, ls, spent0, t0, runs=len(runs), level_sizes=sizes, p0=p0, kernel=kernel,
                    levels=[r["levels"] for r in runs], run_estimates=[r["p"] for r in runs])  # fmt: skip
 
 
@@ -372,7 +379,7 @@ def monte_carlo(ls: LimitState, rng, target_cov: float = 0.1, budget: float = 1e
     t0, spent0 = time.perf_counter(), ls.spent
     n = k = 0
     while True:
-        m = int(min(batch, budget - (ls.spent - spent0)))
+        m = int(round(min(batch, budget - (ls.spent - spent0))))
         if m <= 0:
             break
         k += int(np.sum(ls.value(rng.standard_normal((m, ls.dim))) <= 0))
@@ -382,4 +389,4 @@ def monte_carlo(ls: LimitState, rng, target_cov: float = 0.1, budget: float = 1e
         if k >= min_failures and cov <= target_cov:
             break
     lo, hi = stats.clopper_pearson(k, n)
-    return _result("mc", k / n, lo, hi, cov, ls, spent0, t0, samples=n, failures=k)
+    return estimate_record("mc", k / n, lo, hi, cov, ls, spent0, t0, samples=n, failures=k)

@@ -35,7 +35,7 @@ from qjax.rollout import BAD_STATUSES, STATUS_NAMES, rollout, summarize
 from qjax.study import batch as batching
 from qjax.study import objectives, rare, sampling, standard, worst
 
-METHODS = ("form", "sorm", "is", "subset", "mc")
+METHODS = ("form", "sorm", "is", "subset", "nais", "mc")
 CHUNK = 4096  # rollouts per call at most
 BAD = tuple(STATUS_NAMES.index(s) for s in BAD_STATUSES)
 MAX_BUDGET = 10_000_000
@@ -168,6 +168,34 @@ def form_starts(ls: rare.LimitState, rng, k: int, n: int) -> np.ndarray:
     return u[picked]
 
 
+def nais(ls: rare.LimitState, seed: int, target_cov: float, budget: int, levels: int = 10) -> dict:
+    """OpenTURNS's NAIS (Morio 2011; Papaioannou et al. 2019) with qjax's limit state as a
+    vectorised function: one call of ``budget / levels`` rollouts per adaptation level (its
+    own overhead per call is negligible next to the batch, ``examples/openturns_overhead.py``)."""
+    try:
+        import warnings
+
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            import openturns as ot
+    except ImportError:
+        raise ConfigError("--method nais: needs OpenTURNS (pip install 'qjax[reliability]')") from None
+    ot.Log.Show(ot.Log.NONE)
+    t0, spent0 = time.perf_counter(), ls.spent
+    f = ot.PythonFunction(ls.dim, 1, func_sample=lambda u: ls.value(np.asarray(u, float))[:, None])
+    event = ot.ThresholdEvent(ot.CompositeRandomVector(f, ot.RandomVector(ot.Normal(ls.dim))), ot.LessOrEqual(), 0.0)
+    ot.RandomGenerator.SetSeed(int(seed))
+    algo = ot.NAIS(event, 0.1)
+    algo.setMaximumOuterSampling(1)
+    algo.setBlockSize(max(64, budget // levels))
+    algo.setMaximumCoefficientOfVariation(target_cov)
+    algo.run()
+    r = algo.getResult()
+    p, cov = r.getProbabilityEstimate(), r.getCoefficientOfVariation()
+    half = r.getConfidenceLength(0.95) / 2
+    return rare.estimate_record("nais", p, max(p - half, 0.0), p + half, cov, ls, spent0, t0, block=max(64, budget // levels), openturns=ot.__version__)
+
+
 def _rng(seed: int, method: str):
     return np.random.default_rng([seed, zlib.crc32(method.encode())])
 
@@ -211,6 +239,9 @@ def estimate(pb: Problem, methods=METHODS, target_cov: float = 0.1, budget: int 
     if "subset" in methods:
         log(f"reliability: subset simulation ({level_size} per level, {kernel} kernel)")
         out["estimates"]["subset"] = rare.subset(ls, _rng(seed, "subset"), level_size, 0.1, target_cov, budget, kernel)
+    if "nais" in methods:
+        log("reliability: OpenTURNS's NAIS (non-parametric adaptive importance sampling) on the batched limit state")
+        out["estimates"]["nais"] = nais(ls, seed, target_cov, budget)
     if "mc" in methods:
         log(f"reliability: plain Monte-Carlo (up to {budget} rollouts)")
         out["estimates"]["mc"] = rare.monte_carlo(ls, _rng(seed, "mc"), target_cov, budget)
