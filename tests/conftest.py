@@ -60,10 +60,26 @@ SLOW = {
     "test_report_escapes_strings_from_configs", "test_paper_scenario", "test_stress_recovers_a_known_boundary_within_its_ci",
     "test_com_estimate_limit", "test_the_noise_hash_is_jax_threefry_and_its_normals_are_standard",
     "test_sensitivity_ranks_the_drawn_magnitude_and_direction_in_both_tables", "test_report_in_headless_chromium",
+    # moved from the fast tier when it reached 3 min 20 s in .ci/run (2026-12-18): its five longest
+    "test_tune_differentiates_through_a_plugin_gain", "test_a_swept_plugin_gain_draws_like_a_builtin_one_and_lands_in_the_table",
+    "test_tunes_loss_takes_a_hinge_on_a_requirements_smooth_robustness", "test_the_median_band_covers_at_every_n_at_once",
+    "test_a_formula_and_its_negation_have_opposite_robustness",
 }  # fmt: skip
+
+
+# The longest of the second tier (measured with --durations in .ci/run): .ci/run runs them in a
+# process of their own beside the rest of the tier, one process per core, about half each.
+HEAVY = {
+    "test_streamed_robustness_equals_rtamt_on_300_random_formulas", "test_an_installed_law_runs_through_sweep_tune_and_worst_from_the_cli",
+    "test_the_offset_probability_equals_its_closed_form_from_the_cli", "test_worst_finds_the_baseline_offsets_analytic_maximum_with_less_budget_than_monte_carlo",
+    "test_worst_falsifies_a_requirement_that_monte_carlo_with_the_same_budget_satisfies", "test_two_processes_equal_one_and_a_killed_peer_loses_no_chunk",
+}  # fmt: skip
+assert HEAVY <= SLOW
 
 
 def pytest_collection_modifyitems(config, items):
     for item in items:
         if item.originalname in SLOW or item.name in SLOW:
             item.add_marker(pytest.mark.slow)
+        if item.originalname in HEAVY or item.name in HEAVY:
+            item.add_marker(pytest.mark.heavy)
