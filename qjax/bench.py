@@ -86,7 +86,7 @@ def _interleaved(preps: dict, rounds: int, what: str, base: str, log) -> dict:
     for name in names:
         out[name].update(fraction_of_peak(out[name], step_cost(preps[name]), peak))
         r = out[name]
-        log(f"{what} {name:>18}: {r['flops_per_env_step']:.0f} FLOPs and {r['bytes_per_env_step']:.0f} bytes per env-step (XLA): "
+        log(f"{what} {name:>18}: {r['flops_per_env_step']:.0f} FLOPs and {r['bytes_per_env_step']:.0f} bytes per env-step, {r['fusions_per_step']} kernels per step (XLA): "
             f"{100 * r['fraction_of_peak_flops']:.1f} % of peak FLOP/s, {100 * r['fraction_of_peak_bandwidth']:.1f} % of peak bandwidth")  # fmt: skip
     out["machine_peak"] = peak
     return out
@@ -267,21 +267,38 @@ def step_cost(prep: dict) -> dict:
     fn = xla.jit(jax.vmap(lambda p, m, c: step(cfg, p, m, c)[0]))
     cost = fn.lower(batch, md, carry).compile().cost_analysis()
     cost = cost[0] if isinstance(cost, (list, tuple)) else cost
-    rows = prep["per_call"]
-    return {"flops_per_env_step": float(cost.get("flops", math.nan)) / rows, "bytes_per_env_step": float(cost.get("bytes accessed", math.nan)) / rows}
+    rows = prep["per_call"] / prep["devices"]  # the cost of the partitioned program: one device's rows
+    return {"flops_per_env_step": float(cost.get("flops", math.nan)) / rows, "bytes_per_env_step": float(cost.get("bytes accessed", math.nan)) / rows,
+            "fusions_per_step": _fusions(fn, batch, md, carry)}  # fmt: skip
 
 
-def machine_peak(n: int = 4096, n_devices: int | None = None, iters: int = 2000, rounds: int = 3) -> dict:
+def _fusions(fn, *args) -> int:
+    """Kernels XLA launches per step (top-level fusions and copies): each is a pass over the batch."""
+    import re
+
+    text = fn.lower(*args).compile().as_text()
+    entry = text[text.index("ENTRY") :]
+    return len(re.findall(r"= \S+ (?:fusion|copy)\(", entry))
+
+
+def machine_peak(n: int = 4096, n_devices: int | None = None, iters: int = 200, unroll: int = 32, rounds: int = 3) -> dict:
     """The elementwise limit of the same cores with the same shapes: float32 FMAs on ``n`` lanes
-    sharded like a rollout batch (8 independent chains per lane, so latency is hidden), and the
-    memory bandwidth of a triad over 64 MB per device. Medians of ``rounds``."""
+    sharded like a rollout batch, 8 independent chains per lane (latency hidden) and ``unroll``
+    dependent FMAs per element per loop trip (so it is bound by arithmetic, not by the loads and
+    stores of the loop's array); and the memory bandwidth of a triad over 64 MB per device.
+    Medians of ``rounds``."""
     nd = n_devices or len(jax.devices())
     sh = batching.sharding(nd)
     k = 8
 
-    def fma(x):
+    def body(_, v):
         a, b = jnp.float32(0.999), jnp.float32(1e-3)
-        return jax.lax.fori_loop(0, iters, lambda _, v: v * a + b, x)
+        for _ in range(unroll):
+            v = v * a + b
+        return v
+
+    def fma(x):
+        return jax.lax.fori_loop(0, iters, body, x)
 
     x = jax.device_put(jnp.ones((n, k), jnp.float32), sh)
     f = xla.jit(fma)
@@ -291,7 +308,7 @@ def machine_peak(n: int = 4096, n_devices: int | None = None, iters: int = 2000,
     triad = xla.jit(lambda a, b: a + jnp.float32(1.5) * b)
     jax.block_until_ready(triad(big, big))
     t_mem = _median_time(lambda: triad(big, big), rounds)
-    return {"flops_per_s": 2.0 * iters * n * k / t, "bytes_per_s": 3.0 * big.size * 4 / t_mem, "lanes": n, "devices": nd}
+    return {"flops_per_s": 2.0 * unroll * iters * n * k / t, "bytes_per_s": 3.0 * big.size * 4 / t_mem, "lanes": n, "devices": nd}
 
 
 def _median_time(fn, rounds: int) -> float:

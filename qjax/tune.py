@@ -244,6 +244,8 @@ def problem(spec: TuneSpec, dtype: str | None = None) -> Problem:
     )
     train = _draw_batch(sw, spec.n_train, spec.seed_train)
     val = _draw_batch(sw, spec.n_val, spec.seed_val)
+    if spec.gains is None:  # a spec built in Python, not by load(): the law's tunable gains
+        spec = spec.model_copy(update={"gains": tunable(spec.controller)})
     theta0 = initial_theta(config.unstack(train, 0), spec.gains, cfg.controller)
     return Problem(spec, sw, cfg, train, val, theta0)
 

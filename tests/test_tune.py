@@ -137,3 +137,12 @@ def test_any_controller_tunes_its_own_gains_and_they_round_trip(tmp_path, contro
     theta = tune.initial_theta(config.to_params(run_spec, controller), spec.gains, pb.cfg.controller)
     loss = float(jax.jit(tune.batch_loss, static_argnums=(2, 3))(theta, pb.val, pb.cfg, spec.loss))
     assert loss == pytest.approx(summary["final"]["val"], rel=1e-5)
+
+
+def test_bench_grad_builds_its_problem_without_a_gains_list():
+    """Regression: ``qjax bench --grad`` built a TuneSpec with no gains list, which the registry
+    round had made an error (``'NoneType' object is not iterable``) in every run."""
+    from qjax import tune
+
+    out = tune.bench_grad(n=2, horizon=0.02, checkpoint_every=5, log=lambda *_: None)
+    assert out["grad_over_forward"] > 0 and out["value_and_grad_temp_mb"] is not None
