@@ -119,7 +119,9 @@ def limit_state(pb: Problem) -> rare.LimitState:
         for s in range(0, len(u), CHUNK):
             part = u[s : s + CHUNK]
             m = _size(len(part))
-            fn = fwd.setdefault(m, xla.jit(run))
+            if m not in fwd:  # one program per padded size (setdefault would build a new jit each call)
+                fwd[m] = xla.jit(run)
+            fn = fwd[m]
             out.append(np.asarray(fn(*batch(pb.transform.forward(part)[0], m)), float)[: len(part)])
         return np.concatenate(out) if out else np.zeros(0)
 
@@ -133,7 +135,9 @@ def limit_state(pb: Problem) -> rare.LimitState:
             parts = [grad_fn(u[s : s + CHUNK]) for s in range(0, len(u), CHUNK)]
             return np.concatenate([p[0] for p in parts]), np.concatenate([p[1] for p in parts])
         xs, jacs = pb.transform.forward(u)
-        fn = grad.setdefault(m, xla.jit(jax.value_and_grad(objective, has_aux=True)))
+        if m not in grad:  # a new value_and_grad per call would miss jit's cache and compile again
+            grad[m] = xla.jit(jax.value_and_grad(objective, has_aux=True))
+        fn = grad[m]
         (_, g), dx = fn(*reversed(batch(xs, m)))
         g = np.asarray(g, float)[: len(u)]
         dg = pb.transform.pullback(jacs, {p: np.asarray(v, float)[: len(u)] for p, v in dx.items()})
