@@ -48,6 +48,7 @@ class SimConfig:
     settle_tol: float = 0.02  # m, position-error norm tolerance for settling
     diverge_position: float = 100.0  # m, position error that flags divergence
     checkpoint_every: int = 0  # >0: rematerialise the scan in chunks of this many steps (grad)
+    held: bool = True  # values that several outputs share computed once, behind conditionals (plant.held); False: XLA fuses freely (bench --fusion)
     tilt_bound: float = 0.5235987755982988  # rad, tilt above which Metrics.tilt_excess grows
     peak_after: float = 1.0  # s, the peak rotor command is taken after this initial transient
     # scenarios (qjax.sim.scenarios): off is not traced at all
@@ -492,24 +493,26 @@ def _robustness(cfg: SimConfig, monitor) -> tuple:
     return tuple(out)
 
 
-def step(cfg: SimConfig, p: Params, md: Model, carry: Carry):
-    """One control period. Returns ``(next carry, trace sample of the current state)``."""
+def step(cfg: SimConfig, p: Params, md: Model, carry: Carry, gate=None):
+    """One control period. Returns ``(next carry, trace sample of the current state)``. With a
+    ``gate`` (see :func:`plant.held`) the attitude, the law's command and the rotor commands
+    are each computed once."""
     ps, bd = carry.plant, md.body
     t = time_of(carry.k, cfg.dt, bd.mass.dtype)
     ref = reference.evaluate(cfg.reference, p.reference, t, cfg.yaw_mode)
-    rot = quat_to_rot(ps.quat)
-    att = attitude(rot)
+    rot = plant.held(gate, quat_to_rot, ps.quat)
+    att = plant.held(gate, attitude, rot)
     e = (ref.position - ps.position).error_norm()
     yaw_err = wrap_angle(ref.yaw - att.psi)
     meas, ex = _sense(cfg, p, md, carry.extra, carry.k, ps, rot, att)
     lw, law_mod = md.law, controllers.family(cfg.controller)
     ref_at = lambda s: reference.evaluate(cfg.reference, p.reference, s, cfg.yaw_mode)  # noqa: E731
-    cmd, ctrl_next = law_mod.control(carry.ctrl, lw, ref, meas, cfg.dt, ref_at, t)
+    cmd, ctrl_next = plant.held(gate, lambda c, r, m, t: law_mod.control(c, lw, r, m, cfg.dt, ref_at, t), carry.ctrl, ref, meas, t)
     est = law_mod.estimates(carry.ctrl, lw)
-    u_cmd = _allocate(cfg, p, md, cmd, est)
+    u_cmd = plant.held(gate, lambda c, e: _allocate(cfg, p, md, c, e), cmd, est)
     u, u_act, clipped, ex = _actuate(cfg, p, md, ex, t, u_cmd, bd)
     ps, bd, dist, ex = _surroundings(cfg, p, md, ex, t, carry.k, ps, bd)
-    ps_next, comp = plant.rk4_step(ps, u_act, bd, dist, cfg.plant, cfg.dt, cfg.substeps, carry.position_comp)
+    ps_next, comp = plant.rk4_step(ps, u_act, bd, dist, cfg.plant, cfg.dt, cfg.substeps, carry.position_comp, cfg.held)
     metrics = _metrics(cfg, carry.metrics, carry.k, t, e, yaw_err, rot, u, u_cmd, clipped, ps, ps_next)
     sig = None
     if cfg.requirements:
@@ -528,17 +531,18 @@ def step(cfg: SimConfig, p: Params, md: Model, carry: Carry):
 def _scan_steps(body, carry, n: int, chunk: int):
     """``n`` steps of ``body`` (carry -> carry); with ``chunk > 0`` the steps are grouped into
     checkpointed chunks, so reverse-mode memory is O(n / chunk + chunk) instead of O(n)."""
-    one = lambda c, _: (body(c), None)  # noqa: E731
+    one = lambda c, i: (body(c, i >= 0), None)  # noqa: E731  (the step's gate: true, unbatched, unknown to XLA)
+    steps = lambda m: jnp.arange(m, dtype=jnp.int32)  # noqa: E731
     if chunk <= 0 or chunk >= n:
-        return jax.lax.scan(one, carry, length=n)[0]
+        return jax.lax.scan(one, carry, steps(n))[0]
     n_chunks, rem = divmod(n, chunk)
 
     @jax.checkpoint
     def run_chunk(c, _):
-        return jax.lax.scan(one, c, length=chunk)[0], None
+        return jax.lax.scan(one, c, steps(chunk))[0], None
 
     carry = jax.lax.scan(run_chunk, carry, length=n_chunks)[0]
-    return jax.lax.scan(one, carry, length=rem)[0] if rem else carry
+    return jax.lax.scan(one, carry, steps(rem))[0] if rem else carry
 
 
 def start(p: Params, cfg: SimConfig) -> Carry:
@@ -552,14 +556,14 @@ def start(p: Params, cfg: SimConfig) -> Carry:
 def advance(p: Params, cfg: SimConfig, carry: Carry, n: int) -> Carry:
     """``n`` control steps from ``carry`` (a segment of the horizon before the final window)."""
     md = model(p, cfg)
-    return _scan_steps(lambda c: step(cfg, p, md, c)[0], carry, n, cfg.checkpoint_every)
+    return _scan_steps(lambda c, gate: step(cfg, p, md, c, gate if cfg.held else None)[0], carry, n, cfg.checkpoint_every)
 
 
 def finish(p: Params, cfg: SimConfig, carry: Carry) -> Result:
     """The final window (if any, with its sampled p95) and the :class:`Result` of a carry that
     has run ``n_steps - window_steps`` steps."""
     md = model(p, cfg)
-    body = lambda c: step(cfg, p, md, c)[0]  # noqa: E731
+    body = lambda c, gate: step(cfg, p, md, c, gate if cfg.held else None)[0]  # noqa: E731
     window_e = None
     if cfg.window_steps > 0:  # in the window, |e_p| sampled every `every` steps for the p95
         w = cfg.window_steps
@@ -581,7 +585,7 @@ def rollout(p: Params, cfg: SimConfig) -> Result:
         return finish(p, cfg, advance(p, cfg, start(p, cfg), cfg.n_steps - cfg.window_steps))
     md = model(p, cfg)
     carry0 = start(p, cfg)
-    body = lambda c: step(cfg, p, md, c)[0]  # noqa: E731
+    body = lambda c, gate: step(cfg, p, md, c, gate if cfg.held else None)[0]  # noqa: E731
     n_blocks, rem = divmod(cfg.n_steps, cfg.trace_every)
 
     def block(c, _):

@@ -119,7 +119,7 @@ def test_torque_free_body_conserves_energy_and_momentum():
     zero = V3(0.0, 0.0, 0.0)
     s0 = state((0.3, -0.2, 1.0), (0.2, -0.4, 1.0), (0.5, -0.2, 0.3), (3.0, -2.0, 5.0))
     f = lambda s: plant.rigid_body_derivative(s, zero, zero, bd)  # noqa: E731
-    s = jax.lax.scan(lambda s, _: (plant.rk4(f, s, 1e-3)[0], None), s0, length=2000)[0]
+    s = jax.lax.scan(lambda s, _: (plant.rk4(lambda s, _gate: f(s), s, 1e-3)[0], None), s0, length=2000)[0]
     e0, e1 = plant.energy(s0, bd), plant.energy(s, bd)
     (p0, h0), (p1, h1) = plant.momentum(s0, bd), plant.momentum(s, bd)
     # RK4's truncation at T = 1 ms with |omega| ~ 6 rad/s: ~1e-10 relative over 2 s
@@ -133,7 +133,7 @@ def test_rk4_matches_solve_ivp_with_fourth_order_convergence():
     offset, wind force and moment."""
     _, bd, dist = body_and_wind()
     u = tuple(x + dx for x, dx in zip(trim(bd), (0.06, -0.03, 0.02, -0.04)))
-    f = lambda s: plant.derivative(s, u, bd, dist, "physical")  # noqa: E731
+    f = lambda s, gate=None: plant.derivative(s, u, bd, dist, "physical", gate)  # noqa: E731
     s0 = state(euler=(0.1, -0.05, 0.3), velocity=(0.2, 0.0, 0.1), omega=(0.1, -0.1, 0.2))
     treedef = jax.tree.structure(s0)
     unflat = lambda y: jax.tree.unflatten(treedef, list(jnp.asarray(y)))  # noqa: E731

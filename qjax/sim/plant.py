@@ -177,22 +177,40 @@ def rotor_wrench(u, omega: V3, airspeed: V3, bd: Body) -> tuple[V3, V3]:
     return force, moment
 
 
-def rigid_body_derivative(state: PlantState, force: V3, moment: V3, bd: Body, rot: M3 | None = None):
-    """Kinematics and eq. (3) for a given external wrench about O_b (body axes)."""
+def rigid_body_derivative(state: PlantState, force: V3, moment: V3, bd: Body, rot: M3 | None = None, gate=None):
+    """Kinematics and eq. (3) for a given external wrench about O_b (body axes); with a
+    ``gate`` (see :func:`held`) the net wrench and the angular acceleration are computed once."""
     rot = quat_to_rot(state.quat) if rot is None else rot
     v, w, r, m = state.velocity, state.omega, bd.com, bd.mass
-    f = force - (w.cross(v) + w.cross(w.cross(r))) * m
-    mo = moment - w.cross(bd.inertia @ w) - r.cross(w.cross(v)) * m
-    dw = bd.inertia_com_inv @ (mo - r.cross(f))
+
+    def net(force, moment, v, w):
+        f = force - (w.cross(v) + w.cross(w.cross(r))) * m
+        return f, moment - w.cross(bd.inertia @ w) - r.cross(w.cross(v)) * m
+
+    f, mo = held(gate, net, force, moment, v, w)
+    dw = held(gate, lambda f, mo: bd.inertia_com_inv @ (mo - r.cross(f)), f, mo)
     dv = f * (1.0 / m) + r.cross(dw)
     return PlantState(rot @ v, quat_derivative(state.quat, w), dv, dw)
 
 
-def derivative(state: PlantState, u, bd: Body, dist: Disturbance, model: str):
-    """Time derivative of the plant state for a held rotor command ``u`` (w^2)."""
-    rot = quat_to_rot(state.quat)
-    force, moment = wrench(state, u, bd, dist, model, rot)
-    return rigid_body_derivative(state, force, moment, bd, rot)
+def held(gate, fn, *args):
+    """``fn(*args)``, computed once and kept: behind a conditional on ``gate``, an unbatched
+    traced True that XLA cannot fold (``None``: plainly). XLA's CPU backend makes one loop per
+    output and fuses every producer into each consumer's loop, so a value that 13 outputs
+    share (the rotation, the wrench, the angular acceleration) is otherwise computed again in
+    each of them; a conditional's results are buffers, computed once. (``optimization_barrier``
+    does not do this: CPU XLA drops it before fusion.) The false branch, never taken, gives zeros."""
+    if gate is None:
+        return fn(*args)
+    return jax.lax.cond(gate, lambda a: fn(*a), lambda a: jax.tree.map(jnp.zeros_like, fn(*a)), args)
+
+
+def derivative(state: PlantState, u, bd: Body, dist: Disturbance, model: str, gate=None):
+    """Time derivative of the plant state for a held rotor command ``u`` (w^2); with a ``gate``
+    (see :func:`held`) the rotation, the wrench and the rigid-body terms are each computed once."""
+    rot = held(gate, quat_to_rot, state.quat)
+    force, moment = held(gate, lambda s, rot: wrench(s, u, bd, dist, model, rot), state, rot)
+    return rigid_body_derivative(state, force, moment, bd, rot, gate)
 
 
 def _axpy(a, x, y):
@@ -211,6 +229,8 @@ def rk4(f, state: PlantState, dt, substeps: int = 1, comp: V3 | None = None):
     materialise each stage. Written straight, XLA's CPU fusion copies the whole chain
     (controller -> k1 -> ... -> k4) into each of the state's 13 consumers and computes it 13
     times over (4-5x slower, measured); CPU XLA drops ``optimization_barrier`` before fusion.
+    Within a stage, ``f(state, gate)`` gets ``gate = offset >= 0`` (the scan's coefficient: true,
+    unbatched and unknown to XLA) for :func:`held`.
 
     ``comp`` is a Kahan compensation for the position: near a set-point a float32 position of
     ~1 m stops moving once ``v dt`` is under half an ulp (6e-8 m), which would freeze the
@@ -226,7 +246,7 @@ def rk4(f, state: PlantState, dt, substeps: int = 1, comp: V3 | None = None):
         def stage(c, coef, s0=state):
             k_prev, acc = c
             offset, weight = coef
-            k = f(_axpy(offset, k_prev, s0))
+            k = f(_axpy(offset, k_prev, s0), offset >= 0)
             return (k, _axpy(weight, k, acc)), None
 
         zero = jax.tree.map(jnp.zeros_like, state)
@@ -239,9 +259,10 @@ def rk4(f, state: PlantState, dt, substeps: int = 1, comp: V3 | None = None):
     return state._replace(quat=quat_normalize(state.quat)), comp
 
 
-def rk4_step(state: PlantState, u, bd: Body, dist: Disturbance, model: str, dt, substeps: int = 1, comp=None):
-    """One control period of the plant under a zero-order-hold rotor command (see :func:`rk4`)."""
-    return rk4(lambda s: derivative(s, u, bd, dist, model), state, dt, substeps, comp)
+def rk4_step(state: PlantState, u, bd: Body, dist: Disturbance, model: str, dt, substeps: int = 1, comp=None, held_values: bool = True):
+    """One control period of the plant under a zero-order-hold rotor command (see :func:`rk4`;
+    ``held_values``: the stage's shared values computed once, see :func:`held`)."""
+    return rk4(lambda s, gate: derivative(s, u, bd, dist, model, gate if held_values else None), state, dt, substeps, comp)
 
 
 def energy(state: PlantState, bd: Body):
