@@ -11,9 +11,9 @@ from __future__ import annotations
 
 import dataclasses
 import json
-import math
 import os
 import platform
+import re
 import time
 
 import jax
@@ -55,7 +55,7 @@ def scenarios(names=("all-off", "turbulence", "all-on"), n: int = 4096, horizon:
     compiled first, then timed over ``rounds`` interleaved rounds in rotated order (median)."""
     nd = len(jax.devices())
     names = ["all-off", *[x for x in dict.fromkeys(names) if x != "all-off"]]
-    preps = {name: prepare(_sweep("float32", horizon).with_config(SCENARIOS[name]), n, nd) for name in names}
+    preps = {name: prepare(main_sweep("float32", horizon).with_config(SCENARIOS[name]), n, nd) for name in names}
     return _interleaved(preps, rounds, "scenario", "all-off", log)
 
 
@@ -86,10 +86,37 @@ def _interleaved(preps: dict, rounds: int, what: str, base: str, log) -> dict:
     for name in names:
         out[name].update(fraction_of_peak(out[name], step_cost(preps[name]), peak))
         r = out[name]
-        log(f"{what} {name:>18}: {r['flops_per_env_step']:.0f} FLOPs and {r['bytes_per_env_step']:.0f} bytes per env-step, {r['fusions_per_step']} kernels per step (XLA): "
-            f"{100 * r['fraction_of_peak_flops']:.1f} % of peak FLOP/s, {100 * r['fraction_of_peak_bandwidth']:.1f} % of peak bandwidth")  # fmt: skip
+        log(f"{what} {name:>18}: {r['flops_per_env_step']:.0f} FLOPs per env-step in its math ({100 * r['fraction_of_peak_flops']:.1f} % of peak); "
+            f"XLA runs {r['fusions_per_step']} kernels per step, {r['executed_ops_per_env_step']:.0f} operations ({100 * r['fraction_of_peak_executed']:.1f} % of peak) "
+            f"and {r['bytes_per_env_step']:.0f} bytes between kernels ({100 * r['fraction_of_peak_bandwidth']:.0f} % of DRAM's bandwidth) per env-step")  # fmt: skip
     out["machine_peak"] = peak
     return out
+
+
+def block_sizes(per_device=(256, 512, 1024, 2048), scenario: str = "all-off", n: int = 4096, horizon: float = 2.0, rounds: int = 5,
+                log=print) -> dict:  # fmt: skip
+    """env-steps/s of N rollouts run in calls of each number of rows per device, against the
+    default (``batching.rows_per_device``: the rows that fit this machine's L2 cache),
+    interleaved over ``rounds`` rounds in rotated order (median)."""
+    nd, default = len(jax.devices()), batching.rows_per_device()
+    sizes = [default, *[b for b in dict.fromkeys(per_device) if b != default]] if default else list(per_device)
+    sw = main_sweep("float32", horizon).with_config(SCENARIOS[scenario])
+    log(f"L2 cache {batching.l2_bytes() // 1024} KB per core: {default} rows per device by default")
+    preps = {f"{b} rows/device": prepare(sw, n, nd, per_device=b) for b in sizes}
+    return _interleaved(preps, rounds, f"{scenario} in calls of", f"{sizes[0]} rows/device", log)
+
+
+def fusion(names=("all-off", "all-on"), n: int = 4096, horizon: float = 2.0, rounds: int = 5, log=print) -> dict:
+    """env-steps/s of each scenario with the step's shared values computed once (the default,
+    ``SimConfig.held``: see ``qjax.sim.plant.held``) and with XLA's own fusion, interleaved over
+    ``rounds`` rounds in rotated order (median); the ratios to all-off held."""
+    nd = len(jax.devices())
+    preps = {}
+    for name in names:
+        sw = main_sweep("float32", horizon).with_config(SCENARIOS[name])
+        for held in (True, False):
+            preps[f"{name} {'held' if held else 'fused'}"] = prepare(sw, n, nd, held=held)
+    return _interleaved(preps, rounds, "step", next(iter(preps)), log)
 
 
 def controllers(names=BUILTIN, n: int = 4096, horizon: float = 2.0, rounds: int = 6, log=print) -> dict:
@@ -101,7 +128,7 @@ def controllers(names=BUILTIN, n: int = 4096, horizon: float = 2.0, rounds: int 
     pass counts."""
     nd = len(jax.devices())
     names = ["adaptive", *[x for x in dict.fromkeys(names) if x != "adaptive"]]
-    preps = {name: prepare(_sweep("float32", horizon, name), n, nd) for name in names}
+    preps = {name: prepare(main_sweep("float32", horizon, name), n, nd) for name in names}
     return _interleaved(preps, rounds, "controller", "adaptive", log)
 
 
@@ -112,8 +139,8 @@ def segment_overhead(n: int = 4096, horizon: float = 10.0, rounds: int = 5, log=
     from qjax.rollout import rollout_segmented, segments
 
     nd = len(jax.devices())
-    sw = _sweep("float32", horizon)
-    prep = prepare(sw, min(n, sweep.MAX_ROWS_PER_DEVICE * nd), nd)
+    sw = main_sweep("float32", horizon)
+    prep = prepare(sw, batching.blocks(n, nd)[0], nd)
     batch, cfg = prep["batches"][0], prep["cfg"]
     cache: dict = {}
     sharding = batching.sharding(nd)
@@ -136,7 +163,7 @@ def segment_overhead(n: int = 4096, horizon: float = 10.0, rounds: int = 5, log=
     return out
 
 
-def _sweep(dtype: str, horizon: float, controller: str = "adaptive") -> sampling.Sweep:
+def main_sweep(dtype: str, horizon: float, controller: str = "adaptive") -> sampling.Sweep:
     """The main job's distributions (sweeps/wind_com.toml), one controller, fixed seed."""
     path = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), "sweeps", "wind_com.toml")
     over = {"n": 65536, "seed": 7, "horizon": horizon, "controllers": [controller], "keep_traces": 0}
@@ -148,13 +175,12 @@ def _bench_batch(sw, n, offset, n_devices):
     return batch, host
 
 
-def prepare(sw, n: int, n_devices: int) -> dict:
+def prepare(sw, n: int, n_devices: int, per_device: int | None = None, held: bool = True) -> dict:
     """Compile once (timed) and draw fresh inputs for one pass over N rollouts. On CPU a pass is
-    split into calls of at most ``sweep.MAX_ROWS_PER_DEVICE`` rows per device, as ``qjax
-    sweep`` runs them."""
-    cfg = dataclasses.replace(sw.sim_config(), controller=family_of(sw.spec.controllers[0]))
-    per_call = min(n, sweep.MAX_ROWS_PER_DEVICE * n_devices) if jax.devices()[0].platform == "cpu" else n
-    calls = -(-n // per_call)
+    split into calls whose rows fit the cache (``batching.blocks``; at most ``per_device``
+    rows per device where given), as ``qjax sweep`` runs them. ``held``: ``SimConfig.held``."""
+    cfg = dataclasses.replace(sw.sim_config(), controller=family_of(sw.spec.controllers[0]), held=held)
+    per_call, calls = batching.blocks(n, n_devices, per_device)
     batch, _ = _bench_batch(sw, per_call, 0, n_devices)
     t0 = time.perf_counter()
     compiled = rollout_batch.lower(batch, cfg).compile()
@@ -220,7 +246,7 @@ def run(sizes=(1, 1024, 4096, 16384), horizon: float = 10.0, numpy_horizon: floa
     for dtype in dtypes:
         if dtype == "float64":  # explicitly, at the top layer: the bench measures float64 after float32
             jax.config.update("jax_enable_x64", True)
-        sw = _sweep(dtype, horizon)
+        sw = main_sweep(dtype, horizon)
         for n in sizes:
             for nd in counts:
                 r = measure(sw, n, nd)
@@ -228,7 +254,7 @@ def run(sizes=(1, 1024, 4096, 16384), horizon: float = 10.0, numpy_horizon: floa
                 log(f"N={n:>6} {dtype} devices={nd}: {r['env_steps_per_s'] / 1e6:7.2f} M env-steps/s (compile {r['compile_s']:.1f} s, run {r['run_s']:.2f} s)")
     jax.config.update("jax_enable_x64", True)  # the NumPy twin's comparison runs in float64
     ref = 4096 if 4096 in sizes else max(sizes)
-    np_res = measure_numpy(_sweep("float64", horizon), ref, numpy_horizon)
+    np_res = measure_numpy(main_sweep("float64", horizon), ref, numpy_horizon)
     log(f"NumPy twin N={ref} float64: {np_res['env_steps_per_s'] / 1e6:.2f} M env-steps/s, metrics max rel diff vs JAX {np_res['max_rel_diff_vs_jax']:.1e}")
 
     def rate(n, dtype, nd):
@@ -257,28 +283,110 @@ def run(sizes=(1, 1024, 4096, 16384), horizon: float = 10.0, numpy_horizon: floa
 
 
 def step_cost(prep: dict) -> dict:
-    """FLOPs and bytes of one env-step, from XLA's cost analysis of one control period compiled
-    for the prepared batch (the plant model precomputed, as in the scan), per rollout."""
+    """One env-step's work: the elementwise operations of its math (:func:`op_count` of one
+    rollout's step), and what XLA runs (:func:`traffic_of` the timed program itself: kernels,
+    bytes and executed operations over its steps, per rollout of one device)."""
     from qjax.rollout import model, start, step
 
     cfg, batch = prep["cfg"], prep["batches"][0]
-    md = jax.vmap(model, in_axes=(0, None))(batch, cfg)
-    carry = jax.vmap(start, in_axes=(0, None))(batch, cfg)
-    fn = xla.jit(jax.vmap(lambda p, m, c: step(cfg, p, m, c)[0]))
-    cost = fn.lower(batch, md, carry).compile().cost_analysis()
-    cost = cost[0] if isinstance(cost, (list, tuple)) else cost
-    rows = prep["per_call"] / prep["devices"]  # the cost of the partitioned program: one device's rows
-    return {"flops_per_env_step": float(cost.get("flops", math.nan)) / rows, "bytes_per_env_step": float(cost.get("bytes accessed", math.nan)) / rows,
-            "fusions_per_step": _fusions(fn, batch, md, carry)}  # fmt: skip
+    one = jax.tree.map(lambda x: x[0], batch)
+    math_ops = op_count(jax.make_jaxpr(lambda p, m, c: step(cfg, p, m, c)[0])(one, model(one, cfg), start(one, cfg)))
+    run = traffic_of(prep["compiled"].as_text())
+    per = cfg.n_steps * prep["per_call"] / prep["devices"]  # the partitioned program: one device's rows
+    return {"flops_per_env_step": math_ops["float"] + math_ops["transcendental"], "int_ops_per_env_step": math_ops["int"],
+            "executed_ops_per_env_step": run["ops"] / per, "bytes_per_env_step": run["bytes"] / per,
+            "fusions_per_step": round(run["kernels"] / cfg.n_steps)}  # fmt: skip
 
 
-def _fusions(fn, *args) -> int:
-    """Kernels XLA launches per step (top-level fusions and copies): each is a pass over the batch."""
-    import re
+HLO_ELEMENTWISE = {"add", "subtract", "multiply", "divide", "maximum", "minimum", "negate", "abs", "sqrt", "rsqrt", "cbrt", "exponential",
+                   "exponential-minus-one", "log", "log-plus-one", "logistic", "sine", "cosine", "tan", "tanh", "atan2", "power", "compare",
+                   "select", "clamp", "and", "or", "xor", "not", "shift-left", "shift-right-logical", "shift-right-arithmetic", "floor",
+                   "ceil", "round-nearest-afz", "round-nearest-even", "sign", "remainder", "is-finite", "erf"}  # fmt: skip
+_BYTES = {"pred": 1, "s8": 1, "u8": 1, "s16": 2, "u16": 2, "f16": 2, "bf16": 2, "s32": 4, "u32": 4, "f32": 4, "s64": 8, "u64": 8, "f64": 8}
 
-    text = fn.lower(*args).compile().as_text()
-    entry = text[text.index("ENTRY") :]
-    return len(re.findall(r"= \S+ (?:fusion|copy)\(", entry))
+
+def _sizes(text: str) -> list[tuple[int, int]]:
+    """(elements, bytes) of every array shape written in ``text`` (``f32[2048,3]``)."""
+    out = []
+    for dtype, dims in re.findall(r"\b(pred|[suf]\d+|bf16)\[([\d,]*)\]", text):
+        n = int(np.prod([int(d) for d in dims.split(",") if d])) if dims else 1
+        out.append((n, n * _BYTES.get(dtype, 4)))
+    return out
+
+
+def traffic_of(hlo: str) -> dict:
+    """What an optimised HLO module runs from its entry, each while loop's body and condition
+    counted ``known_trip_count`` times and each conditional's largest branch once: kernels (fusions and copies, each one pass over its
+    arrays), the bytes each kernel reads and writes (its parameters and outputs), and the
+    elementwise operations inside the kernels (as executed: a value that fusion recomputes in
+    two kernels counts twice)."""
+    comps = {}
+    for block in re.split(r"\n(?=\S)", hlo):
+        head = re.match(r"(?:ENTRY )?%(\S+) ", block)
+        if head:
+            comps["ENTRY" if block.startswith("ENTRY") else head.group(1)] = block
+
+    def ops_in(name: str) -> float:
+        total = 0.0
+        for shape, opcode in re.findall(r"\n\s+(?:ROOT )?%\S+ = (\S+) ([a-z\-]+)\(", comps.get(name, "")):
+            if opcode in HLO_ELEMENTWISE:
+                total += sum(n for n, _ in _sizes(shape))
+        return total
+
+    def count(name: str) -> np.ndarray:  # (kernels, bytes, ops)
+        text, acc = comps.get(name, ""), np.zeros(3)
+        for line in text.split("\n"):
+            m = re.match(r"\s+(?:ROOT )?%\S+ = (.*?) (fusion|copy)\((.*)", line)
+            if m and m.group(2) == "copy":
+                acc += (1, 2 * sum(b for _, b in _sizes(m.group(1))), 0)
+            elif m:
+                called = re.search(r"calls=%([\w.\-]+)", line).group(1)
+                params = comps.get(called, "").split("\n", 1)[0]
+                acc += (1, sum(b for _, b in _sizes(params.split("->")[0])) + sum(b for _, b in _sizes(m.group(1))), ops_in(called))
+            elif " conditional(" in line:  # the branch that does the most (qjax's gates always take the first)
+                names = re.findall(r"%([\w.\-]+)", re.search(r"branch_computations=\{([^}]*)\}", line).group(1))
+                acc += max((count(b) for b in names), key=lambda c: tuple(c[::-1]))
+            elif " while(" in line:
+                trips = re.search(r'known_trip_count":\{"n":"(\d+)"', line)
+                body, cond = re.search(r"body=%([\w.\-]+)", line), re.search(r"condition=%([\w.\-]+)", line)
+                acc += (int(trips.group(1)) if trips else 1) * (count(body.group(1)) + (count(cond.group(1)) if cond else 0))
+        return acc
+
+    k, b, o = count("ENTRY")
+    return {"kernels": int(k), "bytes": float(b), "ops": float(o)}
+
+
+TRANSCENDENTAL = {"exp", "exp2", "log", "log1p", "expm1", "sin", "cos", "tan", "tanh", "atan2", "asin", "acos", "atan", "sqrt", "rsqrt",
+                  "cbrt", "pow", "logistic", "erf", "erf_inv", "lgamma", "digamma"}  # fmt: skip
+ELEMENTWISE = TRANSCENDENTAL | {"add", "sub", "mul", "div", "neg", "max", "min", "abs", "sign", "floor", "ceil", "round", "rem", "square",
+                                "integer_pow", "select_n", "clamp", "eq", "ne", "lt", "le", "gt", "ge", "and", "or", "not", "xor",
+                                "shift_left", "shift_right_logical", "shift_right_arithmetic", "is_finite", "nextafter"}  # fmt: skip
+
+
+def op_count(closed) -> dict:
+    """Elementwise operations of a jaxpr, by hand: each output element of an arithmetic,
+    comparison, select or transcendental op counts once, a loop body ``length`` times (an FMA
+    is two). ``{"float": ..., "int": ..., "transcendental": ...}``."""
+    out = {"float": 0.0, "int": 0.0, "transcendental": 0.0}
+
+    def walk(jaxpr, times: float) -> None:
+        for eqn in jaxpr.eqns:
+            name = eqn.primitive.name
+            inner = times * (eqn.params.get("length", 1) if name == "scan" else 1)
+            subs = [v for v in eqn.params.values() if hasattr(v, "eqns") or hasattr(v, "jaxpr")]
+            subs += [b for v in eqn.params.values() if isinstance(v, tuple) for b in v if hasattr(b, "jaxpr")]
+            if name == "cond":  # one branch runs
+                subs = subs[-1:]
+            for sub in subs:
+                walk(sub.jaxpr if hasattr(sub, "jaxpr") else sub, inner)
+            if name in ELEMENTWISE and eqn.outvars:
+                aval = eqn.outvars[0].aval
+                n = float(np.prod(aval.shape)) * times
+                kind = "transcendental" if name in TRANSCENDENTAL else "float" if jnp.issubdtype(aval.dtype, jnp.floating) else "int"
+                out[kind] += n
+
+    walk(closed.jaxpr, 1.0)
+    return out
 
 
 def machine_peak(n: int = 4096, n_devices: int | None = None, iters: int = 200, unroll: int = 32, rounds: int = 3) -> dict:
@@ -321,11 +429,13 @@ def _median_time(fn, rounds: int) -> float:
 
 
 def fraction_of_peak(res: dict, cost: dict, peak: dict) -> dict:
-    """What a measured rate means: achieved FLOP/s and bytes/s against the machine's."""
-    flops = res["env_steps_per_s"] * cost["flops_per_env_step"]
-    moved = res["env_steps_per_s"] * cost["bytes_per_env_step"]
-    return {**cost, "gflops_per_s": flops / 1e9, "fraction_of_peak_flops": flops / peak["flops_per_s"],
-            "fraction_of_peak_bandwidth": moved / peak["bytes_per_s"]}  # fmt: skip
+    """What a measured rate means: the math's FLOP/s, the executed operations per second and
+    the bytes per second between kernels, against the machine's FMA peak and triad bandwidth."""
+    rate = res["env_steps_per_s"]
+    return {**cost, "gflops_per_s": rate * cost["flops_per_env_step"] / 1e9,
+            "fraction_of_peak_flops": rate * cost["flops_per_env_step"] / peak["flops_per_s"],
+            "fraction_of_peak_executed": rate * cost["executed_ops_per_env_step"] / peak["flops_per_s"],
+            "fraction_of_peak_bandwidth": rate * cost["bytes_per_env_step"] / peak["bytes_per_s"]}  # fmt: skip
 
 
 def write_json(report: dict, path: str) -> None:

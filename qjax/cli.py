@@ -299,8 +299,14 @@ def _bench(args) -> int:
         from qjax.study import storage
 
         storage.check_writable(Path(args.json).parent or Path("."), "--json")
-    if args.scenario or args.controllers or args.segments:
-        if args.segments:
+    if args.blocks and any(b < 1 or b > 4096 for b in args.blocks):
+        raise ConfigError(f"--blocks: rows per device must be in 1 .. 4096, got {list(args.blocks)}")
+    if args.scenario or args.controllers or args.segments or args.blocks or args.fusion:
+        if args.fusion:
+            report = {"fusion": bench.fusion(horizon=2.0 if args.horizon is None else args.horizon)}
+        elif args.blocks:
+            report = {"blocks": bench.block_sizes(args.blocks, horizon=2.0 if args.horizon is None else args.horizon)}
+        elif args.segments:
             report = {"segments": bench.segment_overhead(horizon=10.0 if args.horizon is None else args.horizon)}
         elif args.scenario:
             report = {"scenarios": bench.scenarios(args.scenario, horizon=2.0 if args.horizon is None else args.horizon)}
@@ -540,6 +546,10 @@ def _parser_bench(sub) -> None:
     b.add_argument("--grad", action="store_true", help="also time value_and_grad vs forward (N = 256, 20 s)")
     b.add_argument("--controllers", nargs="+", metavar="NAME",
                    help="instead: throughput of these controllers at N = 4096 float32, each against adaptive, in one run")
+    b.add_argument("--blocks", type=int, nargs="+", metavar="ROWS",
+                   help="instead: N = 4096 all-off run in calls of these rows per device, against the default (the rows that fit the L2 cache)")
+    b.add_argument("--fusion", action="store_true",
+                   help="instead: all-off and all-on with the step's shared values computed once (the default) and with XLA's own fusion")
     b.add_argument("--segments", action="store_true", help="instead: the cost of qjax sweep's progress segments vs one call (N = 4096, 10 s)")
     b.add_argument("--scenario", nargs="+", choices=("all-off", "turbulence", "all-on"),
                    help="instead: throughput of these scenarios at N = 4096 float32, each against all-off, in one run")  # fmt: skip

@@ -142,6 +142,20 @@ def test_sweep_rows_equal_single_rollouts_and_chunking_does_not_matter(tmp_path)
         assert row["controller.gains.k_pxy"] == pytest.approx(float(host.controller.gains.k_pxy[i]))
 
 
+def test_calls_in_cache_sized_blocks_give_the_same_bits(tmp_path, monkeypatch):
+    """A chunk run as several calls (the rows that fit the cache, the last call padded) gives
+    the table of one call, bit for bit."""
+    sw = sampling.load(write_sweep(tmp_path, tiny("chunk_size = 8")))
+    whole = sweep.run(sw, quiet=True).table
+    calls = []
+    real = batching.in_blocks
+    monkeypatch.setattr(batching, "rows_per_device", lambda: 3)  # 16 rows of a chunk -> calls of 3 per device
+    monkeypatch.setattr(batching, "in_blocks", lambda host, run, size, count: calls.append(count) or real(host, run, size, count))
+    blocked = sweep.run(sw, quiet=True).table
+    assert calls and min(calls) > 1
+    pd.testing.assert_frame_equal(whole, blocked, check_exact=True)
+
+
 def test_bad_rollouts_are_flagged_and_the_rest_complete(tmp_path):
     sw = sampling.load(write_sweep(tmp_path, """
         n = 1

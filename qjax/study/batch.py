@@ -68,6 +68,73 @@ def sharding(n_devices: int):
     return NamedSharding(mesh, PartitionSpec("batch"))
 
 
+# A CPU call holds at most this many bytes of rows per byte of a core's L2 cache: one control
+# step makes some 250 passes over the rows of its device (one loop per XLA fusion), so the rows
+# of one call should stay in L2 between passes. Measured on a 2-core AMD EPYC (512 KB L2 per
+# core), `qjax bench --blocks 256 512 1024 2048`: 512 rows per device ran all-off 1.35x and
+# all-on 1.30x faster than 2048, and 1024 fell off the same cliff as 2048.
+CACHE_BYTES_PER_ROW = 1024
+
+
+def l2_bytes() -> int:
+    """The L2 cache of one core (sysconf, then sysfs; 512 KB where neither says)."""
+    import os
+
+    try:
+        size = int(os.sysconf("SC_LEVEL2_CACHE_SIZE"))
+        if size > 0:
+            return size
+    except (ValueError, OSError, AttributeError):
+        pass
+    try:
+        base = "/sys/devices/system/cpu/cpu0/cache"
+        for idx in sorted(os.listdir(base)):
+            with open(f"{base}/{idx}/level") as f:
+                if f.read().strip() == "2":
+                    with open(f"{base}/{idx}/size") as g:
+                        text = g.read().strip().upper()
+                    return int(text.rstrip("KM")) * (1024 if text.endswith("K") else 2**20 if text.endswith("M") else 1)
+    except (OSError, ValueError):
+        pass
+    return 512 * 1024
+
+
+def rows_per_device() -> int | None:
+    """Rows of one device in one CPU call: the largest power of two whose rows fit the L2 cache
+    at ``CACHE_BYTES_PER_ROW`` (within 256 .. 4096); None on an accelerator (no limit)."""
+    if jax.devices()[0].platform != "cpu":
+        return None
+    fit = max(1, l2_bytes() // CACHE_BYTES_PER_ROW)
+    return int(min(4096, max(256, 2 ** int(np.log2(fit)))))
+
+
+def blocks(rows: int, n_devices: int, per_device: int | None = None) -> tuple[int, int]:
+    """``(size, count)``: ``rows`` as ``count`` calls of ``size`` rows each (a multiple of the
+    devices; the last call padded), at most ``per_device`` rows per device (default
+    :func:`rows_per_device`)."""
+    per_device = per_device if per_device is not None else rows_per_device()
+    if per_device is None or rows <= per_device * n_devices:
+        return rows, 1
+    count = -(-rows // (per_device * n_devices))
+    size = -(-rows // count)
+    return -(-size // n_devices) * n_devices, count
+
+
+def in_blocks(host, run, size: int, count: int):
+    """``run(block, j)`` over ``count`` row blocks of ``size`` rows of the host batch ``host``
+    (the last one padded with its own last row, so that every call has one shape: one compile),
+    and the host results concatenated in row order. Each rollout's result depends on its own
+    row only, so the blocks give the same bits as one call."""
+    if count == 1:
+        return run(host, 0)
+    rows = jax.tree.leaves(host)[0].shape[0]
+    parts = []
+    for j in range(count):
+        sel = np.minimum(np.arange(j * size, (j + 1) * size), min(rows, (j + 1) * size) - 1)
+        parts.append(run(jax.tree.map(lambda x: np.asarray(x)[sel], host), j))
+    return jax.tree.map(lambda *xs: np.concatenate([np.asarray(x) for x in xs])[:rows], *parts)
+
+
 def validate(sweep, values: dict, idx: np.ndarray) -> np.ndarray:
     """Check drawn rows against the config constraints before they run: an error naming the
     sample (``on_invalid = "error"``), or the mask of the rows to reject."""

@@ -604,23 +604,28 @@ class _Engine:
         return frame, meta
 
     def _call(self, sub, fcfg, i: int, n_draws: int, times: dict):
-        """One family's rows of a chunk, on the devices, with progress within the chunk."""
-        sharding = self.sharding
-        batch = jax.device_put(sub, sharding)
+        """One family's rows of a chunk, on the devices in calls whose rows fit the cache
+        (:func:`batching.blocks`), with progress within the chunk."""
+        rows = jax.tree.leaves(sub)[0].shape[0]
+        size, count = batching.blocks(rows, self.n_devices)
         cache = self.compiled.setdefault(fcfg.controller, {})
-        before, t0, rows = sum(self.compile_times.values()), time.perf_counter(), jax.tree.leaves(sub)[0].shape[0]
-        rows_before = times["rows"]
+        before, t0, rows_before = sum(self.compile_times.values()), time.perf_counter(), times["rows"]
 
-        def seg(done, total):  # progress within the chunk, in rollout-equivalents
-            self.progress.within((rows_before + rows * done / total) * n_draws / self.plan.pad_draws, i, self.plan.n_chunks)
+        def block(part, j):
+            def seg(done, total):  # progress within the chunk, in rollout-equivalents
+                frac = min(rows, (j + done / total) * size)
+                self.progress.within((rows_before + frac) * n_draws / self.plan.pad_draws, i, self.plan.n_chunks)
 
-        out = rollout_segmented(batch, fcfg, on_segment=seg, compiled=_Timed(cache, self.compile_times, fcfg.controller, self.progress), sharding=sharding)
-        jax.block_until_ready(out.status)
+            timed = _Timed(cache, self.compile_times, fcfg.controller, self.progress)
+            out = rollout_segmented(jax.device_put(part, self.sharding), fcfg, on_segment=seg, compiled=timed, sharding=self.sharding)
+            return batching.to_host(out)
+
+        out = batching.in_blocks(sub, block, size, count)
         new_compile = sum(self.compile_times.values()) - before
         times["compile"] += new_compile
         times["run"] += time.perf_counter() - t0 - new_compile
         times["rows"] += rows
-        return batching.to_host(out)
+        return out
 
 
 def _todo(folder: _Folder | None, plan: _Plan, shard, seq, merge_only: bool, metas: dict) -> list[int]:

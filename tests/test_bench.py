@@ -1,0 +1,77 @@
+"""What `qjax bench` counts: the math's operations, XLA's kernels and traffic, cache-sized calls."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from qjax import bench
+from qjax.study import batch as batching
+
+
+def test_the_math_count_multiplies_loop_bodies_by_their_length():
+    def f(x):
+        return jax.lax.scan(lambda c, _: (jnp.sin(c) * 2.0 + 1.0, None), x, length=4)[0]
+
+    n = bench.op_count(jax.make_jaxpr(f)(jnp.ones(3)))
+    assert n == {"float": 4 * 2 * 3, "int": 0, "transcendental": 4 * 3}
+
+
+def test_the_compiled_count_runs_a_loop_body_its_trip_count_times():
+    """XLA's own cost analysis counts a while body once; traffic_of counts it per trip."""
+    x = jnp.ones(1024, jnp.float32)
+    counts = {}
+    for trips in (4, 8, 12):
+        f = jax.jit(lambda v, t=trips: jax.lax.fori_loop(0, t, lambda i, u: u * 1.01 + 0.5, v))
+        counts[trips] = bench.traffic_of(f.lower(x).compile().as_text())
+    per_trip = 2 * 1024 + 2  # a multiply and an add per element, the counter's add and the condition's compare
+    assert counts[4]["ops"] == 4 * per_trip and counts[8]["ops"] == 8 * per_trip
+    assert counts[12]["kernels"] - counts[8]["kernels"] == counts[8]["kernels"] - counts[4]["kernels"] > 0
+    assert counts[8]["bytes"] - counts[4]["bytes"] >= 4 * 2 * 4 * 1024  # each trip reads and writes the array
+
+
+def test_blocks_cover_the_rows_in_calls_of_one_shape():
+    for rows in range(1, 40):
+        for nd in (1, 2, 3):
+            for per_device in (1, 2, 5):
+                size, count = batching.blocks(rows, nd, per_device)
+                if count == 1:
+                    assert size == rows and rows <= per_device * nd
+                    continue
+                assert size % nd == 0 and size <= per_device * nd
+                assert size * count >= rows > size * (count - 1)
+
+
+def test_blocks_concatenate_in_row_order_with_the_last_padded():
+    host = {"a": np.arange(7.0), "b": np.arange(14.0).reshape(7, 2)}
+    shapes = []
+
+    def run(part, j):
+        shapes.append(part["a"].shape)
+        return {"a": part["a"] * 10, "b": part["b"] + j * 0}
+
+    out = batching.in_blocks(host, run, 3, 3)
+    assert shapes == [(3,)] * 3  # one shape: one compile
+    np.testing.assert_array_equal(out["a"], host["a"] * 10)
+    np.testing.assert_array_equal(out["b"], host["b"])
+
+
+def test_held_values_are_computed_once_and_change_only_rounding():
+    """The step's shared values behind conditionals (SimConfig.held): XLA then runs far fewer
+    operations (it would not if it folded the always-true gate), and the rollout agrees with
+    the freely fused one to float32 rounding."""
+    import dataclasses
+
+    from qjax import config
+    from qjax.rollout import rollout_batch
+
+    spec = config.load("configs/paper.toml", ["sim.horizon=0.3", "sim.trace_every=0"])
+    batch = config.stack([config.to_params(spec, c) for c in spec.sim.controllers])
+    out, ops = {}, {}
+    for held in (True, False):
+        cfg = dataclasses.replace(spec.sim_config(), held=held)
+        compiled = rollout_batch.lower(batch, cfg).compile()
+        ops[held] = bench.traffic_of(compiled.as_text())["ops"]
+        out[held] = jax.device_get(compiled(batch))
+    assert ops[True] < 0.7 * ops[False]
+    for a, b in zip(jax.tree.leaves(out[True]), jax.tree.leaves(out[False])):
+        np.testing.assert_allclose(np.asarray(a, float), np.asarray(b, float), rtol=2e-5, atol=1e-6)
