@@ -52,7 +52,7 @@ SLOW = {
     "test_two_devices_equal_one", "test_a_sensor_period_holds_each_measurement_for_its_periods", "test_zero_terms_are_skipped_and_change_nothing",
     "test_at_zero_error_the_feedforward_wrench_is_commanded_exactly", "test_worst_reports_a_diverged_rollout_first",
     "test_until_half_width_stops_early_and_says_so", "test_payload_changes_mass_and_com_at_its_step_and_keeps_momentum",
-    "test_gradient_sensitivity_agrees_with_central_finite_differences", "test_batch_equals_single_rollouts",
+    "test_gradient_sensitivity_agrees_with_central_finite_differences", "test_the_controllers_of_one_family_share_one_compiled_gradient", "test_batch_equals_single_rollouts",
     "test_measurement_and_command_latency_share_the_loops_stability_boundary", "test_the_exact_clip_gradient_matches_central_differences_while_rotors_clip",
     "test_the_geometric_law_with_lees_frame_is_rotorpys_se3_control", "test_importing_qjax_changes_neither_the_environment_nor_jax",
     "test_the_production_default_matches_the_golden_values_and_the_suites_sweep", "test_the_docs_python_examples_run",

@@ -167,6 +167,23 @@ spread = 0.1
         assert row.sensitivity == pytest.approx(np.mean(np.abs(fd)) * spread, rel=1e-5)
 
 
+def test_the_controllers_of_one_family_share_one_compiled_gradient(tmp_path):
+    """The main job's gradient sensitivity compiled its gradient once per controller (the batch
+    was a constant of the program): adaptive and non_adaptive now share one."""
+    body = """n = 4
+horizon = 0.05
+controllers = ["adaptive", "non_adaptive"]
+[axes."vehicle.mass"]
+dist = "relative"
+spread = 0.1
+"""
+    sw = sampling.load(_sweep(tmp_path, body))
+    sensitivity._gradient_program.cache_clear()
+    a, b = (sensitivity.gradient(sw, c, 4, "ise", checkpoint_every=0) for c in ("adaptive", "non_adaptive"))
+    assert sensitivity._gradient_program().cache_size() == 1
+    assert a.mean_abs_gradient.iloc[0] != b.mean_abs_gradient.iloc[0]  # each ran its own batch
+
+
 @pytest.mark.parametrize(
     "argv, needle",
     [

@@ -19,6 +19,7 @@ and between-level comparisons for discrete axes.
 from __future__ import annotations
 
 import dataclasses
+import functools
 import math
 
 import numpy as np
@@ -128,6 +129,30 @@ def between_levels(table: pd.DataFrame, columns: list[str], metric: str) -> pd.D
 # ----------------------------------------------------------------------------- gradients
 
 
+def _total(xs, batch, keep, cfg, metric: str):
+    """The surrogate ``metric`` summed over the kept rows, the axes ``xs`` inserted into ``batch``."""
+    import jax
+    import jax.numpy as jnp
+
+    from qjax.rollout import rollout
+
+    res = jax.vmap(rollout, in_axes=(0, None))(batching.insert(batch, xs), cfg)
+    return jnp.sum(jnp.where(keep, objectives.surrogate(res, cfg, metric), 0.0))
+
+
+@functools.cache
+def _gradient_program():
+    """``grad(_total)``, one jitted function: controllers of one family, with the same shapes,
+    share one compiled program (the batch is an argument, not a constant of the program)."""
+    import jax
+
+    return xla.jit(jax.grad(_total), static_argnames=("cfg", "metric"))
+
+
+def _total_gradient(xs, batch, keep, cfg, metric):
+    return _gradient_program()(xs, batch, keep, cfg=cfg, metric=metric)
+
+
 def gradient(sw, controller: str, n: int, metric: str = "ise", checkpoint_every: int = 25) -> pd.DataFrame:
     """Gradient sensitivity of ``metric`` (a :mod:`qjax.study.worst` surrogate) to every
     component of every continuous axis, over the sweep's first ``n`` draws (see the module doc)."""
@@ -135,7 +160,6 @@ def gradient(sw, controller: str, n: int, metric: str = "ise", checkpoint_every:
     import jax.numpy as jnp
 
     from qjax.controllers import family_of
-    from qjax.rollout import rollout
     from qjax.study import constraints, sampling
 
     one, _ = batching.one_controller(sw, controller)
@@ -151,12 +175,7 @@ def gradient(sw, controller: str, n: int, metric: str = "ise", checkpoint_every:
     batch = jax.tree.map(jnp.asarray, host)
     xs = {p: jnp.asarray(np.asarray(values[p], float)) for p in cont}
 
-    def total(xs):
-        res = jax.vmap(rollout, in_axes=(0, None))(batching.insert(batch, xs), cfg)
-        v = objectives.surrogate(res, cfg, metric)
-        return jnp.sum(jnp.where(jnp.asarray(~bad), v, 0.0))
-
-    g = jax.device_get(xla.jit(jax.grad(total))(xs))
+    g = jax.device_get(_total_gradient(xs, batch, jnp.asarray(~bad), cfg, metric))
     rows = []
     polar = polar_axes(sw.axes)
     for p in cont:
