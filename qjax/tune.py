@@ -39,6 +39,7 @@ import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, ValidationError
 
 from qjax import config, controllers, xla
+from qjax import rollout as rolling
 from qjax.config import NonNegative, Positive, format_validation_error
 from qjax.controllers import family_of
 from qjax.errors import ConfigError
@@ -511,8 +512,45 @@ def bench_grad(n: int = 256, horizon: float = 20.0, checkpoint_every: int = 25, 
     plain = xla.jit(jax.value_and_grad(batch_loss), static_argnums=(2, 3)).lower(*args, plain_cfg, spec.loss).compile()
     mem = plain.memory_analysis()
     out["value_and_grad_unchecked_temp_mb"] = getattr(mem, "temp_size_in_bytes", 0) / 2**20 if mem is not None else None
+    out["step_vjp_over_step"] = step_vjp_ratio(pb)
+    # value_and_grad = the checkpointed forward + each chunk's recomputed forward + per step its
+    # recomputed forward and transpose: the scheme cannot cost less than 2 + that ratio
+    out["grad_over_forward_bound"] = 2.0 + out["step_vjp_over_step"]
     log(f"grad N={n}, {horizon:g} s: forward {out['forward_s']:.2f} s, value_and_grad {out['value_and_grad_s']:.2f} s "
         f"({out['grad_over_forward']:.2f}x); XLA temporaries: forward {out['forward_temp_mb']:.2f} MB, value_and_grad "
         f"{out['value_and_grad_temp_mb']:.1f} MB checkpointed every {checkpoint_every} steps, "
-        f"{out['value_and_grad_unchecked_temp_mb']:.0f} MB without")  # fmt: skip
+        f"{out['value_and_grad_unchecked_temp_mb']:.0f} MB without; one step's vjp (its forward and transpose) costs "
+        f"{out['step_vjp_over_step']:.2f}x the step, so this scheme costs at least {out['grad_over_forward_bound']:.2f}x")  # fmt: skip
     return out
+
+
+def step_vjp_ratio(pb: Problem, steps: int = 25, rounds: int = 6) -> float:
+    """The time of ``steps`` steps, each through its vjp (forward and transpose, as the
+    rematerialised backward pass runs them), over the same steps forward, for ``pb``'s
+    training batch; both compiled and timed interleaved (median of ``rounds``)."""
+    cfg, batch = pb.cfg, with_gains(pb.train, pb.theta0, pb.cfg.controller)
+    is_float = lambda a: jnp.issubdtype(a.dtype, jnp.floating)  # noqa: E731
+    seed = lambda a: jnp.ones_like(a) if is_float(a) else np.zeros(a.shape, jax.dtypes.float0)  # noqa: E731
+
+    def run(p, carry, through_vjp: bool):
+        md = rolling.model(p, cfg)
+
+        def body(c, i):
+            if not through_vjp:
+                return rolling.step(cfg, p, md, c, i >= 0)[0], None
+            out, pull = jax.vjp(lambda c: rolling.step(cfg, p, md, c, i >= 0)[0], c)
+            ct = pull(jax.tree.map(seed, out))[0]  # the cotangent kept live: added in at zero weight
+            return jax.tree.map(lambda a, b: a + 0 * b if is_float(a) else a, out, ct), None
+
+        return jax.lax.scan(body, carry, jnp.arange(steps, dtype=jnp.int32))[0]
+
+    carry = jax.vmap(lambda p: rolling.start(p, cfg))(batch)
+    progs = [xla.jit(jax.vmap(lambda p, c, v=v: run(p, c, v))).lower(batch, carry).compile() for v in (False, True)]
+    times = [[], []]
+    jax.block_until_ready([f(batch, carry) for f in progs])
+    for r in range(rounds):
+        for j in ((0, 1) if r % 2 else (1, 0)):
+            t0 = time.perf_counter()
+            jax.block_until_ready(progs[j](batch, carry))
+            times[j].append(time.perf_counter() - t0)
+    return float(np.median(times[1]) / np.median(times[0]))

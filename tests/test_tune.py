@@ -1,6 +1,7 @@
 """Gradients through whole rollouts, and the tuning loop."""
 
 import dataclasses
+import math
 import os
 
 import jax
@@ -146,3 +147,4 @@ def test_bench_grad_builds_its_problem_without_a_gains_list():
 
     out = tune.bench_grad(n=2, horizon=0.02, checkpoint_every=5, log=lambda *_: None)
     assert out["grad_over_forward"] > 0 and out["value_and_grad_temp_mb"] is not None
+    assert math.isfinite(out["step_vjp_over_step"]) and out["grad_over_forward_bound"] == 2 + out["step_vjp_over_step"]
