@@ -73,6 +73,8 @@ HEAVY = {
     "test_streamed_robustness_equals_rtamt_on_300_random_formulas", "test_an_installed_law_runs_through_sweep_tune_and_worst_from_the_cli",
     "test_the_offset_probability_equals_its_closed_form_from_the_cli", "test_worst_finds_the_baseline_offsets_analytic_maximum_with_less_budget_than_monte_carlo",
     "test_worst_falsifies_a_requirement_that_monte_carlo_with_the_same_budget_satisfies", "test_two_processes_equal_one_and_a_killed_peer_loses_no_chunk",
+    # 2026-12-18, a slower machine: the rest of the tier took 19.3 min beside these six's 14.4; these two (78 + 62 s) even them
+    "test_the_docs_python_examples_run", "test_every_controller_tracks_the_circle_as_its_linearised_loop_predicts",
 }  # fmt: skip
 assert HEAVY <= SLOW
 
