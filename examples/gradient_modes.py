@@ -15,7 +15,6 @@ from __future__ import annotations
 
 import argparse
 import os
-import time
 
 import jax
 import jax.numpy as jnp
@@ -52,13 +51,7 @@ def main() -> None:
     g_rev, g_fwd = (ravel_pytree(out[k][1])[0] for k in ("reverse", "forward mode"))
     print(f"{a.controller}: {g_rev.size} parameters, N = {a.n}, {a.horizon:g} s; the two gradients differ by "
           f"{float(jnp.max(jnp.abs(g_rev - g_fwd)) / jnp.max(jnp.abs(g_rev))):.1e} of the largest component")  # fmt: skip
-    times = {k: [] for k in progs}
-    for r in range(a.rounds):
-        order = list(progs)[r % len(progs):] + list(progs)[: r % len(progs)]
-        for k in order:
-            t0 = time.perf_counter()
-            jax.block_until_ready(progs[k](*args))
-            times[k].append(time.perf_counter() - t0)
+    times = xla.interleaved_times({k: (lambda f=f: f(*args)) for k, f in progs.items()}, a.rounds)
     med = {k: float(np.median(v)) for k, v in times.items()}
     for k, t in med.items():
         print(f"  {k:>12}: {t:7.3f} s  {t / med['forward']:5.2f}x the forward pass")

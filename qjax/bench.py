@@ -64,10 +64,7 @@ def _interleaved(preps: dict, rounds: int, what: str, base: str, log) -> dict:
     of the machine, or a position in the round, hits all of them alike); the median pass of
     each, and its ratio to ``base``."""
     names = list(preps)
-    times: dict = {name: [] for name in names}
-    for r in range(rounds):
-        for name in names[r % len(names):] + names[: r % len(names)]:
-            times[name].append(time_pass(preps[name]))
+    times = xla.interleaved_times({name: (lambda prep=preps[name]: run_pass(prep)) for name in names}, rounds)
     out = {}
     for name in names:
         res = result(preps[name], float(np.median(times[name])))
@@ -145,16 +142,11 @@ def segment_overhead(n: int = 4096, horizon: float = 10.0, rounds: int = 5, log=
     cache: dict = {}
     sharding = batching.sharding(nd)
     jax.block_until_ready(rollout_segmented(batch, cfg, compiled=cache, sharding=sharding).status)  # compile + warm
-    whole, seg = [], []
-    for r in range(rounds):
-        for which in (("whole", "segmented") if r % 2 == 0 else ("segmented", "whole")):
-            t0 = time.perf_counter()
-            if which == "whole":
-                jax.block_until_ready(prep["compiled"](batch))
-                whole.append(time.perf_counter() - t0)
-            else:
-                jax.block_until_ready(rollout_segmented(batch, cfg, on_segment=lambda *_: None, compiled=cache, sharding=sharding).status)
-                seg.append(time.perf_counter() - t0)
+    times = xla.interleaved_times({
+        "whole": lambda: prep["compiled"](batch),
+        "segmented": lambda: rollout_segmented(batch, cfg, on_segment=lambda *_: None, compiled=cache, sharding=sharding).status,
+    }, rounds)  # fmt: skip
+    whole, seg = times["whole"], times["segmented"]
     w, s_ = float(np.median(whole)), float(np.median(seg))
     out = {"n": prep["per_call"], "horizon_s": horizon, "segments": len(segments(cfg)), "whole_s": w, "segmented_s": s_, "overhead": s_ / w - 1,
            "whole_all": whole, "segmented_all": seg}  # fmt: skip
@@ -192,12 +184,9 @@ def prepare(sw, n: int, n_devices: int, per_device: int | None = None, held: boo
             "n": n, "dtype": sw.run.sim.dtype, "devices": n_devices}  # fmt: skip
 
 
-def time_pass(prep: dict) -> float:
-    """Seconds of one pass over the prepared inputs."""
-    t0 = time.perf_counter()
-    for b in prep["batches"]:
-        jax.block_until_ready(prep["compiled"](b))
-    return time.perf_counter() - t0
+def run_pass(prep: dict):
+    """One pass over the prepared inputs, each call waited for (what a timed pass runs)."""
+    return [jax.block_until_ready(prep["compiled"](b)) for b in prep["batches"]]
 
 
 def result(prep: dict, run_s: float) -> dict:
@@ -211,7 +200,7 @@ def result(prep: dict, run_s: float) -> dict:
 def measure(sw, n: int, n_devices: int) -> dict:
     """Compile once, then time one pass over N rollouts."""
     prep = prepare(sw, n, n_devices)
-    return result(prep, time_pass(prep))
+    return result(prep, _median_time(lambda: run_pass(prep), 1))
 
 
 def measure_numpy(sw, n: int, horizon: float) -> dict:
@@ -420,12 +409,7 @@ def machine_peak(n: int = 4096, n_devices: int | None = None, iters: int = 200, 
 
 
 def _median_time(fn, rounds: int) -> float:
-    times = []
-    for _ in range(rounds):
-        t0 = time.perf_counter()
-        jax.block_until_ready(fn())
-        times.append(time.perf_counter() - t0)
-    return float(np.median(times))
+    return float(np.median(xla.interleaved_times({"fn": fn}, rounds)["fn"]))
 
 
 def fraction_of_peak(res: dict, cost: dict, peak: dict) -> dict:

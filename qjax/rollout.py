@@ -531,7 +531,8 @@ def step(cfg: SimConfig, p: Params, md: Model, carry: Carry, gate=None):
 def _scan_steps(body, carry, n: int, chunk: int):
     """``n`` steps of ``body`` (carry -> carry); with ``chunk > 0`` the steps are grouped into
     checkpointed chunks, so reverse-mode memory is O(n / chunk + chunk) instead of O(n)."""
-    one = lambda c, i: (body(c, i >= 0), None)  # noqa: E731  (the step's gate: true, unbatched, unknown to XLA)
+    scanned = lambda f: lambda c, i: (f(c, i >= 0), None)  # noqa: E731  (the step's gate: true, unbatched, unknown to XLA)
+    one = scanned(body)
     steps = lambda m: jnp.arange(m, dtype=jnp.int32)  # noqa: E731
     if chunk <= 0 or chunk >= n:
         return jax.lax.scan(one, carry, steps(n))[0]
@@ -539,11 +540,11 @@ def _scan_steps(body, carry, n: int, chunk: int):
     # within a chunk each step is rematerialised too: the chunk's recomputed forward then keeps
     # only the carry per step, and each step's residuals live inside its own backward step
     # (value_and_grad of tune's loss, N = 4096 over 10 s: 1.11x faster, 185 instead of 312 MB)
-    remat = jax.checkpoint(body, prevent_cse=False)  # in a scan, CSE cannot merge steps
+    remat = scanned(jax.checkpoint(body, prevent_cse=False))  # in a scan, CSE cannot merge steps
 
     @jax.checkpoint
     def run_chunk(c, _):
-        return jax.lax.scan(lambda c, i: (remat(c, i >= 0), None), c, steps(chunk))[0], None
+        return jax.lax.scan(remat, c, steps(chunk))[0], None
 
     carry = jax.lax.scan(run_chunk, carry, length=n_chunks)[0]
     return jax.lax.scan(one, carry, steps(rem))[0] if rem else carry

@@ -488,8 +488,9 @@ def bound_margins(spec: TuneSpec, holdout: dict) -> dict:
 # ----------------------------------------------------------------------------- bench --grad
 
 
-def bench_grad(n: int = 256, horizon: float = 20.0, checkpoint_every: int = 25, log=print) -> dict:
-    """value_and_grad time over forward time, and XLA's memory estimate, for N rollouts."""
+def bench_grad(n: int = 256, horizon: float = 20.0, checkpoint_every: int = 25, rounds: int = 1, log=print) -> dict:
+    """value_and_grad time over forward time (medians of ``rounds`` interleaved rounds), and
+    XLA's memory estimate, for N rollouts."""
     import os
 
     base = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), "sweeps", "wind_com.toml")
@@ -499,12 +500,11 @@ def bench_grad(n: int = 256, horizon: float = 20.0, checkpoint_every: int = 25, 
     fwd = xla.jit(batch_loss, static_argnums=(2, 3)).lower(*args, pb.cfg, spec.loss).compile()
     vg = xla.jit(jax.value_and_grad(batch_loss), static_argnums=(2, 3)).lower(*args, pb.cfg, spec.loss).compile()
     out = {"n": n, "horizon_s": horizon, "checkpoint_every": checkpoint_every}
-    for name, f in (("forward", fwd), ("value_and_grad", vg)):
-        jax.block_until_ready(f(*args))
-        t0 = time.perf_counter()
-        jax.block_until_ready(f(*args))
-        out[f"{name}_s"] = time.perf_counter() - t0
-        mem = f.memory_analysis()
+    progs = {"forward": fwd, "value_and_grad": vg}
+    jax.block_until_ready([f(*args) for f in progs.values()])
+    for name, times in xla.interleaved_times({k: (lambda f=f: f(*args)) for k, f in progs.items()}, rounds).items():
+        out[f"{name}_s"] = float(np.median(times))
+        mem = progs[name].memory_analysis()
         out[f"{name}_temp_mb"] = getattr(mem, "temp_size_in_bytes", 0) / 2**20 if mem is not None else None
     out["grad_over_forward"] = out["value_and_grad_s"] / out["forward_s"]
     # the same gradient without checkpointing: compiled (not run) for XLA's memory estimate
@@ -546,11 +546,4 @@ def step_vjp_ratio(pb: Problem, steps: int = 25, rounds: int = 6) -> float:
 
     carry = jax.vmap(lambda p: rolling.start(p, cfg))(batch)
     progs = [xla.jit(jax.vmap(lambda p, c, v=v: run(p, c, v))).lower(batch, carry).compile() for v in (False, True)]
-    times = [[], []]
-    jax.block_until_ready([f(batch, carry) for f in progs])
-    for r in range(rounds):
-        for j in ((0, 1) if r % 2 else (1, 0)):
-            t0 = time.perf_counter()
-            jax.block_until_ready(progs[j](batch, carry))
-            times[j].append(time.perf_counter() - t0)
-    return float(np.median(times[1]) / np.median(times[0]))
+    return xla.cost_ratio(lambda: progs[1](batch, carry), lambda: progs[0](batch, carry), rounds)

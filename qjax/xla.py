@@ -20,8 +20,10 @@ from __future__ import annotations
 
 import functools
 import platform
+import time
 
 import jax
+import numpy as np
 
 CPU_OPTIONS = {"xla_cpu_copy_insertion_use_region_analysis": True}
 if platform.machine().lower() in ("x86_64", "amd64"):
@@ -67,3 +69,25 @@ class jit:
     def cache_size(self) -> int:
         """How many programs this function has compiled (0 before its first call)."""
         return 0 if self._jitted is None else self._jitted._cache_size()
+
+
+def interleaved_times(calls: dict, rounds: int) -> dict:
+    """Seconds of each of ``calls`` (name -> a function of nothing, whose result is waited
+    for), over ``rounds`` rounds in rotated order, so that a drift of the machine or a place in
+    the round hits every call alike: name -> the list of its times. Warm the calls first."""
+    names = list(calls)
+    times: dict = {name: [] for name in names}
+    for r in range(rounds):
+        for name in names[r % len(names):] + names[: r % len(names)]:
+            t0 = time.perf_counter()
+            jax.block_until_ready(calls[name]())
+            times[name].append(time.perf_counter() - t0)
+    return times
+
+
+def cost_ratio(costly, base, rounds: int = 1) -> float:
+    """``costly``'s time over ``base``'s (functions of nothing), both run once to warm, then
+    timed in ``rounds`` interleaved rounds (medians)."""
+    jax.block_until_ready((costly(), base()))
+    times = interleaved_times({"costly": costly, "base": base}, rounds)
+    return float(np.median(times["costly"]) / max(np.median(times["base"]), 1e-9))

@@ -148,13 +148,7 @@ def limit_state(pb: Problem) -> rare.LimitState:
 
 def gradient_cost(ls: rare.LimitState, u: np.ndarray) -> float:
     """A gradient row's time over a forward row's, both compiled first, on the same rows (>= 1)."""
-    ls.value_fn(u), ls.grad_fn(u)
-    t0 = time.perf_counter()
-    ls.value_fn(u)
-    t_fwd = time.perf_counter() - t0
-    t0 = time.perf_counter()
-    ls.grad_fn(u)
-    return max(1.0, (time.perf_counter() - t0) / max(t_fwd, 1e-9))
+    return max(1.0, xla.cost_ratio(lambda: ls.grad_fn(u), lambda: ls.value_fn(u)))
 
 
 def form_starts(ls: rare.LimitState, rng, k: int, n: int) -> np.ndarray:

@@ -30,7 +30,6 @@ from __future__ import annotations
 import dataclasses
 import json
 import math
-import time
 from pathlib import Path
 
 import jax
@@ -191,14 +190,7 @@ def _problem(sw: sampling.Sweep, metric: str, controller: str | None, sigmas: fl
 def _gradient_cost(forward, vg, u, batch) -> float:
     """A gradient's time over a forward pass of the same batch, both compiled first (>= 1)."""
     fwd = xla.jit(lambda b: forward(b))
-    jax.block_until_ready(fwd(batch))
-    jax.block_until_ready(vg(u, batch))
-    t0 = time.perf_counter()
-    jax.block_until_ready(fwd(batch))
-    t_fwd = time.perf_counter() - t0
-    t0 = time.perf_counter()
-    jax.block_until_ready(vg(u, batch))
-    return max(1.0, (time.perf_counter() - t0) / max(t_fwd, 1e-9))
+    return max(1.0, xla.cost_ratio(lambda: vg(u, batch), lambda: fwd(batch)))
 
 
 def _ascend(vg, objective, u, batch, sup, scales, iterations: int, learning_rate: float, on_step):
