@@ -21,6 +21,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from qjax import xla
+from qjax.config import MAIN_SWEEP
 from qjax.controllers import BUILTIN, family_of
 from qjax.numpy_twin import Twin
 from qjax.rollout import rollout_batch, summarize
@@ -157,9 +158,8 @@ def segment_overhead(n: int = 4096, horizon: float = 10.0, rounds: int = 5, log=
 
 def main_sweep(dtype: str, horizon: float, controller: str = "adaptive") -> sampling.Sweep:
     """The main job's distributions (sweeps/wind_com.toml), one controller, fixed seed."""
-    path = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), "sweeps", "wind_com.toml")
     over = {"n": 65536, "seed": 7, "horizon": horizon, "controllers": [controller], "keep_traces": 0}
-    return sampling.load(path, over).with_sim(dtype=dtype, trace_every=0)
+    return sampling.load(MAIN_SWEEP, over).with_sim(dtype=dtype, trace_every=0)
 
 
 def _bench_batch(sw, n, offset, n_devices):

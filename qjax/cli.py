@@ -301,8 +301,12 @@ def _bench(args) -> int:
         storage.check_writable(Path(args.json).parent or Path("."), "--json")
     if args.blocks and any(b < 1 or b > 4096 for b in args.blocks):
         raise ConfigError(f"--blocks: rows per device must be in 1 .. 4096, got {list(args.blocks)}")
-    if args.scenario or args.controllers or args.segments or args.blocks or args.fusion:
-        if args.fusion:
+    if args.scenario or args.controllers or args.segments or args.blocks or args.fusion or args.profile:
+        if args.profile:
+            from qjax import tune
+
+            report = {"profile": tune.profile_grad(horizon=0.25 if args.horizon is None else args.horizon)}
+        elif args.fusion:
             report = {"fusion": bench.fusion(horizon=2.0 if args.horizon is None else args.horizon)}
         elif args.blocks:
             report = {"blocks": bench.block_sizes(args.blocks, horizon=2.0 if args.horizon is None else args.horizon)}
@@ -550,6 +554,9 @@ def _parser_bench(sub) -> None:
                    help="instead: N = 4096 all-off run in calls of these rows per device, against the default (the rows that fit the L2 cache)")
     b.add_argument("--fusion", action="store_true",
                    help="instead: all-off and all-on with the step's shared values computed once (the default) and with XLA's own fusion")
+    b.add_argument("--profile", action="store_true",
+                   help="instead: where tune's forward pass and value_and_grad spend their time, by line of the step "
+                        "(N = 4096 over 0.25 s, jax.profiler)")
     b.add_argument("--segments", action="store_true", help="instead: the cost of qjax sweep's progress segments vs one call (N = 4096, 10 s)")
     b.add_argument("--scenario", nargs="+", choices=("all-off", "turbulence", "all-on"),
                    help="instead: throughput of these scenarios at N = 4096 float32, each against all-off, in one run")  # fmt: skip

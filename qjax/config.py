@@ -68,6 +68,8 @@ ControllerName = Annotated[str, Field(strict=True), AfterValidator(_known_contro
 # the longest rollout: t = k dt is formed in the state's dtype, and in float32 its resolution
 # at 1e4 s (2^-10 s ~ 1 ms) reaches a 1 ms control period
 MAX_STEPS = 10_000_000
+# the main job's sweep, which bench and tune's timings run on (it ships beside the package)
+MAIN_SWEEP = str(Path(__file__).resolve().parent.parent / "sweeps" / "wind_com.toml")
 MAX_MASS = 1e6  # kg: far above any multirotor; products like m |r|^2 stay finite in float32
 
 

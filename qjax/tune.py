@@ -488,13 +488,10 @@ def bound_margins(spec: TuneSpec, holdout: dict) -> dict:
 # ----------------------------------------------------------------------------- bench --grad
 
 
-def bench_grad(n: int = 256, horizon: float = 20.0, checkpoint_every: int = 25, rounds: int = 1, log=print) -> dict:
+def bench_grad(n: int = 256, horizon: float = 20.0, checkpoint_every: int = 25, rounds: int = 1, vjp_steps: int = 200, log=print) -> dict:
     """value_and_grad time over forward time (medians of ``rounds`` interleaved rounds), and
-    XLA's memory estimate, for N rollouts."""
-    import os
-
-    base = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), "sweeps", "wind_com.toml")
-    spec = TuneSpec(sweep=base, horizon=horizon, n_train=n, n_val=1, checkpoint_every=checkpoint_every)
+    XLA's memory estimate, for N rollouts; one step's vjp timed over ``vjp_steps`` steps."""
+    spec = TuneSpec(sweep=config.MAIN_SWEEP, horizon=horizon, n_train=n, n_val=1, checkpoint_every=checkpoint_every)
     pb = problem(spec, dtype="float32")
     args = (pb.theta0, pb.train)
     fwd = xla.jit(batch_loss, static_argnums=(2, 3)).lower(*args, pb.cfg, spec.loss).compile()
@@ -512,7 +509,7 @@ def bench_grad(n: int = 256, horizon: float = 20.0, checkpoint_every: int = 25, 
     plain = xla.jit(jax.value_and_grad(batch_loss), static_argnums=(2, 3)).lower(*args, plain_cfg, spec.loss).compile()
     mem = plain.memory_analysis()
     out["value_and_grad_unchecked_temp_mb"] = getattr(mem, "temp_size_in_bytes", 0) / 2**20 if mem is not None else None
-    out["step_vjp_over_step"] = step_vjp_ratio(pb)
+    out["step_vjp_over_step"] = step_vjp_ratio(pb, steps=vjp_steps)
     # value_and_grad = the checkpointed forward + per chunk its recomputed forward, which keeps
     # each step's residuals + per step its transpose: the scheme cannot cost less than 1 + that ratio
     out["grad_over_forward_bound"] = 1.0 + out["step_vjp_over_step"]
@@ -524,10 +521,36 @@ def bench_grad(n: int = 256, horizon: float = 20.0, checkpoint_every: int = 25, 
     return out
 
 
-def step_vjp_ratio(pb: Problem, steps: int = 25, rounds: int = 6) -> float:
+def profile_grad(n: int = 4096, horizon: float = 0.25, log=print) -> dict:
+    """Where tune's forward pass and its value_and_grad spend their time, by line of the step and
+    direction (:mod:`qjax.profiling`), for N rollouts of the main sweep in float32, one profiled
+    call each beside one unprofiled (the tracer's own cost per kernel is the difference)."""
+    from qjax import profiling
+
+    spec = TuneSpec(sweep=config.MAIN_SWEEP, horizon=horizon, n_train=n, n_val=1)
+    pb = problem(spec, dtype="float32")
+    args, out = (pb.theta0, pb.train), {"n": n, "horizon_s": horizon}
+    for name, fn in (("forward", batch_loss), ("value_and_grad", jax.value_and_grad(batch_loss))):
+        compiled = xla.jit(fn, static_argnums=(2, 3)).lower(*args, pb.cfg, spec.loss).compile()
+        jax.block_until_ready(compiled(*args))
+        t0 = time.perf_counter()
+        jax.block_until_ready(compiled(*args))
+        plain = time.perf_counter() - t0
+        res = profiling.profile(compiled, args, calls=1)
+        out[name] = {"run_s": plain, "kernel_s_all_threads": res["time_s"], "parts": res["parts"]}
+        log(f"{name}, N={n} over {horizon:g} s: {plain:.3f} s a call; the profiled call's kernels, "
+            f"summed over threads: {res['time_s']:.3f} s")
+        for line in profiling.table(res):
+            log("  " + line)
+    return out
+
+
+def step_vjp_ratio(pb: Problem, steps: int = 200, rounds: int = 6) -> float:
     """The time of ``steps`` steps, each through its vjp (its forward, keeping the residuals, and
     its transpose, as a checkpointed chunk's backward pass runs them), over the same steps forward, for ``pb``'s
-    training batch; both compiled and timed interleaved (median of ``rounds``)."""
+    training batch; both compiled and timed interleaved (median of ``rounds``). Each call also
+    pays a fixed cost (the model, the carry in and out), so too few steps understate the ratio:
+    at N = 4096, 25 steps gave 2.55x where 400 gave 3.2x (2026-12-20), and 200 are used."""
     cfg, batch = pb.cfg, with_gains(pb.train, pb.theta0, pb.cfg.controller)
     is_float = lambda a: jnp.issubdtype(a.dtype, jnp.floating)  # noqa: E731
     seed = lambda a: jnp.ones_like(a) if is_float(a) else np.zeros(a.shape, jax.dtypes.float0)  # noqa: E731

@@ -4,7 +4,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from qjax import bench
+from qjax import bench, profiling
 from qjax.study import batch as batching
 
 
@@ -75,3 +75,38 @@ def test_held_values_are_computed_once_and_change_only_rounding():
     assert ops[True] < 0.7 * ops[False]
     for a, b in zip(jax.tree.leaves(out[True]), jax.tree.leaves(out[False])):
         np.testing.assert_allclose(np.asarray(a, float), np.asarray(b, float), rtol=2e-5, atol=1e-6)
+
+
+def _square(x):
+    return x * x  # the line the inner kernel is charged to
+
+
+def _ring(x):
+    return jnp.sin(_square(x)) + 1.0  # the line the outer kernel is charged to
+
+
+def _chunk(x):
+    return jax.lax.scan(lambda c, _: (_ring(c), None), x, length=50)[0]
+
+
+def test_the_profile_charges_kernels_to_their_lines_through_nested_frames_and_directions():
+    """A kernel is charged to its frame in the anchor function, found through the HLO's parent
+    chain; the gradient of a checkpointed loop shows its forward, recompute and transpose."""
+    x = jnp.linspace(0.0, 1.0, 1 << 14, dtype=jnp.float32)
+    hlo = jax.jit(_chunk).lower(x).compile().as_text()
+    chains = [frames for _, frames in profiling.sources(hlo).values() if frames and frames[0].function == "_square"]
+    assert chains, "no instruction traced to _square"
+    functions = [f.function for f in chains[0]]
+    assert functions.index("_square") < functions.index("_ring") < functions.index("_chunk")  # innermost first
+    ring_line = _ring.__code__.co_firstlineno + 1
+
+    loss = jax.jit(jax.value_and_grad(lambda v: jnp.sum(jax.checkpoint(_chunk)(v))))
+    res = profiling.profile(loss.lower(x).compile(), (x,), calls=2, anchor="_ring")
+    parts = res["parts"]
+    assert abs(sum(sum(v.values()) for v in parts.values()) - 1.0) < 1e-9
+    ring = [v for k, v in parts.items() if k.startswith(f"test_bench.py:{ring_line} ")]
+    assert ring and all(ring[0][d] > 0 for d in profiling.DIRECTIONS), parts
+    assert {profiling.direction_of("jit(f)/transpose(jvp(f))/while/body/checkpoint/rematted_computation/sin"),
+            profiling.direction_of("jit(f)/transpose(jvp(f))/cond/branch_1_fun/jvp()/sin"),
+            profiling.direction_of("jit(f)/transpose(jvp(f))/cond/branch_1_fun/transpose(jvp())/mul"),
+            profiling.direction_of("jit(f)/jvp(f)/while/body/sin")} == set(profiling.DIRECTIONS)  # fmt: skip

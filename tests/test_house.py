@@ -12,9 +12,9 @@ import sys
 import pytest
 
 ROOT = pathlib.Path(__file__).resolve().parent.parent / "qjax"
-# each layer may import only from the layers before it (qjax.errors, qjax.version, qjax.xla and qjax.schema: anyone)
+# each layer may import only from the layers before it (qjax.errors, qjax.version, qjax.xla, qjax.profiling and qjax.schema: anyone)
 LAYERS = ["qjax.sim", "qjax.controllers", "qjax.rollout", "qjax.numpy_twin", "qjax.vehicles", "qjax.config", "qjax.study", "qjax.tune", "qjax.bench", "qjax.cli"]
-ANYONE = ("qjax.errors", "qjax.version", "qjax.xla", "qjax.schema")
+ANYONE = ("qjax.errors", "qjax.version", "qjax.xla", "qjax.profiling", "qjax.schema")
 # functions longer than MAX_LINES, each with the reason it stays one function
 LONG = {}
 MAX_LINES = 80

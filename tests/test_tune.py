@@ -170,6 +170,22 @@ def test_bench_grad_builds_its_problem_without_a_gains_list():
     round had made an error (``'NoneType' object is not iterable``) in every run."""
     from qjax import tune
 
-    out = tune.bench_grad(n=2, horizon=0.02, checkpoint_every=5, log=lambda *_: None)
+    out = tune.bench_grad(n=2, horizon=0.02, checkpoint_every=5, vjp_steps=10, log=lambda *_: None)
     assert out["grad_over_forward"] > 0 and out["value_and_grad_temp_mb"] is not None
     assert math.isfinite(out["step_vjp_over_step"]) and out["grad_over_forward_bound"] == 1 + out["step_vjp_over_step"]
+
+
+def test_the_gradients_profile_finds_the_plant_and_the_reverse_passes_work():
+    """``qjax bench --profile``: in tune's loss the plant's RK4 line is the largest part of the
+    step forward, and the gradient's time splits into the forward pass, its recompute and its
+    transpose, all charged to the step's lines (a tenth or less elsewhere)."""
+    from qjax import tune
+
+    out = tune.profile_grad(n=256, horizon=0.05, log=lambda *_: None)
+    step_lines = lambda parts: {k: v for k, v in parts.items() if k.startswith("rollout.py:")}  # noqa: E731
+    fwd = step_lines(out["forward"]["parts"])
+    assert "plant.rk4_step(" in max(fwd, key=lambda k: fwd[k]["forward"])
+    grad = out["value_and_grad"]["parts"]
+    total = {d: sum(v[d] for v in step_lines(grad).values()) for d in ("forward", "recompute", "transpose")}
+    assert all(share > 0.05 for share in total.values()), total
+    assert sum(grad["elsewhere"].values()) < 0.25, grad["elsewhere"]

@@ -1,0 +1,184 @@
+"""Where a compiled program's time goes, by the source line that issued the work.
+
+:func:`kernel_times` runs a compiled program under ``jax.profiler`` and sums each XLA CPU
+kernel's self time (its time less that of the kernels it encloses: a ``while`` or a
+conditional encloses its body's). :func:`sources` reads the optimised HLO's stack-frame tables,
+which name for each instruction the Python frames that traced it, and :func:`attribute` charges
+each kernel to the frame of an *anchor* function (``rollout.step`` by default): the line of the
+step that issued it. A kernel that XLA fused from several lines carries the metadata of its
+root instruction, so it is charged to that line.
+
+Each kernel is also sorted by direction (:func:`direction_of` its op name): the forward pass,
+the forward work that reverse mode repeats in its backward pass (a checkpoint's rematerialised
+chunk, and a ``custom_vjp`` backward pass that recomputes its function), or the transpose
+itself. Three rows are not source lines:
+
+* ``control flow``: the self time of ``while`` loops and conditionals (the dispatch of their
+  bodies, which are charged to their own lines);
+* ``XLA runtime``: the thunk executor's own time between kernels;
+* ``elsewhere``: kernels whose frames do not pass through the anchor (the rollout's set-up,
+  the loss, copies without metadata).
+"""
+
+from __future__ import annotations
+
+import collections
+import glob
+import linecache
+import re
+import tempfile
+from typing import NamedTuple
+
+import jax
+
+RUNTIME, CONTROL, ELSEWHERE = "XLA runtime", "control flow", "elsewhere"
+DIRECTIONS = ("forward", "recompute", "transpose")
+_TABLES = ("FileNames", "FunctionNames", "FileLocations", "StackFrames")
+
+
+class Frame(NamedTuple):
+    file: str
+    function: str
+    line: int
+
+
+def _tables(hlo: str) -> dict:
+    """The four stack-frame tables of an HLO module's text, as ``{table: {id: text}}``."""
+    tables: dict = {t: {} for t in _TABLES}
+    current = None
+    for raw in hlo.split("\n"):
+        line = raw.strip()
+        if line in _TABLES:
+            current = line
+        elif current and not line:
+            current = None
+        elif current:
+            key, text = line.split(" ", 1)
+            tables[current][int(key)] = text
+    return tables
+
+
+def frames_of(hlo: str):
+    """A function from an instruction's ``stack_frame_id`` to its frames, innermost first. In
+    the text, a frame's ``parent_frame_id`` p names the frame printed as p - 1 (0: none); checked
+    on nested calls in the tests."""
+    t = _tables(hlo)
+    fields = lambda text: {k: int(v) for k, v in re.findall(r"(\w+)=(\d+)", text)}  # noqa: E731
+    files = {k: v.strip('"') for k, v in t["FileNames"].items()}
+    functions = {k: v.strip('"') for k, v in t["FunctionNames"].items()}
+    locations = {k: fields(v) for k, v in t["FileLocations"].items()}
+    stack = {k: fields(v) for k, v in t["StackFrames"].items()}
+
+    def chain(frame_id: int) -> tuple[Frame, ...]:
+        out = []
+        while frame_id in stack and len(out) < len(stack):
+            loc = locations[stack[frame_id]["file_location_id"]]
+            out.append(Frame(files[loc["file_name_id"]], functions[loc["function_name_id"]], loc["line"]))
+            frame_id = stack[frame_id]["parent_frame_id"] - 1
+        return tuple(out)
+
+    return chain
+
+
+def sources(hlo: str) -> dict[str, tuple[str, tuple[Frame, ...]]]:
+    """Each named instruction of an optimised HLO module: (its op name, its frames innermost first)."""
+    chain = frames_of(hlo)
+    out = {}
+    for m in re.finditer(r"^\s*(?:ROOT )?%([\w.\-]+) = [^\n]*?metadata=\{op_name=\"([^\"]*)\"(?: [^\n]*?stack_frame_id=(\d+))?", hlo, re.M):
+        out[m.group(1)] = (m.group(2), chain(int(m.group(3))) if m.group(3) else ())
+    return out
+
+
+def kernel_times(call, calls: int = 3) -> tuple[collections.Counter, int]:
+    """Self time (ns) of each kernel over ``calls`` runs of ``call()`` (a compiled program on its
+    arguments, already run once), and the thunk executor's own time (ns)."""
+    with tempfile.TemporaryDirectory() as d:
+        with jax.profiler.trace(d):
+            for _ in range(calls):
+                jax.block_until_ready(call())
+        data = jax.profiler.ProfileData.from_file(sorted(glob.glob(f"{d}/**/*.xplane.pb", recursive=True))[-1])
+        own: collections.Counter = collections.Counter()
+        for plane in data.planes:
+            for line in plane.lines:
+                if line.name.startswith("tf_XLA"):
+                    _self_times(line.events, own)
+    runtime = own.pop("ThunkExecutor::Execute", 0)
+    for name in [k for k in own if k.startswith("ThunkExecutor")]:
+        del own[name]  # the caller waiting for the program: not work
+    return own, runtime
+
+
+def _self_times(events, own: collections.Counter) -> None:
+    """Add each event's time less its children's (events nested on one thread) to ``own``; an
+    ``end: K`` event is the tail of kernel K."""
+    stack: list = []
+    for ev in sorted(events, key=lambda e: (e.start_ns, -e.duration_ns)):
+        while stack and stack[-1][0] <= ev.start_ns:
+            stack.pop()
+        name = ev.name.removeprefix("end: ")
+        if stack:
+            own[stack[-1][1]] -= ev.duration_ns
+        own[name] += ev.duration_ns
+        stack.append((ev.start_ns + ev.duration_ns, name))
+
+
+def direction_of(op_name: str) -> str:
+    """``forward`` without a ``transpose(...)`` scope in the op name; ``recompute`` when a
+    rematerialised computation or a ``jvp(...)`` scope opens inside the innermost transpose (the
+    forward work of a backward pass); else ``transpose``."""
+    scopes = op_name.split("/")
+    inner = [i for i, s in enumerate(scopes) if s.startswith("transpose(")]
+    if not inner:
+        return "forward"
+    after = scopes[inner[-1] + 1 : -1]
+    return "recompute" if any(s == "rematted_computation" or s.startswith("jvp(") for s in after) else "transpose"
+
+
+def part_of(frames: tuple[Frame, ...], anchor: str) -> str | None:
+    """The anchor's line among ``frames`` as ``file:line  source text`` (None if not there)."""
+    hit = next((f for f in frames if f.function == anchor), None)
+    if hit is None:
+        return None
+    text = linecache.getline(hit.file, hit.line).strip()
+    return f"{hit.file.rsplit('/', 1)[-1]}:{hit.line}  {text[:60]}"
+
+
+def attribute(own: collections.Counter, runtime: int, hlo: str, anchor: str = "step") -> dict:
+    """``{part: {direction: share}}`` of the total time, parts as in the module docstring,
+    largest first (the runtime's own time is not split by direction: it is listed as forward)."""
+    src = sources(hlo)
+    acc: dict = collections.defaultdict(lambda: dict.fromkeys(DIRECTIONS, 0.0))
+    acc[RUNTIME]["forward"] += runtime
+    for name, ns in own.items():
+        op, frames = src.get(name, ("", ()))
+        direction = direction_of(op)
+        if re.match(r"(while|cond|conditional)[.\d]*$", name):
+            part = CONTROL
+        else:
+            part = part_of(frames, anchor) or ELSEWHERE
+        acc[part][direction] += ns
+    total = sum(sum(v.values()) for v in acc.values()) or 1.0
+    rows = {k: {d: v[d] / total for d in v} for k, v in acc.items()}
+    return dict(sorted(rows.items(), key=lambda kv: -sum(kv[1].values())))
+
+
+def profile(compiled, args: tuple, calls: int = 3, anchor: str = "step") -> dict:
+    """:func:`attribute` of ``compiled(*args)`` (run once first), with its total kernel time."""
+    jax.block_until_ready(compiled(*args))
+    own, runtime = kernel_times(lambda: compiled(*args), calls)
+    parts = attribute(own, runtime, compiled.as_text(), anchor)
+    return {"parts": parts, "time_s": (sum(own.values()) + runtime) / 1e9 / calls}
+
+
+def table(result: dict, top: int = 12) -> list[str]:
+    """The largest parts as text lines: a share of the time per direction, and the part."""
+    rows = list(result["parts"].items())
+    shown = [d for d in DIRECTIONS if any(v[d] for _, v in rows)]
+    cells = lambda v: " ".join(f"{v[d]:9.1%}" for d in shown)  # noqa: E731
+    lines = [" ".join(f"{d:>9}" for d in shown) + "  part"]
+    lines += [f"{cells(v)}  {part}" for part, v in rows[:top]]
+    if rows[top:]:
+        rest = {d: sum(v[d] for _, v in rows[top:]) for d in shown}
+        lines.append(f"{cells(rest)}  {len(rows) - top} more parts")
+    lines.append(" ".join(f"{sum(v[d] for _, v in rows):9.1%}" for d in shown) + "  in all")
+    return lines
