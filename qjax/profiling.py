@@ -16,8 +16,13 @@ itself. Three rows are not source lines:
 * ``control flow``: the self time of ``while`` loops and conditionals (the dispatch of their
   bodies, which are charged to their own lines);
 * ``XLA runtime``: the thunk executor's own time between kernels;
-* ``elsewhere``: kernels whose frames do not pass through the anchor (the rollout's set-up,
-  the loss, copies without metadata).
+* ``elsewhere``: kernels whose frames do not pass through the anchor, split by what they do:
+  loop buffers written (``dynamic-update-slice``: a reverse pass storing a step's residuals)
+  and read (``dynamic-slice``), copies, and the rest (the rollout's set-up, the loss).
+
+Tracing has a cost per kernel: a profiled call runs slower than a plain one (:func:`profile`
+returns both times), and the most of it lands on the smallest kernels and the runtime, so the
+shares are a map of where the time goes, not a stopwatch.
 """
 
 from __future__ import annotations
@@ -143,6 +148,13 @@ def part_of(frames: tuple[Frame, ...], anchor: str) -> str | None:
     return f"{hit.file.rsplit('/', 1)[-1]}:{hit.line}  {text[:60]}"
 
 
+def _kind_of(kernel: str) -> str:
+    for marker, kind in (("dynamic-update-slice", "loop buffers written"), ("dynamic-slice", "loop buffers read"), ("copy", "copies")):
+        if marker in kernel:
+            return kind
+    return "other"
+
+
 def attribute(own: collections.Counter, runtime: int, hlo: str, anchor: str = "step") -> dict:
     """``{part: {direction: share}}`` of the total time, parts as in the module docstring,
     largest first (the runtime's own time is not split by direction: it is listed as forward)."""
@@ -155,7 +167,7 @@ def attribute(own: collections.Counter, runtime: int, hlo: str, anchor: str = "s
         if re.match(r"(while|cond|conditional)[.\d]*$", name):
             part = CONTROL
         else:
-            part = part_of(frames, anchor) or ELSEWHERE
+            part = part_of(frames, anchor) or f"{ELSEWHERE}: {_kind_of(name)}"
         acc[part][direction] += ns
     total = sum(sum(v.values()) for v in acc.values()) or 1.0
     rows = {k: {d: v[d] / total for d in v} for k, v in acc.items()}
