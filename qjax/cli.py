@@ -299,6 +299,12 @@ def _bench(args) -> int:
         from qjax.study import storage
 
         storage.check_writable(Path(args.json).parent or Path("."), "--json")
+    instead = [f"--{k}" for k in ("profile", "fusion", "blocks", "segments", "scenario", "controllers") if getattr(args, k)]
+    if len(instead) > 1 or (instead and args.grad):
+        raise ConfigError(f"{' and '.join(instead + ['--grad'] * bool(args.grad))}: each of --profile, --fusion, --blocks, --segments, "
+                          "--scenario and --controllers runs instead of the default measurement (which --grad extends): choose one")  # fmt: skip
+    if args.profile and args.horizon is not None and args.horizon > 2:
+        raise ConfigError(f"--horizon: with --profile must be in (0, 2] s (the profile keeps an event per kernel and step), got {args.horizon:g}")
     if args.blocks and any(b < 1 or b > 4096 for b in args.blocks):
         raise ConfigError(f"--blocks: rows per device must be in 1 .. 4096, got {list(args.blocks)}")
     if args.scenario or args.controllers or args.segments or args.blocks or args.fusion or args.profile:
