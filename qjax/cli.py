@@ -303,6 +303,10 @@ def _bench(args) -> int:
     if len(instead) > 1 or (instead and args.grad):
         raise ConfigError(f"{' and '.join(instead + ['--grad'] * bool(args.grad))}: each of --profile, --fusion, --blocks, --segments, "
                           "--scenario and --controllers runs instead of the default measurement (which --grad extends): choose one")  # fmt: skip
+    if args.profile:
+        from qjax import controllers
+
+        controllers.registry().lookup(args.profile)  # an unknown law: refused in one line, before any compile
     if args.profile and args.horizon is not None and args.horizon > 2:
         raise ConfigError(f"--horizon: with --profile must be in (0, 2] s (the profile keeps an event per kernel and step), got {args.horizon:g}")
     if args.blocks and any(b < 1 or b > 4096 for b in args.blocks):
@@ -311,7 +315,7 @@ def _bench(args) -> int:
         if args.profile:
             from qjax import tune
 
-            report = {"profile": tune.profile_grad(horizon=0.25 if args.horizon is None else args.horizon)}
+            report = {"profile": tune.profile_grad(horizon=0.25 if args.horizon is None else args.horizon, controller=args.profile)}
         elif args.fusion:
             report = {"fusion": bench.fusion(horizon=2.0 if args.horizon is None else args.horizon)}
         elif args.blocks:
@@ -560,9 +564,9 @@ def _parser_bench(sub) -> None:
                    help="instead: N = 4096 all-off run in calls of these rows per device, against the default (the rows that fit the L2 cache)")
     b.add_argument("--fusion", action="store_true",
                    help="instead: all-off and all-on with the step's shared values computed once (the default) and with XLA's own fusion")
-    b.add_argument("--profile", action="store_true",
-                   help="instead: where tune's forward pass and value_and_grad spend their time, by line of the step "
-                        "(N = 4096 over 0.25 s, jax.profiler)")
+    b.add_argument("--profile", nargs="?", const="adaptive", metavar="LAW",
+                   help="instead: where tune's forward pass and value_and_grad of this law's gains (default adaptive; "
+                        "a plug-in's too) spend their time, by line of the step (N = 4096 over 0.25 s, jax.profiler)")
     b.add_argument("--segments", action="store_true", help="instead: the cost of qjax sweep's progress segments vs one call (N = 4096, 10 s)")
     b.add_argument("--scenario", nargs="+", choices=("all-off", "turbulence", "all-on"),
                    help="instead: throughput of these scenarios at N = 4096 float32, each against all-off, in one run")  # fmt: skip

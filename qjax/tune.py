@@ -521,15 +521,16 @@ def bench_grad(n: int = 256, horizon: float = 20.0, checkpoint_every: int = 25, 
     return out
 
 
-def profile_grad(n: int = 4096, horizon: float = 0.25, log=print) -> dict:
-    """Where tune's forward pass and its value_and_grad spend their time, by line of the step and
-    direction (:mod:`qjax.profiling`), for N rollouts of the main sweep in float32, one profiled
-    call each beside one unprofiled (the tracer's own cost per kernel is the difference)."""
+def profile_grad(n: int = 4096, horizon: float = 0.25, controller: str = "adaptive", log=print) -> dict:
+    """Where tune's forward pass and its value_and_grad (of ``controller``'s tunable gains) spend
+    their time, by line of the step and direction (:mod:`qjax.profiling`), for N rollouts of the
+    main sweep in float32, one profiled call each beside one unprofiled (the tracer's own cost
+    per kernel is the difference)."""
     from qjax import profiling
 
-    spec = TuneSpec(sweep=config.MAIN_SWEEP, horizon=horizon, n_train=n, n_val=1)
+    spec = TuneSpec(sweep=config.MAIN_SWEEP, horizon=horizon, n_train=n, n_val=1, controller=controller)
     pb = problem(spec, dtype="float32")
-    args, out = (pb.theta0, pb.train), {"n": n, "horizon_s": horizon}
+    args, out = (pb.theta0, pb.train), {"n": n, "horizon_s": horizon, "controller": controller}
     for name, fn in (("forward", batch_loss), ("value_and_grad", jax.value_and_grad(batch_loss))):
         compiled = xla.jit(fn, static_argnums=(2, 3)).lower(*args, pb.cfg, spec.loss).compile()
         jax.block_until_ready(compiled(*args))
@@ -538,7 +539,7 @@ def profile_grad(n: int = 4096, horizon: float = 0.25, log=print) -> dict:
         plain = time.perf_counter() - t0
         res = profiling.profile(compiled, args, calls=1)
         out[name] = {"run_s": plain, "kernel_s_all_threads": res["time_s"], "parts": res["parts"]}
-        log(f"{name}, N={n} over {horizon:g} s: {plain:.3f} s a call; the profiled call's kernels, "
+        log(f"{controller}, {name}, N={n} over {horizon:g} s: {plain:.3f} s a call; the profiled call's kernels, "
             f"summed over threads: {res['time_s']:.3f} s")
         for line in profiling.table(res):
             log("  " + line)

@@ -258,6 +258,7 @@ def test_stress_fits_clear_data_and_tells_a_failed_fit_from_data_that_cannot_loc
     (["bench", "--horizon", "0"], "--horizon: must be in (0, 600] s, got 0"),
     (["bench", "--profile", "--horizon", "10"], "--horizon: with --profile must be in (0, 2] s"),
     (["bench", "--profile", "--fusion"], "--profile and --fusion: each of --profile"),
+    (["bench", "--profile", "nope"], "controllers: unknown 'nope'; allowed: adaptive"),
     (["bench", "--scenario", "all-on", "--grad"], "--scenario and --grad: each of"),
     (["plan", "--half-width", "0.01", "--p", "0.3", "--from", "reports"], "--p: not with --from"),
     (["run", "configs/paper.toml", "--set", "vehicle.mass=1e300"], "vehicle.mass: must be at most 1e+06 kg"),
