@@ -66,6 +66,9 @@ SLOW = {
     "test_a_formula_and_its_negation_have_opposite_robustness", "test_bench_grad_builds_its_problem_without_a_gains_list",
     "test_the_held_adjoint_is_jaxs_own_gradient_with_fewer_kernels", "test_a_process_capped_at_avx2_reproduces_the_avx2_golden_values",
     "test_the_gradients_profile_finds_the_plant_and_the_reverse_passes_work",
+    # 2026-12-20, the fast tier took 3 min 14 s cold in .ci/run (3 min 45 s in another cold run): its three longest
+    "test_smooth_robustness_gradient_matches_central_differences", "test_a_requirement_is_a_sweeps_criterion_and_gets_its_report_section",
+    "test_worst_compares_a_requirement_with_monte_carlo_on_the_same_sign",
 }  # fmt: skip
 
 
@@ -79,8 +82,10 @@ HEAVY = {
     "test_the_docs_python_examples_run", "test_every_controller_tracks_the_circle_as_its_linearised_loop_predicts",
     # 2026-12-20, an AVX-512 machine: the rest took 15.9 min beside these eight's 13.0; these two (46 + 43 s) even them
     "test_batch_gradient_is_mean_of_sample_gradients", "test_the_held_adjoint_is_jaxs_own_gradient_with_fewer_kernels",
+    # 2026-12-20, cold: the rest took 15.3 min beside these ten's 14.2, before three fast tests joined the rest; this one (51 s) evens them
+    "test_any_controller_tunes_its_own_gains_and_they_round_trip[geometric_integral]",
 }  # fmt: skip
-assert HEAVY <= SLOW
+assert all(name.split("[")[0] in SLOW for name in HEAVY)  # a heavy test (or one of its cases) is a second-tier test
 
 
 def pytest_collection_modifyitems(config, items):
