@@ -311,7 +311,7 @@ def _bench(args) -> int:
         raise ConfigError(f"--horizon: with --profile must be in (0, 2] s (the profile keeps an event per kernel and step), got {args.horizon:g}")
     if args.blocks and any(b < 1 or b > 4096 for b in args.blocks):
         raise ConfigError(f"--blocks: rows per device must be in 1 .. 4096, got {list(args.blocks)}")
-    if args.scenario or args.controllers or args.segments or args.blocks or args.fusion or args.profile:
+    if instead:
         if args.profile:
             from qjax import tune
 

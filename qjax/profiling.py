@@ -32,6 +32,7 @@ import glob
 import linecache
 import re
 import tempfile
+import time
 from typing import NamedTuple
 
 import jax
@@ -175,11 +176,16 @@ def attribute(own: collections.Counter, runtime: int, hlo: str, anchor: str = "s
 
 
 def profile(compiled, args: tuple, calls: int = 3, anchor: str = "step") -> dict:
-    """:func:`attribute` of ``compiled(*args)`` (run once first), with its total kernel time."""
+    """:func:`attribute` of ``compiled(*args)``, which runs once to warm and once timed plainly
+    first: ``parts``, ``run_s`` (the plain call's wall time) and ``kernel_s`` (a profiled call's
+    kernel and runtime time, summed over the threads that ran them)."""
     jax.block_until_ready(compiled(*args))
+    t0 = time.perf_counter()
+    jax.block_until_ready(compiled(*args))
+    run_s = time.perf_counter() - t0
     own, runtime = kernel_times(lambda: compiled(*args), calls)
     parts = attribute(own, runtime, compiled.as_text(), anchor)
-    return {"parts": parts, "time_s": (sum(own.values()) + runtime) / 1e9 / calls}
+    return {"parts": parts, "run_s": run_s, "kernel_s": (sum(own.values()) + runtime) / 1e9 / calls}
 
 
 def table(result: dict, top: int = 12) -> list[str]:

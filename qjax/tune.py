@@ -488,7 +488,11 @@ def bound_margins(spec: TuneSpec, holdout: dict) -> dict:
 # ----------------------------------------------------------------------------- bench --grad
 
 
-def bench_grad(n: int = 256, horizon: float = 20.0, checkpoint_every: int = 25, rounds: int = 1, vjp_steps: int = 200, log=print) -> dict:
+VJP_STEPS = 200  # steps that time one step's vjp: 25 understated it (a fixed cost per call), see step_vjp_ratio
+
+
+def bench_grad(n: int = 256, horizon: float = 20.0, checkpoint_every: int = 25, rounds: int = 1, vjp_steps: int = VJP_STEPS,
+               log=print) -> dict:
     """value_and_grad time over forward time (medians of ``rounds`` interleaved rounds), and
     XLA's memory estimate, for N rollouts; one step's vjp timed over ``vjp_steps`` steps."""
     spec = TuneSpec(sweep=config.MAIN_SWEEP, horizon=horizon, n_train=n, n_val=1, checkpoint_every=checkpoint_every)
@@ -533,25 +537,20 @@ def profile_grad(n: int = 4096, horizon: float = 0.25, controller: str = "adapti
     args, out = (pb.theta0, pb.train), {"n": n, "horizon_s": horizon, "controller": controller}
     for name, fn in (("forward", batch_loss), ("value_and_grad", jax.value_and_grad(batch_loss))):
         compiled = xla.jit(fn, static_argnums=(2, 3)).lower(*args, pb.cfg, spec.loss).compile()
-        jax.block_until_ready(compiled(*args))
-        t0 = time.perf_counter()
-        jax.block_until_ready(compiled(*args))
-        plain = time.perf_counter() - t0
-        res = profiling.profile(compiled, args, calls=1)
-        out[name] = {"run_s": plain, "kernel_s_all_threads": res["time_s"], "parts": res["parts"]}
-        log(f"{controller}, {name}, N={n} over {horizon:g} s: {plain:.3f} s a call; the profiled call's kernels, "
-            f"summed over threads: {res['time_s']:.3f} s")
+        out[name] = res = profiling.profile(compiled, args, calls=1)
+        log(f"{controller}, {name}, N={n} over {horizon:g} s: {res['run_s']:.3f} s a call; the profiled call's kernels, "
+            f"summed over threads: {res['kernel_s']:.3f} s")
         for line in profiling.table(res):
             log("  " + line)
     return out
 
 
-def step_vjp_ratio(pb: Problem, steps: int = 200, rounds: int = 6) -> float:
+def step_vjp_ratio(pb: Problem, steps: int = VJP_STEPS, rounds: int = 6) -> float:
     """The time of ``steps`` steps, each through its vjp (its forward, keeping the residuals, and
     its transpose, as a checkpointed chunk's backward pass runs them), over the same steps forward, for ``pb``'s
     training batch; both compiled and timed interleaved (median of ``rounds``). Each call also
     pays a fixed cost (the model, the carry in and out), so too few steps understate the ratio:
-    at N = 4096, 25 steps gave 2.55x where 400 gave 3.2x (2026-12-20), and 200 are used."""
+    at N = 4096, 25 steps gave 2.55x where 400 gave 3.2x (2026-12-20)."""
     cfg, batch = pb.cfg, with_gains(pb.train, pb.theta0, pb.cfg.controller)
     is_float = lambda a: jnp.issubdtype(a.dtype, jnp.floating)  # noqa: E731
     seed = lambda a: jnp.ones_like(a) if is_float(a) else np.zeros(a.shape, jax.dtypes.float0)  # noqa: E731
