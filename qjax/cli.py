@@ -194,7 +194,7 @@ def _replay(args) -> int:
     # the traced run is another XLA program (its last bits may round differently); the table
     # row itself is recomputed exactly by the sweep's own programs
     _note("recomputing the table row with the sweep's own programs (another compile)")
-    rows = sweep.replay_row(sw, args.sample)
+    rows = sweep.replay_row(sw, args.sample, controllers)
     for name in controllers:
         row = rows[name]
         print(f"{name:>13}: sweep row, bit for bit: status={STATUS_NAMES[int(row['status'])]}, final |e_p| = {float(row['final_position_error_m']):.9g} m")

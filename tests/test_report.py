@@ -82,7 +82,7 @@ values = [1.0, 2.0]
     return out
 
 
-def test_report_has_every_figure_and_table(tiny_report):
+def test_report_has_every_figure_and_table(tiny_report, capsys):
     out = tiny_report
     for name in ("report.html", "ecdf_settling.png", "hist_final_error.png", "traces_band.png", "heatmap.png", "estimates.png", "grid.png",
                  "convergence.csv", "quantiles.csv", "paired.csv", "worst.csv"):  # fmt: skip
@@ -96,6 +96,8 @@ def test_report_has_every_figure_and_table(tiny_report):
     # the replay command of a listed rollout reproduces its row
     row = __import__("pandas").read_parquet(out / "results.parquet").iloc[5]
     assert main(["replay", str(out), "--sample", str(row["sample"]), "--controller", row["controller"]]) == 0
+    exact = [line for line in capsys.readouterr().out.splitlines() if "sweep row, bit for bit" in line]  # that controller's alone
+    assert len(exact) == 1 and exact[0].endswith(f"final |e_p| = {row['final_position_error_m']:.9g} m"), exact
     replay = json.loads((out / f"replay-{row['sample']}" / "summary.json").read_text())["controllers"][row["controller"]]
     assert replay["final_position_error_m"] == pytest.approx(row["final_position_error_m"], rel=1e-5)
     assert (out / f"replay-{row['sample']}" / "fig4_errors.png").is_file()

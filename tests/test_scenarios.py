@@ -390,6 +390,11 @@ def test_stochastic_sweeps_do_not_depend_on_chunks_and_replay_exactly(tmp_path):
         for c, row in rows.items():
             assert row["final_position_error_m"] == table.loc[c, "final_position_error_m"], (s, c)
             assert row["ise_position"] == table.loc[c, "ise_position"], (s, c)
+    # one controller alone (`qjax replay --controller`): its family runs half the rows, same bits
+    alone = sweep.replay_row(sw, 3, ["non_adaptive"])
+    assert list(alone) == ["non_adaptive"] and alone["non_adaptive"]["ise_position"] == rows["non_adaptive"]["ise_position"]
+    with pytest.raises(ConfigError, match="must be some of the sweep's"):
+        sweep.replay_row(sw, 3, ["pid"])
     # a plain rollout_batch of the replayed params (another program) agrees to rounding
     host = batching.replay_params(sw, 2)
     res = jax.device_get(rollout_batch(jax.tree.map(jnp.asarray, host), sw.sim_config()))

@@ -883,14 +883,20 @@ def from_manifest(out_dir: str | Path) -> tuple[sampling.Sweep, dict]:
         raise ConfigError(config.format_validation_error(e, f"{path} (corrupt)")) from None
 
 
-def replay_row(sweep: sampling.Sweep, sample: int) -> dict[str, dict]:
-    """The table row of draw ``sample`` for each controller, recomputed bit for bit: the same
-    segmented programs, sharding and row padding as :func:`run` (see MIN_ROWS_PER_DEVICE).
+def replay_row(sweep: sampling.Sweep, sample: int, controllers: list[str] | None = None) -> dict[str, dict]:
+    """The table row of draw ``sample`` for each of ``controllers`` (default: the sweep's),
+    recomputed bit for bit: the same segmented programs, sharding and row padding as :func:`run`
+    (see MIN_ROWS_PER_DEVICE; only the chosen controllers' families are compiled and run).
     ``{controller: {summary column: value}}``."""
-    controllers = list(sweep.spec.controllers)
+    names = list(sweep.spec.controllers)
+    controllers = names if controllers is None else list(controllers)
+    if not controllers or not set(controllers) <= set(names):
+        raise ConfigError(f"controllers: {controllers!r} must be some of the sweep's ({', '.join(names)})")
     nd = len(jax.devices())
     pad = _plan(sweep, 1, nd).pad_draws
-    host = batching.replay_params(sweep, sample, pad_to=pad)
+    host = batching.replay_params(sweep, sample, pad_to=pad)  # rows i * C + c
+    rows = np.array([i * len(names) + names.index(c) for i in range(pad) for c in controllers])
+    host = jax.tree.map(lambda x: x[rows], host)
     sharding, cfg = batching.sharding(nd), sweep.sim_config()
 
     def run(sub, fcfg):
