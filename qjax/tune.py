@@ -520,8 +520,8 @@ def bench_grad(n: int = 256, horizon: float = 20.0, checkpoint_every: int = 25, 
     log(f"grad N={n}, {horizon:g} s: forward {out['forward_s']:.2f} s, value_and_grad {out['value_and_grad_s']:.2f} s "
         f"({out['grad_over_forward']:.2f}x); XLA temporaries: forward {out['forward_temp_mb']:.2f} MB, value_and_grad "
         f"{out['value_and_grad_temp_mb']:.1f} MB checkpointed every {checkpoint_every} steps, "
-        f"{out['value_and_grad_unchecked_temp_mb']:.0f} MB without; one step's vjp (its forward, keeping the residuals, and its transpose) costs "
-        f"{out['step_vjp_over_step']:.2f}x the step, so this scheme costs at least {out['grad_over_forward_bound']:.2f}x")  # fmt: skip
+        f"{out['value_and_grad_unchecked_temp_mb']:.0f} MB without; one step's vjp (its forward, keeping the residuals, and its transpose into the carry and the gains) costs "
+        f"{out['step_vjp_over_step']:.2f}x the step, so this scheme's floor is {out['grad_over_forward_bound']:.2f}x (both measured, so within the machine's noise)")  # fmt: skip
     return out
 
 
@@ -546,27 +546,44 @@ def profile_grad(n: int = 4096, horizon: float = 0.25, controller: str = "adapti
 
 
 def step_vjp_ratio(pb: Problem, steps: int = VJP_STEPS, rounds: int = 6) -> float:
-    """The time of ``steps`` steps, each through its vjp (its forward, keeping the residuals, and
-    its transpose, as a checkpointed chunk's backward pass runs them), over the same steps forward, for ``pb``'s
-    training batch; both compiled and timed interleaved (median of ``rounds``). Each call also
-    pays a fixed cost (the model, the carry in and out), so too few steps understate the ratio:
-    at N = 4096, 25 steps gave 2.55x where 400 gave 3.2x (2026-12-20)."""
-    cfg, batch = pb.cfg, with_gains(pb.train, pb.theta0, pb.cfg.controller)
+    """The time of ``steps`` steps, each through its vjp, over the same steps forward, for ``pb``'s
+    training batch at its initial gains; both compiled and timed interleaved (median of
+    ``rounds``). Each vjp is what a checkpointed chunk's backward pass runs per step: the step's
+    forward keeping its residuals, and its transpose into the carry's cotangent and the law's
+    (summed over the steps and pulled back to the log-gains once, as value_and_grad does).
+    Until 2026-12-21 the gains' cotangents were left out: 2.74x where they give 3.17x (tune's
+    loss, N = 4096 over 200 steps, both programs in one interleaved run of 8 rounds). Each call also pays a fixed cost (the model, the carry in and
+    out), so too few steps understate the ratio: at N = 4096, 25 steps gave 2.55x where 400
+    gave 3.2x (2026-12-20)."""
+    cfg = pb.cfg
+    carry = jax.vmap(lambda p: rolling.start(p, cfg))(with_gains(pb.train, pb.theta0, cfg.controller))
+    args = (pb.theta0, pb.train, carry)
+    progs = [xla.jit(lambda th, b, c, v=v: vjp_steps(cfg, th, b, c, steps, v)).lower(*args).compile() for v in (False, True)]
+    return xla.cost_ratio(lambda: progs[1](*args), lambda: progs[0](*args), rounds)
+
+
+def vjp_steps(cfg: SimConfig, theta: dict, batch: Params, carry, steps: int, through_vjp: bool):
+    """``steps`` steps of every row from ``carry``, each plain or through its vjp (see
+    :func:`step_vjp_ratio`), with the output cotangents all ones: ``(carry, the log-gains'
+    cotangent summed over steps and rows)``. The carry's cotangents are kept live (added in at
+    zero weight), not chained from step to step."""
     is_float = lambda a: jnp.issubdtype(a.dtype, jnp.floating)  # noqa: E731
     seed = lambda a: jnp.ones_like(a) if is_float(a) else np.zeros(a.shape, jax.dtypes.float0)  # noqa: E731
+    laws, pull_gains = jax.vjp(lambda th: jax.vmap(lambda p: rolling.model(p, cfg).law)(with_gains(batch, th, cfg.controller)), theta)
 
-    def run(p, carry, through_vjp: bool):
-        md = rolling.model(p, cfg)
+    def row(p, law, c):
+        md = rolling.model(p, cfg)._replace(law=law)
 
-        def body(c, i):
+        def body(state, i):
+            c, acc = state
+            one = lambda c, law: rolling.step(cfg, p, md._replace(law=law), c, rolling.gate_of(cfg, i >= 0))[0]  # noqa: E731
             if not through_vjp:
-                return rolling.step(cfg, p, md, c, rolling.gate_of(cfg, i >= 0))[0], None
-            out, pull = jax.vjp(lambda c: rolling.step(cfg, p, md, c, rolling.gate_of(cfg, i >= 0))[0], c)
-            ct = pull(jax.tree.map(seed, out))[0]  # the cotangent kept live: added in at zero weight
-            return jax.tree.map(lambda a, b: a + 0 * b if is_float(a) else a, out, ct), None
+                return (one(c, md.law), acc), None
+            out, pull = jax.vjp(one, c, md.law)
+            ct, ct_law = pull(jax.tree.map(seed, out))
+            return (jax.tree.map(lambda a, b: a + 0 * b if is_float(a) else a, out, ct), jax.tree.map(lambda a, b: a + b if is_float(a) else a, acc, ct_law)), None
 
-        return jax.lax.scan(body, carry, jnp.arange(steps, dtype=jnp.int32))[0]
+        return jax.lax.scan(body, (c, jax.tree.map(jnp.zeros_like, md.law)), jnp.arange(steps, dtype=jnp.int32))[0]
 
-    carry = jax.vmap(lambda p: rolling.start(p, cfg))(batch)
-    progs = [xla.jit(jax.vmap(lambda p, c, v=v: run(p, c, v))).lower(batch, carry).compile() for v in (False, True)]
-    return xla.cost_ratio(lambda: progs[1](batch, carry), lambda: progs[0](batch, carry), rounds)
+    c, acc = jax.vmap(row)(with_gains(batch, theta, cfg.controller), laws, carry)
+    return c, pull_gains(acc)[0]

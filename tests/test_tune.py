@@ -170,9 +170,41 @@ def test_bench_grad_builds_its_problem_without_a_gains_list():
     round had made an error (``'NoneType' object is not iterable``) in every run."""
     from qjax import tune
 
-    out = tune.bench_grad(n=2, horizon=0.02, checkpoint_every=5, vjp_steps=10, log=lambda *_: None)
+    # the profile test's problem (N = 256 over 0.05 s, chunks of 25): its two programs then come from the compilation cache
+    out = tune.bench_grad(n=256, horizon=0.05, checkpoint_every=25, vjp_steps=10, log=lambda *_: None)
     assert out["grad_over_forward"] > 0 and out["value_and_grad_temp_mb"] is not None
     assert math.isfinite(out["step_vjp_over_step"]) and out["grad_over_forward_bound"] == 1 + out["step_vjp_over_step"]
+
+
+def test_the_timed_step_vjp_pulls_the_gains_cotangent_back_as_value_and_grad_does():
+    """Regression: ``step_vjp_ratio`` timed each step's vjp into the carry alone, leaving out
+    the gains' cotangents that value_and_grad of tune's loss also pays (2.74x where they give
+    3.17x). Its summed log-gain cotangent must be the gradient of the steps' outputs, each step
+    from its input carry held fixed."""
+    from qjax import config
+    from qjax import rollout as rolling
+
+    spec = tune.TuneSpec(sweep=config.MAIN_SWEEP, horizon=0.05, n_train=2, n_val=1)
+    pb = tune.problem(spec, dtype="float64")
+    cfg, theta = pb.cfg, pb.theta0
+    carry = jax.vmap(lambda p: rolling.start(p, cfg))(tune.with_gains(pb.train, theta, cfg.controller))
+    floats = lambda tree: sum(jnp.sum(a) for a in jax.tree.leaves(tree) if jnp.issubdtype(a.dtype, jnp.floating))  # noqa: E731
+
+    def outputs(th):
+        def row(p, c):
+            md, total = rolling.model(p, cfg), 0.0
+            for _ in range(2):
+                c = rolling.step(cfg, p, md, jax.lax.stop_gradient(c), rolling.gate_of(cfg, True))[0]
+                total = total + floats(c)
+            return total
+
+        return jnp.sum(jax.vmap(row)(tune.with_gains(pb.train, th, cfg.controller), carry))
+
+    want = jax.jit(jax.grad(outputs))(theta)
+    _, got = jax.jit(lambda th: tune.vjp_steps(cfg, th, pb.train, carry, 2, True))(theta)
+    assert set(got) == set(theta) and all(float(jnp.max(jnp.abs(want[k]))) > 0 for k in want)
+    for k in theta:
+        np.testing.assert_allclose(got[k], want[k], rtol=1e-9, atol=1e-12, err_msg=k)
 
 
 def test_the_gradients_profile_finds_the_plant_and_the_reverse_passes_work():
