@@ -552,9 +552,9 @@ def step_vjp_ratio(pb: Problem, steps: int = VJP_STEPS, rounds: int = 6) -> floa
     forward keeping its residuals, and its transpose into the carry's cotangent and the law's
     (summed over the steps and pulled back to the log-gains once, as value_and_grad does).
     Until 2026-12-21 the gains' cotangents were left out: 2.74x where they give 3.17x (tune's
-    loss, N = 4096 over 200 steps, both programs in one interleaved run of 8 rounds). Each call also pays a fixed cost (the model, the carry in and
-    out), so too few steps understate the ratio: at N = 4096, 25 steps gave 2.55x where 400
-    gave 3.2x (2026-12-20)."""
+    loss, N = 4096 over 200 steps, both programs in one interleaved run of 8 rounds). Each call
+    also pays a fixed cost (the model, the carry in and out), so too few steps understate the
+    ratio: at N = 4096, 25 steps gave 2.55x where 400 gave 3.2x (2026-12-20)."""
     cfg = pb.cfg
     carry = jax.vmap(lambda p: rolling.start(p, cfg))(with_gains(pb.train, pb.theta0, cfg.controller))
     args = (pb.theta0, pb.train, carry)
