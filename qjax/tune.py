@@ -569,7 +569,12 @@ def vjp_steps(cfg: SimConfig, theta: dict, batch: Params, carry, steps: int, thr
     zero weight), not chained from step to step."""
     is_float = lambda a: jnp.issubdtype(a.dtype, jnp.floating)  # noqa: E731
     seed = lambda a: jnp.ones_like(a) if is_float(a) else np.zeros(a.shape, jax.dtypes.float0)  # noqa: E731
-    laws, pull_gains = jax.vjp(lambda th: jax.vmap(lambda p: rolling.model(p, cfg).law)(with_gains(batch, th, cfg.controller)), theta)
+
+    def laws_of(th):  # the law's constants of every row, and (not differentiated) the rows themselves
+        rows = with_gains(batch, th, cfg.controller)
+        return jax.vmap(lambda p: rolling.model(p, cfg).law)(rows), rows
+
+    laws, pull_gains, rows = jax.vjp(laws_of, theta, has_aux=True)
 
     def row(p, law, c):
         md = rolling.model(p, cfg)._replace(law=law)
@@ -585,5 +590,5 @@ def vjp_steps(cfg: SimConfig, theta: dict, batch: Params, carry, steps: int, thr
 
         return jax.lax.scan(body, (c, jax.tree.map(jnp.zeros_like, md.law)), jnp.arange(steps, dtype=jnp.int32))[0]
 
-    c, acc = jax.vmap(row)(with_gains(batch, theta, cfg.controller), laws, carry)
+    c, acc = jax.vmap(row)(rows, laws, carry)
     return c, pull_gains(acc)[0]
