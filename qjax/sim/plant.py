@@ -218,24 +218,41 @@ def held(gate, fn, *args):
     if gate is None:
         return fn(*args)
     gate = gate if isinstance(gate, Gate) else Gate(gate)
-    if not gate.adjoint:
-        return _gated(gate.on, fn, *args)
     explicit, consts = _closure_free(fn, *args)
+    if not gate.adjoint:
+        return _gated(gate.on, explicit, consts, args)
     return _held_adjoint(explicit, gate.on, consts, args)
 
 
 def _closure_free(fn, *args):
     """``fn`` as a function of ``(consts, args)``, with all it closes over in ``consts``: a
     ``custom_vjp``'s backward pass runs outside the transformations its forward pass ran under,
-    so no tracer may stay closed over (``jax.closure_convert`` keeps those it cannot see perturbed)."""
-    closed, shape = jax.make_jaxpr(fn, return_shape=True)(*args)
+    so no tracer may stay closed over (``jax.closure_convert`` keeps those it cannot see perturbed).
+    ``fn`` is traced once here; the conditionals below re-bind its jaxpr, which is cheaper."""
+    return _explicit(*jax.make_jaxpr(fn, return_shape=True)(*args))
+
+
+def _explicit(closed, shape):
     tree = jax.tree.structure(shape)
-    run = lambda consts, args: jax.tree.unflatten(tree, jax.core.eval_jaxpr(closed.jaxpr, consts, *jax.tree.leaves(args)))  # noqa: E731
+    run = lambda consts, *args: jax.tree.unflatten(tree, jax.core.eval_jaxpr(closed.jaxpr, consts, *jax.tree.leaves(args)))  # noqa: E731
+    run.shape = shape
     return run, tuple(closed.consts)
 
 
-def _gated(on, fn, *args):
-    return jax.lax.cond(on, fn, lambda *a: jax.tree.map(jnp.zeros_like, fn(*a)), *args)
+def _zeros(shape):
+    """Zeros of ``shape`` (a tree of ``ShapeDtypeStruct``); None where one is weakly typed or
+    float0, which only an evaluation gives exactly."""
+    leaves = jax.tree.leaves(shape)
+    if any(s.weak_type or s.dtype == jax.dtypes.float0 for s in leaves):
+        return None
+    return lambda *_: jax.tree.map(lambda s: jnp.zeros(s.shape, s.dtype), shape)
+
+
+def _gated(on, explicit, *args):
+    """``explicit(*args)`` (from :func:`_explicit`) behind a conditional on ``on``. The false
+    branch, never taken, gives zeros of its output's shape without tracing it again."""
+    zeros = _zeros(explicit.shape) or (lambda *a: jax.tree.map(jnp.zeros_like, explicit(*a)))
+    return jax.lax.cond(on, explicit, zeros, *args)
 
 
 @functools.partial(jax.custom_vjp, nondiff_argnums=(0,))
@@ -249,8 +266,8 @@ def _held_adjoint_fwd(explicit, on, consts, args):
 
 def _held_adjoint_bwd(explicit, res, ct):
     on, consts, args = res
-    pull = lambda ct, c, a: jax.vjp(explicit, c, a)[1](ct)  # noqa: E731
-    return (None, *_gated(on, pull, ct, consts, args))
+    pull, pull_consts = _closure_free(lambda ct, c, a: jax.vjp(explicit, c, a)[1](ct), ct, consts, args)
+    return (None, *_gated(on, pull, pull_consts, ct, consts, args))
 
 
 _held_adjoint.defvjp(_held_adjoint_fwd, _held_adjoint_bwd)
