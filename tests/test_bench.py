@@ -77,6 +77,36 @@ def test_held_values_are_computed_once_and_change_only_rounding():
         np.testing.assert_allclose(np.asarray(a, float), np.asarray(b, float), rtol=2e-5, atol=1e-6)
 
 
+def test_held_traces_its_function_once_and_keeps_weak_types():
+    """plant.held traces ``fn`` once (its conditional re-binds that jaxpr, and the branch never
+    taken gives zeros of the known shape), with or without its own adjoint; the gradient is
+    JAX's, and a weakly typed output stays weak."""
+    from qjax.sim import plant
+
+    calls = []
+
+    def fn_of():  # a new function each time: make_jaxpr caches its traces by the function
+        def fn(x, y):
+            calls.append(1)
+            return jnp.sin(x) * y, x * y, 3.0
+
+        return fn
+
+    def loss(x, fn, adjoint):
+        a, b, c = plant.held(plant.Gate(x[0] == x[0], adjoint), fn, x, 2.0 * x)
+        assert jax.typeof(c).weak_type
+        return jnp.sum(a * b) * c
+
+    x = jnp.linspace(0.1, 1.0, 5)
+    want = jax.grad(lambda x: (lambda a, b, c: jnp.sum(a * b) * c)(*fn_of()(x, 2.0 * x)))(x)  # plainly
+    for adjoint in (False, True):
+        calls.clear()
+        fn = fn_of()
+        g = jax.jit(jax.grad(lambda x: loss(x, fn, adjoint)))(x)
+        assert len(calls) == 1, adjoint
+        np.testing.assert_allclose(g, want, rtol=1e-6)
+
+
 def _square(x):
     return x * x  # the line the inner kernel is charged to
 
