@@ -44,13 +44,18 @@ def fd_problem(tmp_path_factory):
     return tune.problem(tune.load(path), dtype="float64")
 
 
+# one jitted value_and_grad and one loss for the fd_problem tests: each (config, batch shape)
+# compiles once and the tests below share it
+VALUE_AND_GRAD = jax.jit(jax.value_and_grad(tune.batch_loss), static_argnums=(2, 3))
+LOSS = jax.jit(tune.batch_loss, static_argnums=(2, 3))
+
+
 def test_gradient_matches_central_finite_differences(fd_problem):
     pb = fd_problem
-    f = lambda th: tune.batch_loss(th, pb.train, pb.cfg, pb.spec.loss)  # noqa: E731
+    f_jit = lambda th: LOSS(th, pb.train, pb.cfg, pb.spec.loss)  # noqa: E731
     res = jax.jit(jax.vmap(tune.rollout, in_axes=(0, None)), static_argnums=1)(tune.with_gains(pb.train, pb.theta0), pb.cfg)
     assert float(res.metrics.clipped_steps.max()) == 0.0
-    grad = jax.jit(jax.grad(f))(pb.theta0)
-    f_jit = jax.jit(f)
+    grad = VALUE_AND_GRAD(pb.theta0, pb.train, pb.cfg, pb.spec.loss)[1]
     h = 1e-5
     for name, g in grad.items():
         g = np.atleast_1d(np.asarray(g))
@@ -65,8 +70,8 @@ def test_gradient_matches_central_finite_differences(fd_problem):
 
 def test_batch_gradient_is_mean_of_sample_gradients(fd_problem):
     pb = fd_problem
-    g_batch = jax.grad(tune.batch_loss)(pb.theta0, pb.train, pb.cfg, pb.spec.loss)
-    singles = [jax.grad(tune.batch_loss)(pb.theta0, jax.tree.map(lambda x: x[i : i + 1], pb.train), pb.cfg, pb.spec.loss) for i in range(3)]
+    g_batch = VALUE_AND_GRAD(pb.theta0, pb.train, pb.cfg, pb.spec.loss)[1]
+    singles = [VALUE_AND_GRAD(pb.theta0, jax.tree.map(lambda x: x[i : i + 1], pb.train), pb.cfg, pb.spec.loss)[1] for i in range(3)]
     for k in g_batch:
         np.testing.assert_allclose(g_batch[k], np.mean([s[k] for s in singles], axis=0), rtol=1e-10)
 
@@ -74,8 +79,8 @@ def test_batch_gradient_is_mean_of_sample_gradients(fd_problem):
 def test_checkpointed_and_plain_gradients_agree(fd_problem):
     pb = fd_problem
     cfg_ck = dataclasses.replace(pb.cfg, checkpoint_every=64)
-    g0 = jax.grad(tune.batch_loss)(pb.theta0, pb.train, pb.cfg, pb.spec.loss)
-    g1 = jax.grad(tune.batch_loss)(pb.theta0, pb.train, cfg_ck, pb.spec.loss)
+    g0 = VALUE_AND_GRAD(pb.theta0, pb.train, pb.cfg, pb.spec.loss)[1]
+    g1 = VALUE_AND_GRAD(pb.theta0, pb.train, cfg_ck, pb.spec.loss)[1]
     for k in g0:
         np.testing.assert_allclose(g1[k], g0[k], rtol=1e-11)
 
@@ -89,9 +94,8 @@ def test_the_held_adjoint_is_jaxs_own_gradient_with_fewer_kernels(fd_problem):
     off = dataclasses.replace(on, held_adjoint=False)
     runs, kernels = {}, {}
     for cfg in (on, off):
-        vg = jax.jit(jax.value_and_grad(tune.batch_loss), static_argnums=(2, 3)).lower(pb.theta0, pb.train, cfg, pb.spec.loss).compile()
-        kernels[cfg.held_adjoint] = bench.traffic_of(vg.as_text())["kernels"]
-        runs[cfg.held_adjoint] = vg(pb.theta0, pb.train)
+        kernels[cfg.held_adjoint] = bench.traffic_of(VALUE_AND_GRAD.lower(pb.theta0, pb.train, cfg, pb.spec.loss).compile().as_text())["kernels"]
+        runs[cfg.held_adjoint] = VALUE_AND_GRAD(pb.theta0, pb.train, cfg, pb.spec.loss)
     (v_on, g_on), (v_off, g_off) = runs[True], runs[False]
     assert float(v_on) == float(v_off)
     for k in g_on:
@@ -99,7 +103,7 @@ def test_the_held_adjoint_is_jaxs_own_gradient_with_fewer_kernels(fd_problem):
     assert kernels[True] < 0.8 * kernels[False], kernels
     f = lambda th, cfg: tune.batch_loss(th, pb.train, cfg, pb.spec.loss)  # noqa: E731
     ones = jax.tree.map(jnp.ones_like, pb.theta0)
-    _, dv = jax.jvp(lambda th: f(th, off), (pb.theta0,), (ones,))
+    _, dv = jax.jit(lambda th: jax.jvp(lambda th: f(th, off), (th,), (ones,)))(pb.theta0)
     assert float(dv) == pytest.approx(sum(float(jnp.sum(g)) for g in g_off.values()), rel=1e-9)
     with pytest.raises(TypeError, match="custom_vjp"):
         jax.jvp(lambda th: f(th, on), (pb.theta0,), (ones,))
