@@ -95,10 +95,11 @@ def test_tune_differentiates_through_a_plugin_gain(l1):
     cfg = dataclasses.replace(spec.sim_config(), controller="l1_geometric", clip_grad="exact")  # rotors clip in the first steps
     loss = tune.LossSpec()
     theta = {"a_v": jnp.log(jnp.float64(5.0)), "cutoff_thrust": jnp.log(jnp.float64(35.0))}
-    g = jax.grad(tune.batch_loss)(theta, p, cfg, loss)
+    g = jax.jit(jax.grad(tune.batch_loss), static_argnums=(2, 3))(theta, p, cfg, loss)
+    batch_loss = jax.jit(tune.batch_loss, static_argnums=(2, 3))  # one compile for every shifted gain
     for k in theta:
         h = 1e-4
-        f = lambda d: float(tune.batch_loss({**theta, k: theta[k] + d}, p, cfg, loss))  # noqa: E731
+        f = lambda d: float(batch_loss({**theta, k: theta[k] + d}, p, cfg, loss))  # noqa: E731
         fd = (f(h) - f(-h)) / (2 * h)
         assert float(g[k]) == pytest.approx(fd, rel=1e-6), k
     assert tune.tunable(REF) == ("k_x", "k_v", "k_r", "k_w", "a_v", "cutoff_thrust")

@@ -218,12 +218,13 @@ def test_tunes_loss_takes_a_hinge_on_a_requirements_smooth_robustness():
     theta = {"k_pxy": jnp.log(jnp.float64(2.0))}
     plain = tune.LossSpec()
     hinged = tune.LossSpec(requirement="near", requirement_margin=0.5, requirement_weight=3.0)
-    res = jax.vmap(rollout, in_axes=(0, None))(tune.with_gains(batch, theta, "adaptive"), cfg)
+    res = jax.jit(jax.vmap(rollout, in_axes=(0, None)), static_argnums=1)(tune.with_gains(batch, theta, "adaptive"), cfg)
     smooth = res.requirements[0][1]
-    want = float(tune.batch_loss(theta, batch, cfg, plain)) + 3.0 * float(jnp.mean(jnp.maximum(0.5 - smooth, 0.0)))
-    assert float(tune.batch_loss(theta, batch, cfg, hinged)) == pytest.approx(want, rel=1e-12) and float(jnp.max(0.5 - smooth)) > 0
-    g = jax.grad(tune.batch_loss)(theta, batch, cfg, hinged)["k_pxy"]
-    assert np.isfinite(float(g)) and float(g) != float(jax.grad(tune.batch_loss)(theta, batch, cfg, plain)["k_pxy"])
+    value_and_grad = jax.jit(jax.value_and_grad(tune.batch_loss), static_argnums=(2, 3))  # one compile per loss
+    (v_plain, g_plain), (v_hinged, g_hinged) = (value_and_grad(theta, batch, cfg, loss) for loss in (plain, hinged))
+    want = float(v_plain) + 3.0 * float(jnp.mean(jnp.maximum(0.5 - smooth, 0.0)))
+    assert float(v_hinged) == pytest.approx(want, rel=1e-12) and float(jnp.max(0.5 - smooth)) > 0
+    assert np.isfinite(float(g_hinged["k_pxy"])) and float(g_hinged["k_pxy"]) != float(g_plain["k_pxy"])
 
 
 def test_stress_refuses_an_unknown_requirement_before_computing(tmp_path):
