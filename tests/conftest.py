@@ -6,7 +6,8 @@
 * JAX's persistent compilation cache is on, in a folder shared by this process and the
   subprocesses it starts, so re-runs and subprocess tests reuse compiles.
 * Tests marked ``slow`` (long horizons, subprocesses, the browser, large budgets) form the
-  second tier: ``python3 -m pytest`` runs the fast tier, ``python3 -m pytest -m slow`` the rest.
+  second tier: ``python3 -m pytest`` runs the fast tier, ``python3 -m pytest -m slow`` the rest,
+  each in a process per core (pytest-xdist; ``-n 0`` runs them in this process).
 """
 
 import os
@@ -86,6 +87,12 @@ HEAVY = {
     "test_any_controller_tunes_its_own_gains_and_they_round_trip[geometric_integral]",
 }  # fmt: skip
 assert all(name.split("[")[0] in SLOW for name in HEAVY)  # a heavy test (or one of its cases) is a second-tier test
+
+
+def pytest_xdist_auto_num_workers(config):
+    """``-n auto`` (the fast tier's default): a process per core, at most four (each holds its
+    own compiles)."""
+    return max(1, min(os.cpu_count() or 1, 4))
 
 
 def pytest_collection_modifyitems(config, items):
