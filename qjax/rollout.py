@@ -537,6 +537,8 @@ def gate_of(cfg: SimConfig, on):
 def _scan_steps(body, carry, n: int, chunk: int):
     """``n`` steps of ``body`` (carry -> carry); with ``chunk > 0`` the steps are grouped into
     checkpointed chunks, so reverse-mode memory is O(n / chunk + chunk) instead of O(n)."""
+    if n <= 0:  # no steps: no loop to trace (XLA would drop it, after its body was traced and lowered)
+        return carry
     one = lambda c, i: (body(c, i >= 0), None)  # noqa: E731  (the step's gate: true, unbatched, unknown to XLA)
     steps = lambda m: jnp.arange(m, dtype=jnp.int32)  # noqa: E731
     if chunk <= 0 or chunk >= n:

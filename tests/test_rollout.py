@@ -55,6 +55,18 @@ def test_second_batch_does_not_recompile():
     assert rollout_batch.cache_size() == before >= 1
 
 
+def test_a_traced_rollout_traces_the_step_once_per_loop_it_runs(monkeypatch):
+    """A horizon that is a whole number of trace blocks has no remainder loop: the step is
+    traced twice (the block's sampled step and its loop), not once more for a loop of no steps."""
+    import qjax.rollout as rolling
+
+    spec = spec_with("sim.horizon=0.2", "sim.trace_every=10")
+    calls = []
+    monkeypatch.setattr(rolling, "step", lambda *a, **k: calls.append(1) or step(*a, **k))
+    jax.jit(rollout, static_argnums=1).lower(config.to_params(spec), spec.sim_config())
+    assert len(calls) == 2
+
+
 def test_bad_rollouts_are_flagged_not_fatal():
     spec = spec_with("sim.horizon=3.0", "sim.trace_every=0", "sim.diverge_position=20.0")
     cfg = spec.sim_config()
