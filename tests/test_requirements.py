@@ -63,9 +63,12 @@ def _random_formula(rng, depth=3, budget=None):
     return f"{kind}[{ta},{tb}] ({f})", f"({word}[{a},{b}] {rf})"
 
 
-# a program of a hundred random requirements runs 300 steps: XLA's cheapest optimisation
-# compiles it a third faster (the monitor and the recorded signals come from the same program)
-QUICK = {"xla_backend_optimization_level": 0, "xla_llvm_disable_expensive_passes": True}
+# a program of a hundred random requirements runs 300 steps, and its compile is most of the
+# test's time: XLA's cheapest optimisation compiles it a third faster, and XLA's older fusion
+# emitters, which emit its thousands of small fusions at a lower cost each, 2.5 times faster
+# again (31.7 s -> 12.8 s for one hundred, the same results bit for bit). The monitor and the
+# recorded signals it is checked against come from the same program.
+QUICK = {"xla_backend_optimization_level": 0, "xla_llvm_disable_expensive_passes": True, "xla_cpu_use_fusion_emitters": False}
 
 
 def _run(formulas, beta=10.0, overrides=None):
