@@ -31,9 +31,12 @@ Closed forms (small angles, physical plant, exact allocation, r_C in the x-y pla
 
 from __future__ import annotations
 
+import functools
+
 import jax
 import jax.numpy as jnp
 
+from qjax import xla
 from qjax.sim import allocation, plant
 from qjax.sim.params import GRAVITY, Params
 from qjax.sim.plant import PlantState
@@ -77,13 +80,14 @@ def _moment_residual(p: Params, x, plant_model: str, alloc: str):
     return moment.array(), force.array()
 
 
+@functools.partial(xla.jit, static_argnames=("plant_model", "alloc", "iters"))
 def steady_state(p: Params, plant_model: str = "physical", alloc: str = "exact", iters: int = 30) -> dict:
-    """Predicted equilibrium of one rollout's closed loop (see the module docstring)."""
+    """Predicted equilibrium of one rollout's closed loop (see the module docstring): ``iters``
+    Newton steps, compiled as one program (run op by op, the 30 steps took 3.3 s a call)."""
     x = jnp.stack([p.reference.yaw, jnp.zeros_like(p.reference.yaw), jnp.zeros_like(p.reference.yaw)])
     res = lambda x: _moment_residual(p, x, plant_model, alloc)[0]  # noqa: E731
     jac = jax.jacfwd(res)
-    for _ in range(iters):
-        x = x - jnp.linalg.solve(jac(x), res(x))
+    x = jax.lax.fori_loop(0, iters, lambda _, x: x - jnp.linalg.solve(jac(x), res(x)), x)
     moment, force = _moment_residual(p, x, plant_model, alloc)
     psi, z, phi, theta, com_hat, att_err = _unpack(p, x)
     c, g = p.controller, p.controller.gains
