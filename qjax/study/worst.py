@@ -187,10 +187,10 @@ def _problem(sw: sampling.Sweep, metric: str, controller: str | None, sigmas: fl
     return sw, controller, cfg, sup, column, forward
 
 
-def _gradient_cost(forward, vg, u, batch) -> float:
-    """A gradient's time over a forward pass of the same batch, both compiled first (>= 1)."""
-    fwd = xla.jit(lambda b: forward(b))
-    return max(1.0, xla.cost_ratio(lambda: vg(u, batch), lambda: fwd(batch)))
+def _gradient_cost(vg, objective, u, batch) -> float:
+    """A gradient's time over the objective's forward pass at the same point, both compiled
+    first (>= 1); ``objective`` is compiled, so the ascent's end points reuse its program."""
+    return max(1.0, xla.cost_ratio(lambda: vg(u, batch), lambda: objective(u, batch)))
 
 
 def _ascend(vg, objective, u, batch, sup, scales, iterations: int, learning_rate: float, on_step):
@@ -237,10 +237,10 @@ def search(sw: sampling.Sweep, metric: str = "final_position_error", budget: int
         vals, true, status = forward(batching.insert(b, {p: u[p] * scales[p] for p in u}))
         return jnp.sum(vals), (vals, true, status)
 
-    vg = xla.jit(jax.value_and_grad(objective, has_aux=True))
+    vg, objective = xla.jit(jax.value_and_grad(objective, has_aux=True)), xla.jit(objective)
     u = {p: jnp.asarray(np.asarray(values[p], float) / sup[p].scale) for p in sup}
     log(f"worst: compiling value_and_grad through the rollout ({starts} starts) and timing it against a forward pass")
-    ratio = _gradient_cost(forward, vg, u, batch)
+    ratio = _gradient_cost(vg, objective, u, batch)
     step_cost = starts * ratio
     iterations = int((budget - n_mc - starts) // step_cost)  # the last `starts`: evaluating the end points
     if iterations < 1:
