@@ -85,6 +85,9 @@ HEAVY = {
     "test_batch_gradient_is_mean_of_sample_gradients", "test_the_held_adjoint_is_jaxs_own_gradient_with_fewer_kernels",
     # 2026-12-20, cold: the rest took 15.3 min beside these ten's 14.2, before three fast tests joined the rest; this one (51 s) evens them
     "test_any_controller_tunes_its_own_gains_and_they_round_trip[geometric_integral]",
+    # 2026-12-21, cold: the rest took 23.6 min beside these eleven's 22.6, before this round cut the
+    # rtamt and worst-case tests (about 2.5 min) and the rest less; these two (65 + 51 s) even them
+    "test_stochastic_sweeps_do_not_depend_on_chunks_and_replay_exactly", "test_gradients_flow_through_a_stochastic_rollout_with_the_key_fixed",
 }  # fmt: skip
 assert all(name.split("[")[0] in SLOW for name in HEAVY)  # a heavy test (or one of its cases) is a second-tier test
 
