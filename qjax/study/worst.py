@@ -140,21 +140,24 @@ def check_budget(budget, starts) -> None:
         raise ConfigError(f"--starts: must be >= 1 gradient ascents, got {starts}")
 
 
-def _phase(sw, run, n: int, keep: int = 0):
-    """The sweep's first ``n`` draws in chunks of ``MC_CHUNK``: their metric (NaN where rejected),
-    status, and the ``keep`` highest-surrogate draws ``(samples, values, host params)``."""
-    true, status, sur = [], [], []
-    for s in range(0, n, MC_CHUNK):
-        idx = np.arange(s, min(n, s + MC_CHUNK))
-        _, host, bad = batching.draw_batch(sw, idx)
+def _phase(sw, run, n: int, keep: int = 0, start: int = 0, chunk: int | None = None):
+    """The sweep's draws ``start`` to ``n - 1`` in chunks of ``chunk`` rows (default: all of them,
+    at most ``MC_CHUNK``; a short last chunk is padded, so ``run`` compiles one program): their
+    metric (NaN where rejected), status, and the ``keep`` highest-surrogate draws ``(samples,
+    values, host params)``."""
+    true, status, sur = [np.zeros(0)], [np.zeros(0, int)], [np.zeros(0)]
+    chunk = chunk or max(1, min(n - start, MC_CHUNK))
+    for s in range(start, n, chunk):
+        idx = np.arange(s, min(n, s + chunk))
+        _, host, bad = batching.draw_batch(sw, idx, pad_to=chunk)
         out = run(jax.tree.map(jnp.asarray, host))
-        v, st = np.asarray(out[-2], float), np.asarray(out[-1])
+        v, st = np.asarray(out[-2], float)[: idx.size], np.asarray(out[-1])[: idx.size]
         v[bad] = np.nan
         st = np.where(bad, -1, st)
         true.append(v)
         status.append(st)
         if keep:
-            u = np.asarray(out[0], float)
+            u = np.asarray(out[0], float)[: idx.size]
             u[bad] = -np.inf
             sur.append(u)
     true, status = np.concatenate(true), np.concatenate(status)
@@ -223,13 +226,15 @@ def search(sw: sampling.Sweep, metric: str = "final_position_error", budget: int
     starts = min(starts, budget)
     n_mc = max(starts, budget // 4)
     log(f"worst: Monte-Carlo phase, {n_mc} draws (compiling the forward rollout first)")
-    true_mc, status_mc, (sel, values, host) = _phase(sw, xla.jit(forward), n_mc, keep=starts)
+    fwd, chunk = xla.jit(forward), min(n_mc, MC_CHUNK)
+    true_mc, status_mc, (sel, values, host) = _phase(sw, fwd, n_mc, keep=starts)
+    same_budget = lambda: monte_carlo(sw, cfg, metric, budget, seen=(fwd, true_mc, status_mc, chunk))  # noqa: E731  (its first n_mc draws are the phase's)
     base = {"metric": metric, "column": column, "controller": controller, "budget": budget, "monte_carlo_phase": n_mc, "starts": starts,
             "sigmas": sigmas}  # fmt: skip
     diverged = divergence(sw, controller, sel, values, status_mc, "monte-carlo phase")
     if diverged is not None:  # the worst case there is: report it, no ascent needed
         log(f"worst: {diverged['count']} of {n_mc} Monte-Carlo draws diverged inside the supports (first: sample {diverged['sample']})")
-        return {**base, **_diverged_result(diverged, n_mc, 0, None, [{"used": n_mc, "best": math.inf}], monte_carlo(sw, cfg, metric, budget))}
+        return {**base, **_diverged_result(diverged, n_mc, 0, None, [{"used": n_mc, "best": math.inf}], same_budget())}
     # 2. the gradient's cost relative to a forward pass, measured on the starts' batch
     batch, scales = jax.tree.map(jnp.asarray, host), {p: jnp.asarray(s.scale) for p, s in sup.items()}
 
@@ -265,8 +270,8 @@ def search(sw: sampling.Sweep, metric: str = "final_position_error", budget: int
         return None
 
     u, hit = _ascend(vg, objective, u, batch, sup, scales, iterations, learning_rate, on_step)
-    log(f"worst: plain Monte-Carlo with the same budget, {budget} draws")
-    mc = monte_carlo(sw, cfg, metric, budget)
+    log(f"worst: plain Monte-Carlo with the same budget, {budget} draws (the first {n_mc} are the Monte-Carlo phase's)")
+    mc = same_budget()
     if hit is not None:
         steps = min(len(history), iterations)
         used = n_mc + steps * step_cost + (starts if steps == iterations else 0)
@@ -328,11 +333,18 @@ def _diverged_result(hit: dict, used: float, iterations: int, ratio, history: li
             "monte_carlo_same_budget": mc, "replay": hit["replay"]}  # fmt: skip
 
 
-def monte_carlo(sw: sampling.Sweep, cfg, metric: str, n: int) -> dict:
+def monte_carlo(sw: sampling.Sweep, cfg, metric: str, n: int, seen: tuple | None = None) -> dict:
     """The largest true ``metric`` over the sweep's first ``n`` draws, the running maximum, and
-    how many diverged (a diverged draw counts as +inf: it is worse than any finite value)."""
-    run = xla.jit(lambda b: (lambda s: (objectives.true_value(metric, s), s["status"]))(summarize(jax.vmap(rollout, in_axes=(0, None))(b, cfg), cfg)))
-    v, status, _ = _phase(sw, run, n)
+    how many diverged (a diverged draw counts as +inf: it is worse than any finite value).
+    ``seen = (run, true, status, chunk)``: the first draws were run already by ``run`` (the
+    search's forward pass) in chunks of ``chunk``; the rest run by that same program."""
+    if seen is None:
+        run = xla.jit(lambda b: (lambda s: (objectives.true_value(metric, s), s["status"]))(summarize(jax.vmap(rollout, in_axes=(0, None))(b, cfg), cfg)))
+        v, status, _ = _phase(sw, run, n)
+    else:
+        run, v0, st0, chunk = seen
+        v, status, _ = _phase(sw, run, n, start=len(v0), chunk=chunk)
+        v, status = np.concatenate([v0, v])[:n], np.concatenate([st0, status])[:n]
     bad = np.isin(status, BAD)
     v = np.where(bad, np.inf, v)
     running = np.fmax.accumulate(np.nan_to_num(v, nan=-np.inf, posinf=np.inf))
