@@ -209,6 +209,17 @@ def test_worst_compares_a_requirement_with_monte_carlo_on_the_same_sign(tmp_path
     res = jax.vmap(rollout, in_axes=(0, None))(jax.tree.map(jnp.asarray, host), cfg)
     robustness = np.asarray(summarize(res, cfg)["req.near"])
     assert mc["max"] == pytest.approx(-robustness.min()) and mc["sample"] == int(robustness.argmin())
+    # the search's baseline: its first draws are the Monte-Carlo phase's (here 5), the rest run
+    # through the phase's program in chunks of its size, the last one padded (10 + 1 of 5)
+    status = np.asarray(res.status)
+
+    def run(b):  # the phase's forward pass gives the true value and the status last
+        s = summarize(jax.vmap(rollout, in_axes=(0, None))(b, cfg), cfg)
+        return -s["req.near"], s["status"]
+
+    reused = worst.monte_carlo(sw, cfg, "requirement:near", 16, seen=(run, -robustness[:5], status[:5], 5))
+    assert reused["sample"] == mc["sample"] and reused["diverged"] == mc["diverged"] == 0
+    np.testing.assert_allclose(reused["running_max"], mc["running_max"], rtol=1e-6)
 
 
 def test_tunes_loss_takes_a_hinge_on_a_requirements_smooth_robustness():
