@@ -346,7 +346,7 @@ def _worst(args) -> int:
     from qjax.study import worst
 
     metric = f"requirement:{args.requirement}" if args.requirement else args.metric
-    r = worst.run(args.sweep, args.out, metric, args.budget, args.controller, starts=args.starts, log=_note)
+    r = worst.run(args.sweep, args.out, metric, args.budget, args.controller, starts=args.starts, log=_note, gradient_cost=args.gradient_cost)
     out = Path(args.out)
     if (out / "results.parquet").is_file() and (out / "manifest.json").is_file():  # a sweep folder: its report gets the section
         from qjax.study import report
@@ -502,6 +502,8 @@ def _parser_worst(sub) -> None:
     w.add_argument("--controller", help="controller of the sweep to attack (default: its first)")
     w.add_argument("--starts", type=int, default=4, help="gradient ascents from the worst Monte-Carlo draws (default 4)")
     w.add_argument("--requirement", metavar="NAME", help="instead of --metric: falsify this [[requirement]] (minimise its robustness)")
+    w.add_argument("--gradient-cost", type=float, metavar="R", help="rollouts a gradient counts for, instead of its measured cost: "
+                   "worst.json's gradient_cost_rollouts repeats a search exactly (default: measured)")
 
 
 def _parser_stress(sub) -> None:

@@ -70,6 +70,8 @@ SLOW = {
     # 2026-12-20, the fast tier took 3 min 14 s cold in .ci/run (3 min 45 s in another cold run): its three longest
     "test_smooth_robustness_gradient_matches_central_differences", "test_a_requirement_is_a_sweeps_criterion_and_gets_its_report_section",
     "test_worst_compares_a_requirement_with_monte_carlo_on_the_same_sign",
+    # 2026-12-21: two searches (22 s)
+    "test_worst_with_its_gradient_cost_given_repeats_exactly",
 }  # fmt: skip
 
 

@@ -86,6 +86,17 @@ def test_worst_reports_a_diverged_rollout_first(tmp_path):
     json.dumps(r)  # worst.json is written from it
 
 
+def test_worst_with_its_gradient_cost_given_repeats_exactly(tmp_path):
+    """The ascent's length follows the gradient's cost, timed on the machine as it is, so a
+    search run again could take another number of steps; given the cost, it repeats exactly."""
+    sw = sampling.load(sweep_file(tmp_path))
+    runs = [worst.search(sw, "final_position_error", budget=48, starts=2, gradient_cost=4.5, log=lambda *_: None) for _ in range(2)]
+    assert runs[0]["iterations"] == 3  # (48 - 12 Monte-Carlo - 2 end points) // (2 starts x 4.5)
+    assert runs[0]["gradient_cost_rollouts"] == 4.5 and runs[0]["gradient_cost_from"] == "given"
+    assert runs[0]["used"] == 12 + 3 * 9 + 2 and len(runs[0]["history"]) == 4
+    assert json.dumps(runs[0]) == json.dumps(runs[1])
+
+
 def test_a_complete_sequential_folder_stays_as_it_is(tmp_path, capsys):
     """A --until-half-width sweep stopped complete at 16 draws; a later --resume without the flag
     grew it to 256."""
@@ -215,6 +226,9 @@ def test_worst_refuses_an_impossible_budget_and_zero_starts(tmp_path, capsys):
     out = str(tmp_path / "w")
     assert "--budget: must be a whole number of rollouts in [1, 1000000]" in one_line_exit_2(capsys, ["worst", path, "--out", out, "--budget", "1000000000000"])
     assert "--starts: must be >= 1" in one_line_exit_2(capsys, ["worst", path, "--out", out, "--starts", "0"])
+    for bad in ("0.5", "nan", "inf"):
+        assert "--gradient-cost: must be a number of rollouts per gradient in [1, 1000000]" in one_line_exit_2(
+            capsys, ["worst", path, "--out", out, "--gradient-cost", bad])  # fmt: skip
 
 
 def test_stress_on_a_grid_axis_runs(tmp_path):

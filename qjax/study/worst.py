@@ -17,6 +17,9 @@ search:
    checkpointed), projected back onto the supports after every step.
 4. **Budget**, counted in rollouts: a forward rollout is 1, a gradient costs its *measured*
    time relative to a forward pass of the same batch (both compiled, timed on the same batch).
+   The number of ascent steps follows from it, so a search run again on a busier or another
+   machine may take another number of steps; ``gradient_cost`` (``--gradient-cost``) gives it
+   instead, and the search with its result's ``gradient_cost_rollouts`` repeats exactly.
    The same budget spent on plain Monte-Carlo (the sweep's first ``budget`` draws) is reported
    beside it.
 
@@ -133,11 +136,13 @@ def supports(sw: sampling.Sweep, sigmas: float = 3.0) -> dict[str, Support]:
 # ----------------------------------------------------------------------------- search
 
 
-def check_budget(budget, starts) -> None:
+def check_budget(budget, starts, gradient_cost=None) -> None:
     if not isinstance(budget, int) or not 1 <= budget <= MAX_BUDGET:
         raise ConfigError(f"--budget: must be a whole number of rollouts in [1, {MAX_BUDGET}], got {budget}")
     if not isinstance(starts, int) or starts < 1:
         raise ConfigError(f"--starts: must be >= 1 gradient ascents, got {starts}")
+    if gradient_cost is not None and not (isinstance(gradient_cost, (int, float)) and 1.0 <= gradient_cost <= MAX_BUDGET):
+        raise ConfigError(f"--gradient-cost: must be a number of rollouts per gradient in [1, {MAX_BUDGET}], got {gradient_cost}")
 
 
 def _phase(sw, run, n: int, keep: int = 0, start: int = 0, chunk: int | None = None):
@@ -217,10 +222,13 @@ def _ascend(vg, objective, u, batch, sup, scales, iterations: int, learning_rate
 
 
 def search(sw: sampling.Sweep, metric: str = "final_position_error", budget: int = 1024, controller: str | None = None,
-           starts: int = 4, sigmas: float = 3.0, learning_rate: float = 0.25, checkpoint_every: int = 25, log=print) -> dict:  # fmt: skip
-    """Projected gradient ascent of ``metric`` over the supports of ``sw`` (see the module doc)."""
+           starts: int = 4, sigmas: float = 3.0, learning_rate: float = 0.25, checkpoint_every: int = 25, log=print,
+           gradient_cost: float | None = None) -> dict:  # fmt: skip
+    """Projected gradient ascent of ``metric`` over the supports of ``sw`` (see the module doc);
+    ``gradient_cost``: rollouts per gradient row, given instead of measured (a search repeats
+    exactly with its result's ``gradient_cost_rollouts``)."""
     metric = objectives.check_metric(metric, [r.name for r in sw.run.requirement])
-    check_budget(budget, starts)
+    check_budget(budget, starts, gradient_cost)
     sw, controller, cfg, sup, column, forward = _problem(sw, metric, controller, sigmas, checkpoint_every)
     # 1. Monte-Carlo phase: the sweep's first draws, the worst become the starts
     starts = min(starts, budget)
@@ -230,7 +238,7 @@ def search(sw: sampling.Sweep, metric: str = "final_position_error", budget: int
     true_mc, status_mc, (sel, values, host) = _phase(sw, fwd, n_mc, keep=starts)
     same_budget = lambda: monte_carlo(sw, cfg, metric, budget, seen=(fwd, true_mc, status_mc, chunk))  # noqa: E731  (its first n_mc draws are the phase's)
     base = {"metric": metric, "column": column, "controller": controller, "budget": budget, "monte_carlo_phase": n_mc, "starts": starts,
-            "sigmas": sigmas}  # fmt: skip
+            "sigmas": sigmas, "gradient_cost_from": "measured" if gradient_cost is None else "given"}  # fmt: skip
     diverged = divergence(sw, controller, sel, values, status_mc, "monte-carlo phase")
     if diverged is not None:  # the worst case there is: report it, no ascent needed
         log(f"worst: {diverged['count']} of {n_mc} Monte-Carlo draws diverged inside the supports (first: sample {diverged['sample']})")
@@ -244,15 +252,16 @@ def search(sw: sampling.Sweep, metric: str = "final_position_error", budget: int
 
     vg, objective = xla.jit(jax.value_and_grad(objective, has_aux=True)), xla.jit(objective)
     u = {p: jnp.asarray(np.asarray(values[p], float) / sup[p].scale) for p in sup}
-    log(f"worst: compiling value_and_grad through the rollout ({starts} starts) and timing it against a forward pass")
-    ratio = _gradient_cost(vg, objective, u, batch)
+    if gradient_cost is None:
+        log(f"worst: compiling value_and_grad through the rollout ({starts} starts) and timing it against a forward pass")
+    ratio = float(gradient_cost) if gradient_cost is not None else _gradient_cost(vg, objective, u, batch)
     step_cost = starts * ratio
     iterations = int((budget - n_mc - starts) // step_cost)  # the last `starts`: evaluating the end points
     if iterations < 1:
         raise ConfigError(f"--budget: {budget} rollouts leave no gradient step ({n_mc} Monte-Carlo, {step_cost:.1f} per step of "
                           f"{starts} starts); use at least {int(math.ceil(n_mc + starts + step_cost))}")  # fmt: skip
     log(f"worst: {metric} of {controller}, budget {budget} rollouts: {n_mc} Monte-Carlo, then {iterations} steps of {starts} starts "
-        f"(a gradient costs {ratio:.1f} rollouts, measured)")  # fmt: skip
+        f"(a gradient costs {ratio:.4g} rollouts, {'given' if gradient_cost is not None else 'measured'})")  # fmt: skip
     # 3. ascent, every point evaluated checked for divergence
     history = [{"used": n_mc, "best": float(np.nanmax(true_mc)) if np.isfinite(true_mc).any() else math.nan}]
     best = {"true": -math.inf, "x": None}
@@ -403,15 +412,15 @@ def figure(result: dict, path: Path) -> str:
 
 
 def run(sweep_path: str, out_dir: str, metric: str = "final_position_error", budget: int = 1024, controller: str | None = None,
-        starts: int = 4, log=print) -> dict:  # fmt: skip
+        starts: int = 4, log=print, gradient_cost: float | None = None) -> dict:  # fmt: skip
     from qjax.study import storage
 
-    check_budget(budget, starts)
+    check_budget(budget, starts, gradient_cost)
     sw = sampling.load(sweep_path)
     objectives.check_metric(metric, [r.name for r in sw.run.requirement])
     with storage.nothing_left_on_refusal(out_dir):
         out = storage.check_writable(out_dir)
-        result = search(sw, metric, budget, controller, starts=starts, log=log)
+        result = search(sw, metric, budget, controller, starts=starts, log=log, gradient_cost=gradient_cost)
     result["figure"] = figure(result, out / "worst.png")
     storage.write_json(result, out / "worst.json")
     return result
