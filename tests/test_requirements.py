@@ -217,7 +217,7 @@ def test_worst_compares_a_requirement_with_monte_carlo_on_the_same_sign(tmp_path
         s = summarize(jax.vmap(rollout, in_axes=(0, None))(b, cfg), cfg)
         return -s["req.near"], s["status"]
 
-    reused = worst.monte_carlo(sw, cfg, "requirement:near", 16, seen=(run, -robustness[:5], status[:5], 5))
+    reused = worst.monte_carlo(sw, cfg, "requirement:near", 16, seen=(run, -robustness[:5], status[:5]))
     assert reused["sample"] == mc["sample"] and reused["diverged"] == mc["diverged"] == 0
     np.testing.assert_allclose(reused["running_max"], mc["running_max"], rtol=1e-6)
 

@@ -145,13 +145,18 @@ def check_budget(budget, starts, gradient_cost=None) -> None:
         raise ConfigError(f"--gradient-cost: must be a number of rollouts per gradient in [1, {MAX_BUDGET}], got {gradient_cost}")
 
 
+def _chunk(n: int) -> int:
+    """Rows per call for ``n`` draws: all of them, at most ``MC_CHUNK``."""
+    return max(1, min(n, MC_CHUNK))
+
+
 def _phase(sw, run, n: int, keep: int = 0, start: int = 0, chunk: int | None = None):
     """The sweep's draws ``start`` to ``n - 1`` in chunks of ``chunk`` rows (default: all of them,
     at most ``MC_CHUNK``; a short last chunk is padded, so ``run`` compiles one program): their
     metric (NaN where rejected), status, and the ``keep`` highest-surrogate draws ``(samples,
     values, host params)``."""
     true, status, sur = [np.zeros(0)], [np.zeros(0, int)], [np.zeros(0)]
-    chunk = chunk or max(1, min(n - start, MC_CHUNK))
+    chunk = chunk or _chunk(n - start)
     for s in range(start, n, chunk):
         idx = np.arange(s, min(n, s + chunk))
         _, host, bad = batching.draw_batch(sw, idx, pad_to=chunk)
@@ -234,9 +239,9 @@ def search(sw: sampling.Sweep, metric: str = "final_position_error", budget: int
     starts = min(starts, budget)
     n_mc = max(starts, budget // 4)
     log(f"worst: Monte-Carlo phase, {n_mc} draws (compiling the forward rollout first)")
-    fwd, chunk = xla.jit(forward), min(n_mc, MC_CHUNK)
+    fwd = xla.jit(forward)
     true_mc, status_mc, (sel, values, host) = _phase(sw, fwd, n_mc, keep=starts)
-    same_budget = lambda: monte_carlo(sw, cfg, metric, budget, seen=(fwd, true_mc, status_mc, chunk))  # noqa: E731  (its first n_mc draws are the phase's)
+    same_budget = lambda: monte_carlo(sw, cfg, metric, budget, seen=(fwd, true_mc, status_mc))  # noqa: E731  (its first n_mc draws are the phase's)
     base = {"metric": metric, "column": column, "controller": controller, "budget": budget, "monte_carlo_phase": n_mc, "starts": starts,
             "sigmas": sigmas, "gradient_cost_from": "measured" if gradient_cost is None else "given"}  # fmt: skip
     diverged = divergence(sw, controller, sel, values, status_mc, "monte-carlo phase")
@@ -345,14 +350,15 @@ def _diverged_result(hit: dict, used: float, iterations: int, ratio, history: li
 def monte_carlo(sw: sampling.Sweep, cfg, metric: str, n: int, seen: tuple | None = None) -> dict:
     """The largest true ``metric`` over the sweep's first ``n`` draws, the running maximum, and
     how many diverged (a diverged draw counts as +inf: it is worse than any finite value).
-    ``seen = (run, true, status, chunk)``: the first draws were run already by ``run`` (the
-    search's forward pass) in chunks of ``chunk``; the rest run by that same program."""
+    ``seen = (run, true, status)``: the first draws were run already by ``run`` (the search's
+    forward pass, in :func:`_phase`'s chunks); the rest run by that same program, in chunks of
+    the same size."""
     if seen is None:
         run = xla.jit(lambda b: (lambda s: (objectives.true_value(metric, s), s["status"]))(summarize(jax.vmap(rollout, in_axes=(0, None))(b, cfg), cfg)))
         v, status, _ = _phase(sw, run, n)
     else:
-        run, v0, st0, chunk = seen
-        v, status, _ = _phase(sw, run, n, start=len(v0), chunk=chunk)
+        run, v0, st0 = seen
+        v, status, _ = _phase(sw, run, n, start=len(v0), chunk=_chunk(len(v0)))
         v, status = np.concatenate([v0, v])[:n], np.concatenate([st0, status])[:n]
     bad = np.isin(status, BAD)
     v = np.where(bad, np.inf, v)
