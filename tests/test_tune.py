@@ -214,7 +214,10 @@ def test_the_timed_step_vjp_pulls_the_gains_cotangent_back_as_value_and_grad_doe
 def test_the_gradients_profile_finds_the_plant_and_the_reverse_passes_work():
     """``qjax bench --profile``: in tune's loss the plant's RK4 line is the largest part of the
     step forward, and the gradient's time splits into the forward pass, its recompute and its
-    transpose, all charged to the step's lines (under 30 % elsewhere)."""
+    transpose, all charged to the step's lines (under 30 % elsewhere), the reverse pass (recompute
+    and transpose) costing more than the forward pass. The shares are timings: the forward pass's
+    was 9-13 % on a 2-core machine and 5.0 % on a faster CI machine, so only its presence (> 1 %)
+    is asserted, not a share."""
     from qjax import tune
 
     out = tune.profile_grad(n=256, horizon=0.05, log=lambda *_: None)
@@ -223,6 +226,7 @@ def test_the_gradients_profile_finds_the_plant_and_the_reverse_passes_work():
     assert "plant.rk4_step(" in max(fwd, key=lambda k: fwd[k]["forward"])
     grad = out["value_and_grad"]["parts"]
     total = {d: sum(v[d] for v in step_lines(grad).values()) for d in ("forward", "recompute", "transpose")}
-    assert all(share > 0.05 for share in total.values()), total
+    assert all(share > 0.01 for share in total.values()), total
+    assert total["recompute"] + total["transpose"] > total["forward"], total
     elsewhere = sum(sum(v.values()) for k, v in grad.items() if k.startswith("elsewhere"))
     assert elsewhere < 0.3, {k: v for k, v in grad.items() if k.startswith("elsewhere")}
