@@ -73,12 +73,14 @@ magnitude = { dist = "uniform", low = 0.0, high = 400.0 }
 
 
 def test_worst_reports_a_diverged_rollout_first(tmp_path):
-    """qjax worst reported a finite worst error on draws that diverged, and never said so."""
+    """qjax worst reported a finite worst error on draws that diverged, and never said so; and,
+    stopped in its Monte-Carlo phase, it said its gradient's cost was "measured" (none was)."""
     sw = _diverging(tmp_path)
     table = sweep.run(sw, quiet=True).table
     assert (table.status == "diverged").any()
     r = worst.search(sw, "final_position_error", budget=64, log=lambda *_: None)
     assert r["value"] == np.inf and r["diverged"]["status"] == "diverged"
+    assert r["iterations"] == 0 and r["gradient_cost_rollouts"] is None and r["gradient_cost_from"] is None
     d = r["diverged"]
     assert table.status.iloc[d["sample"]] == "diverged" and d["count"] == int((table.status == "diverged").sum())
     assert "qjax run" in r["replay"] and f"sim.noise_sample={d['sample']}" in r["replay"]

@@ -247,7 +247,8 @@ def search(sw: sampling.Sweep, metric: str = "final_position_error", budget: int
     diverged = divergence(sw, controller, sel, values, status_mc, "monte-carlo phase")
     if diverged is not None:  # the worst case there is: report it, no ascent needed
         log(f"worst: {diverged['count']} of {n_mc} Monte-Carlo draws diverged inside the supports (first: sample {diverged['sample']})")
-        return {**base, **_diverged_result(diverged, n_mc, 0, None, [{"used": n_mc, "best": math.inf}], same_budget())}
+        return {**base, **_diverged_result(diverged, n_mc, 0, None, [{"used": n_mc, "best": math.inf}], same_budget()),
+                "gradient_cost_from": None}  # no gradient was timed or used
     # 2. the gradient's cost relative to a forward pass, measured on the starts' batch
     batch, scales = jax.tree.map(jnp.asarray, host), {p: jnp.asarray(s.scale) for p, s in sup.items()}
 
