@@ -524,6 +524,9 @@ def test_worst_stress_and_tune_refusals_leave_no_folder(tmp_path, capsys):
     path = str(sweep_file(tmp_path, "n = 2\nhorizon = 0.2\nkeep_traces = 0\n[axes.\"wind.gust.peak\"]\ndist = \"grid\"\nvalues = [0.0, 4.0]\n"))
     assert "no continuous axis to search" in one_line_exit_2(capsys, ["worst", path, "--out", str(tmp_path / "w")])
     assert "--axis" in one_line_exit_2(capsys, ["stress", path, "--axis", "vehicle.mass", "--out", str(tmp_path / "s")])
+    for key, value, allowed in (("--levels", "1", "[2, 1000]"), ("--n", "100000", "[1, 65536]"), ("--rounds", "-1", "[0, 20]")):
+        err = one_line_exit_2(capsys, ["stress", path, "--axis", "wind.gust.peak", "--range", "0", "8", key, value, "--out", str(tmp_path / "s")])
+        assert err.endswith(f"{key}: must be a whole number in {allowed}, got {value}"), err  # it named all three
     assert not (tmp_path / "w").exists() and not (tmp_path / "s").exists()
 
 

@@ -33,6 +33,8 @@ from qjax.study import batch as batching
 from qjax.study import constraints, sampling, stats
 from qjax.study import sweep as sweep_mod
 
+MAX_LEVELS, MAX_N, MAX_ROUNDS = 1000, 65536, 20  # levels of round 0, draws per level (one batch), refinement rounds
+
 
 def level_values(sw: sampling.Sweep, path: str, values: np.ndarray, level: float) -> np.ndarray:
     """Draws of ``path`` moved to ``level`` (see the module doc)."""
@@ -188,8 +190,9 @@ def stress(sw: sampling.Sweep, axis: str, low: float | None = None, high: float 
     path = sampling.canonical(axis)
     if path not in sw.axes:
         raise ConfigError(f"--axis: {axis!r} is not an axis of this sweep; allowed: {', '.join(sw.axes)}")
-    if levels < 2 or n < 1 or rounds < 0:
-        raise ConfigError(f"--levels must be >= 2, --n >= 1 and --rounds >= 0 (got {levels}, {n}, {rounds})")
+    for key, value, low, high in (("--levels", levels, 2, MAX_LEVELS), ("--n", n, 1, MAX_N), ("--rounds", rounds, 0, MAX_ROUNDS)):
+        if not isinstance(value, int) or not low <= value <= high:  # a level's draws run as one batch: n bounds its memory
+            raise ConfigError(f"{key}: must be a whole number in [{low}, {high}], got {value}")
     for q in thresholds:
         if not 0 < q < 1:
             raise ConfigError(f"--threshold: must be in (0, 1), got {q}")
