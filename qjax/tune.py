@@ -57,6 +57,7 @@ def tunable(controller: str) -> tuple[str, ...]:
 
 GAINS = tunable("adaptive")  # the Table II gains
 Count = Annotated[int, Field(strict=True, gt=0)]
+Rows = Annotated[int, Field(strict=True, gt=0, le=65536)]  # a batch run (and differentiated) at once: its size bounds the memory
 
 
 class LossSpec(BaseModel):
@@ -93,8 +94,8 @@ class TuneSpec(BaseModel):
     controller: config.ControllerName = "adaptive"
     gains: Annotated[tuple[str, ...], Field(min_length=1)] | None = None  # default: the controller's tunable gains (tunable())
     horizon: Positive = 10.0  # s, training horizon
-    n_train: Count = 64
-    n_val: Count = 128
+    n_train: Rows = 64
+    n_val: Rows = 128
     seed_train: Annotated[int, Field(strict=True, ge=0)] = 100
     seed_val: Annotated[int, Field(strict=True, ge=0)] = 200
     steps: Count = 60

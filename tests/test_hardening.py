@@ -313,6 +313,9 @@ def test_cli_numbers_out_of_range(done, tmp_path, capsys):
     tune = tmp_path / "t.toml"
     tune.write_text(f'sweep = "{os.path.abspath("sweeps/wind_com.toml")}"\ngains = []\n')
     assert "gains" in one_line_exit_2(capsys, ["tune", str(tune), "--out", str(tmp_path / "tune")])
+    for key in ("n_train", "n_val"):  # each is one batch, run and differentiated at once: unbounded, a large one would exhaust memory
+        tune.write_text(f'sweep = "{os.path.abspath("sweeps/wind_com.toml")}"\n{key} = 1000000\n')
+        assert f"{key}: Input should be less than or equal to 65536" in one_line_exit_2(capsys, ["tune", str(tune), "--out", str(tmp_path / "tune")])
     assert not (tmp_path / "tune").exists()
 
 
