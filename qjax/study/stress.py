@@ -185,17 +185,21 @@ def _converged(sw, res, cfg) -> np.ndarray:
     return sweep_mod.converged_mask(sw.spec.criterion, names, s, cfg.settle_tol)
 
 
-def stress(sw: sampling.Sweep, axis: str, low: float | None = None, high: float | None = None, levels: int = 8, n: int = 32,
-           rounds: int = 2, thresholds=(0.5, 0.95), log=print) -> dict:  # fmt: skip
-    path = sampling.canonical(axis)
-    if path not in sw.axes:
-        raise ConfigError(f"--axis: {axis!r} is not an axis of this sweep; allowed: {', '.join(sw.axes)}")
+def check_args(levels: int, n: int, rounds: int, thresholds) -> None:
     for key, value, low, high in (("--levels", levels, 2, MAX_LEVELS), ("--n", n, 1, MAX_N), ("--rounds", rounds, 0, MAX_ROUNDS)):
         if not isinstance(value, int) or not low <= value <= high:  # a level's draws run as one batch: n bounds its memory
             raise ConfigError(f"{key}: must be a whole number in [{low}, {high}], got {value}")
     for q in thresholds:
         if not 0 < q < 1:
             raise ConfigError(f"--threshold: must be in (0, 1), got {q}")
+
+
+def stress(sw: sampling.Sweep, axis: str, low: float | None = None, high: float | None = None, levels: int = 8, n: int = 32,
+           rounds: int = 2, thresholds=(0.5, 0.95), log=print) -> dict:  # fmt: skip
+    path = sampling.canonical(axis)
+    if path not in sw.axes:
+        raise ConfigError(f"--axis: {axis!r} is not an axis of this sweep; allowed: {', '.join(sw.axes)}")
+    check_args(levels, n, rounds, thresholds)
     lo, hi = default_range(sw, path) if low is None or high is None else (low, high)
     if path in sw.grid_axes:  # the level replaces the grid's values: draw the rest of the sweep without this grid axis
         dist, shape = sw.axes[path]
