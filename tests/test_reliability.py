@@ -172,6 +172,21 @@ def test_bad_reliability_input_is_one_line_and_leaves_nothing(tmp_path, capsys, 
     assert not out.exists()
 
 
+def test_a_limit_state_pads_its_calls_to_few_sizes_and_little():
+    """Each estimator's batch was padded to its own next power of two, up to 4096: a cold run
+    compiled a program per size, and 3000 Monte-Carlo rows ran 1096 padding rows. Now every
+    size is a power of two from 8 to 512, or 4096, and above 512 rows less than 512 are padding."""
+    from qjax.study import reliability as rel
+
+    allowed = {8 << i for i in range(7)} | {rel.CHUNK}
+    for n in range(1, 3 * rel.CHUNK + 2, 7):
+        calls = rel._calls(n)
+        assert sum(rows for rows, _ in calls) == n and all(0 < rows <= m and m in allowed for rows, m in calls), n
+        pad = sum(m for _, m in calls) - n
+        assert pad < (rel.SPLIT if n > rel.SPLIT else max(8, n)), (n, calls)
+    assert rel._calls(3000) == [(512, 512)] * 5 + [(440, 512)] and rel._calls(4000) == [(4000, 4096)]
+
+
 def test_a_discrete_axis_is_refused_naming_it(tmp_path):
     with pytest.raises(ConfigError, match=r"axes.mass: a choice axis has no density to map to standard normals.*make it fixed"):
         standard.Transform({"mass": (s.Choice(dist="choice", values=[1.0, 2.0]), ())}, {"mass": 1.0}, "s.toml")

@@ -37,6 +37,7 @@ from qjax.study import objectives, rare, sampling, standard, worst
 
 METHODS = ("form", "sorm", "is", "subset", "nais", "mc")
 CHUNK = 4096  # rollouts per call at most
+SPLIT = 512  # rows per call of a batch between SPLIT and CHUNK (see _calls)
 BAD = tuple(STATUS_NAMES.index(s) for s in BAD_STATUSES)
 MAX_BUDGET = 10_000_000
 
@@ -96,8 +97,17 @@ def _g(pb: Problem, summary: dict):
     return jnp.where(jnp.isin(summary["status"], jnp.asarray(BAD)), -jnp.inf, g)
 
 
-def _size(n: int) -> int:
-    return min(CHUNK, max(8, 1 << (int(n) - 1).bit_length()))
+def _calls(n: int) -> list[tuple[int, int]]:
+    """``n`` rows as calls of ``(rows, padded size)``: full CHUNKs, then the rest padded to a
+    power of two (at least 8) up to SPLIT rows, and above that in calls of SPLIT rows where that
+    pads less than one more CHUNK. So the sizes compiled are powers of two from 8 to SPLIT, and
+    CHUNK: 1024 or 3000 rows, which compiled programs of 1024 and 4096 rows (the latter running
+    1096 padding rows), now run as two and six calls of 512."""
+    calls, rest = [(CHUNK, CHUNK)] * (n // CHUNK), n % CHUNK
+    if rest > SPLIT and -(-rest // SPLIT) * SPLIT < CHUNK:
+        k, r = divmod(rest, SPLIT)
+        return calls + [(SPLIT, SPLIT)] * k + ([(r, SPLIT)] if r else [])
+    return calls + ([(rest, CHUNK if rest > SPLIT else max(8, 1 << (rest - 1).bit_length()))] if rest else [])
 
 
 def limit_state(pb: Problem) -> rare.LimitState:
@@ -115,14 +125,12 @@ def limit_state(pb: Problem) -> rare.LimitState:
         return _g(pb, summarize(res, pb.cfg))
 
     def value_fn(u):
-        out = []
-        for s in range(0, len(u), CHUNK):
-            part = u[s : s + CHUNK]
-            m = _size(len(part))
+        out, s = [], 0
+        for rows, m in _calls(len(u)):
+            part, s = u[s : s + rows], s + rows
             if m not in fwd:  # one program per padded size (setdefault would build a new jit each call)
                 fwd[m] = xla.jit(run)
-            fn = fwd[m]
-            out.append(np.asarray(fn(*batch(pb.transform.forward(part)[0], m)), float)[: len(part)])
+            out.append(np.asarray(fwd[m](*batch(pb.transform.forward(part)[0], m)), float)[:rows])
         return np.concatenate(out) if out else np.zeros(0)
 
     def objective(x, b):
@@ -130,10 +138,12 @@ def limit_state(pb: Problem) -> rare.LimitState:
         return jnp.sum(jnp.where(jnp.isfinite(g), g, 0.0)), g
 
     def grad_fn(u):
-        m = _size(len(u))
-        if len(u) > m:
-            parts = [grad_fn(u[s : s + CHUNK]) for s in range(0, len(u), CHUNK)]
+        calls = _calls(len(u))
+        if len(calls) > 1:
+            ends = np.cumsum([rows for rows, _ in calls])
+            parts = [grad_fn(u[e - rows : e]) for (rows, _), e in zip(calls, ends)]
             return np.concatenate([p[0] for p in parts]), np.concatenate([p[1] for p in parts])
+        m = calls[0][1]
         xs, jacs = pb.transform.forward(u)
         if m not in grad:  # a new value_and_grad per call would miss jit's cache and compile again
             grad[m] = xla.jit(jax.value_and_grad(objective, has_aux=True))
