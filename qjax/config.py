@@ -671,9 +671,25 @@ def _resolve_named(raw: dict, source: str) -> None:
 def validate(raw: dict, source: str = "config") -> RunSpec:
     _resolve_named(raw, source)
     try:
-        return run_model().model_validate(raw)
+        spec = run_model().model_validate(raw)
     except ValidationError as e:
         raise ConfigError(format_validation_error(e, source)) from None
+    check_range(spec.model_dump(), spec.sim.dtype, source)
+    return spec
+
+
+def check_range(tree, dtype: str, source: str, key: str = "") -> None:
+    """Refuse a finite number that ``dtype`` cannot hold (in float32, 1e39 would be simulated
+    as inf): a value that is accepted must be the value simulated, up to its rounding."""
+    top = float(np.finfo(dtype).max)
+    if isinstance(tree, dict):
+        for k, v in tree.items():
+            check_range(v, dtype, source, f"{key}.{k}" if key else str(k))
+    elif isinstance(tree, (list, tuple)):
+        for v in tree:
+            check_range(v, dtype, source, key)
+    elif isinstance(tree, float) and math.isfinite(tree) and abs(tree) > top:
+        raise ConfigError(f"{source}: {key}: {tree:g} is beyond {dtype}'s range (|x| <= {top:.4g}); use sim.dtype = \"float64\"")
 
 
 def merge(raw: dict, other: dict) -> dict:

@@ -15,7 +15,7 @@ import numpy as np
 import pandas as pd
 import pytest
 
-from qjax import xla
+from qjax import config, xla
 from qjax.cli import main
 from qjax.config import ConfigError
 from qjax.study import report, sampling, stats, storage, sweep
@@ -307,6 +307,11 @@ def test_corrupt_folders_are_one_line_for_report_replay_and_resume(done, tmp_pat
 
 
 def test_cli_numbers_out_of_range(done, tmp_path, capsys):
+    # accepted, 1e39 was simulated in float32 as inf (status non_finite); float64 holds it
+    err = one_line_exit_2(capsys, ["run", "configs/paper.toml", "--set", "wind.force=[1e39, 0.0, 0.0]", "--out", str(tmp_path / "r")])
+    assert err.endswith('configs/paper.toml: wind.force: 1e+39 is beyond float32\'s range (|x| <= 3.403e+38); use sim.dtype = "float64"')
+    assert not (tmp_path / "r").exists()
+    config.load("configs/paper.toml", ["sim.dtype='float64'", "wind.force=[1e39, 0.0, 0.0]"])
     assert "--worst: must be >= 0" in one_line_exit_2(capsys, ["report", str(done[1]), "--worst", "-5"])
     assert "--half-width: must be in [1e-6, 0.5]" in one_line_exit_2(capsys, ["plan", "--half-width", "1e-300"])
     assert "--half-width" in one_line_exit_2(capsys, ["plan", "--half-width", "nan"])
