@@ -416,6 +416,10 @@ class RunSpec(_Section):
                 stl.windows(r.tree(), self.sim.dt, n)
             except ValueError as e:  # a FormulaError, from parsing or from the windows
                 raise ValueError(f"requirement.{r.name}.formula: {str(e).removeprefix('formula: ')}") from None
+            top = float(np.finfo(self.sim.dtype).max)
+            for _, signal, op, value in stl.atoms_of(r.tree()):  # in float32, 1e39 was compared as inf
+                if abs(value) > top:
+                    raise ValueError(f"requirement.{r.name}.formula: {signal} {op} {value:g}: beyond {self.sim.dtype}'s range (|x| <= {top:.4g})")
         return self
 
     def requirements(self) -> tuple:

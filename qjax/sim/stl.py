@@ -38,6 +38,7 @@ thousands of samples would swamp the margin.) It serves gradients, the exact one
 
 from __future__ import annotations
 
+import math
 import re
 from typing import Any, NamedTuple
 
@@ -46,6 +47,7 @@ import jax.numpy as jnp
 
 _TOKEN = re.compile(r"\s*(?:(?P<num>[-+]?(?:\d+\.?\d*|\.\d+)(?:[eE][-+]?\d+)?)|(?P<op><=|>=|->|[<>!&|()\[\],])|(?P<name>[A-Za-z_][A-Za-z0-9_]*))")
 COMPARE = ("<", "<=", ">", ">=")
+MAX_DEPTH = 64  # operators and parentheses nested in one another
 
 
 class FormulaError(ValueError):
@@ -74,7 +76,7 @@ def _tokens(text: str) -> list[tuple[str, str, int]]:
 
 class _Parser:
     def __init__(self, text: str, signals):
-        self.toks, self.i, self.signals = _tokens(text), 0, signals
+        self.toks, self.i, self.signals, self.depth = _tokens(text), 0, signals, 0
 
     def peek(self):
         return self.toks[self.i]
@@ -112,23 +114,34 @@ class _Parser:
         left = self.unary()
         if self.peek() == ("name", "U", self.peek()[2]):
             col = self.take("U")[2]
-            a, b = self.interval(col)
-            return ("U", a, b, left, self.unary(), col)
+            a_b = self.interval(col)
+            if a_b is None:  # the grammar's U always has one (it unpacked None: a TypeError's traceback)
+                raise FormulaError(self.peek()[2], "U needs an interval: f U[a,b] g")
+            return ("U", *a_b, left, self.unary(), col)
         return left
 
     def interval(self, col):
         if self.peek()[1] != "[":
             return None
         self.take("[")
-        a = float(self.take(kind="num")[1])
+        a = self.number()
         self.take(",")
-        b = float(self.take(kind="num")[1])
+        b = self.number()
         self.take("]")
         if not 0 <= a <= b:
             raise FormulaError(col, f"interval [{a:g}, {b:g}]: needs 0 <= a <= b")
         return a, b
 
     def unary(self):
+        self.depth += 1  # each operator or parenthesis nests one level (deep nesting overflowed Python's stack)
+        try:
+            if self.depth > MAX_DEPTH:
+                raise FormulaError(self.peek()[2], f"nested deeper than {MAX_DEPTH} operators and parentheses")
+            return self._unary()
+        finally:
+            self.depth -= 1
+
+    def _unary(self):
         kind, value, col = self.peek()
         if value == "!":
             self.take("!")
@@ -152,8 +165,13 @@ class _Parser:
         if op[1] not in COMPARE:
             raise FormulaError(op[2], f"expected a comparison ({' '.join(COMPARE)}) after {name}")
         self.take()
-        value = float(self.take(kind="num")[1])
-        return ("atom", name, op[1], value)
+        return ("atom", name, op[1], self.number())
+
+    def number(self) -> float:
+        _, text, col = self.take(kind="num")
+        if not math.isfinite(value := float(text)):  # 1e400: accepted, it was simulated as inf
+            raise FormulaError(col, f"{text} is not a finite number")
+        return value
 
 
 def parse(text: str, signals) -> tuple:
@@ -164,11 +182,16 @@ def parse(text: str, signals) -> tuple:
     return tree
 
 
-def signals_of(node) -> set[str]:
+def atoms_of(node) -> list[tuple]:
+    """The formula's atoms ``("atom", signal, comparison, threshold)``, left to right."""
     if node[0] == "atom":
-        return {node[1]}
+        return [node]
     children = {"not": node[1:2], "and": node[1:3], "or": node[1:3], "G": node[3:4], "F": node[3:4], "U": node[3:5]}[node[0]]
-    return set().union(*(signals_of(c) for c in children))
+    return [a for c in children for a in atoms_of(c)]
+
+
+def signals_of(node) -> set[str]:
+    return {a[1] for a in atoms_of(node)}
 
 
 # ----------------------------------------------------------------------------- the monitor
@@ -362,6 +385,8 @@ Stream = _State | _Neg | _Delay | _Bool | _Win | _Until
 
 
 def _steps(x: float, dt: float, col: int) -> int:
+    if x / dt > 2**53:  # 1e308 s: past any horizon (round() of an infinite quotient raised OverflowError)
+        raise FormulaError(col, f"{x:g} s reaches past the horizon")
     k = round(x / dt)
     if abs(k * dt - x) > 1e-9 * max(1.0, abs(x)):
         raise FormulaError(col, f"{x:g} s is not a whole number of control periods ({dt:g} s)")
