@@ -459,7 +459,8 @@ def run(path: str | Path, out_dir: str | Path, log=print) -> dict:
     spec = load(path)
     with storage.nothing_left_on_refusal(out_dir):
         out = storage.check_writable(out_dir)
-        pb = problem(spec)
+        pb = problem(spec)  # draws only: the numbers are checked against the sweep's dtype before anything compiles
+        config.check_range(spec.model_dump(exclude={"sweep", "gains"}), pb.sweep.run.sim.dtype, str(path))
         result = optimize(pb, log=log)
     write_gains_toml(result["gains_after"], out / "tuned_gains.toml", family_of(spec.controller))
     loss_curve(result, out / "loss_curve.png")
