@@ -397,7 +397,10 @@ def _reliability(args) -> int:
     print(f"failure: {r['failure']} ({r['controller']})")
     for key, e in r["estimates"].items():
         ci = f"[{e['ci'][0]:.3g}, {e['ci'][1]:.3g}]" if e.get("ci") else "no CI"
-        print(f"{rare.METHOD_NAMES[key]:>30}: P = {e['p']:.4g} {ci}, {e['rollouts']:.0f} rollouts, {e['wall_s']:.1f} s")
+        p = e["note"] if e.get("note") else f"P = {e['p']:.4g} {ci}"
+        print(f"{rare.METHOD_NAMES[key]:>30}: {p}, {e['rollouts']:.0f} rollouts, {e['wall_s']:.1f} s")
+    for key, why in r.get("skipped", {}).items():
+        print(f"{rare.METHOD_NAMES[key]:>30}: not run, {why}")
     for d in r["estimates"].get("form", {}).get("design_points", []):
         print(f"design point beta = {d['beta']:.4f}: replay: {d['replay']}")
     print(f"wrote {out / 'reliability.json'} and {page}")

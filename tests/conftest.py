@@ -72,6 +72,7 @@ SLOW = {
     "test_worst_compares_a_requirement_with_monte_carlo_on_the_same_sign",
     # 2026-12-21: two searches (22 s)
     "test_worst_with_its_gradient_cost_given_repeats_exactly",
+    "test_a_failure_that_is_no_rare_event_says_why_sorm_and_is_did_not_run",  # a CLI run with its compiles (about 20 s)
 }  # fmt: skip
 
 

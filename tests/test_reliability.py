@@ -224,6 +224,27 @@ def test_the_offset_probability_equals_its_closed_form_from_the_cli(tmp_path):
     assert math.isclose(est["form"]["design_points"][0]["importance"]["wind.force[0]"], 1.0, rel_tol=1e-6)
 
 
+def test_a_failure_that_is_no_rare_event_says_why_sorm_and_is_did_not_run(tmp_path, capsys):
+    """Regression: when the median draw fails, FORM has no design point; it printed "P = nan",
+    and the requested SORM and importance sampling were left out of the output without a word."""
+    import pathlib
+
+    base = pathlib.Path("configs/paper.toml").resolve()
+    sweep = tmp_path / "s.toml"
+    sweep.write_text(f'base = "{base}"\nn = 16\nhorizon = 0.5\ncontrollers = ["non_adaptive"]\n[[requirement]]\nname = "near"\n'
+                     'formula = "G[0.2,0.4](pos_err < 5)"\n[axes."wind.force"]\ndist = "horizontal"\n'
+                     'magnitude = { dist = "uniform", low = 0.0, high = 400.0 }\n')  # fmt: skip
+    out = tmp_path / "rel"
+    assert cli.main(["reliability", str(sweep), "--requirement", "near", "--method", "form,sorm,is", "--out", str(out)]) == 0
+    printed = capsys.readouterr().out
+    r = json.loads((out / "reliability.json").read_text())
+    assert list(r["estimates"]) == ["form"] and r["estimates"]["form"]["design_points"] == []
+    assert "the origin (every coordinate at its median) fails already" in r["estimates"]["form"]["note"]
+    assert set(r["skipped"]) == {"sorm", "is"} and "P = nan" not in printed
+    assert printed.count("not run, it starts from a design point, and FORM found none") == 2
+    assert (out / "reliability.html").read_text().count("not run: it starts from a design point") == 2
+
+
 def test_a_result_without_design_points_gets_its_figure_and_page(tmp_path):
     """Regression: with Monte-Carlo alone (no FORM, so no design point) the figure raised a
     TypeError after every rollout had run, and nothing was written."""

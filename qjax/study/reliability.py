@@ -217,6 +217,15 @@ def design_point_record(pb: Problem, point: dict) -> dict:
     return {**point, "params": values, "importance": importance, "replay": worst.replay_command(pb.sw, pb.controller, values, pb.noise_sample)}
 
 
+def _no_design_point(ls: rare.LimitState, starts: int) -> str:
+    """Why FORM has no design point, with the one rollout at the origin that tells the common case
+    (SORM and importance sampling, which start from one, were left out without a word)."""
+    why = f"FORM found no converged design point from {starts} starts"
+    if ls.value(np.zeros((1, ls.dim)))[0] <= 0:
+        why += "; the origin (every coordinate at its median) fails already: beta <= 0, no rare event, and Monte-Carlo answers it"
+    return why
+
+
 def estimate(pb: Problem, methods=METHODS, target_cov: float = 0.1, budget: int = 100_000, seed: int = 0, starts: int = 4,
              level_size: int = 1000, kernel: str = "mma", log=print) -> tuple[dict, tuple]:  # fmt: skip
     """Every requested estimator on one limit state; the FORM design points first where needed."""
@@ -237,7 +246,10 @@ def estimate(pb: Problem, methods=METHODS, target_cov: float = 0.1, budget: int 
         fr["gradient_cost_rollouts"] = ls.grad_cost
         out["estimates"]["form"] = fr
         if not fr["design_points"]:
-            log("reliability: FORM found no converged design point")
+            fr["note"] = _no_design_point(ls, starts)
+            fr["rollouts"] = ls.spent - spent0
+            out["skipped"] = {m: "it starts from a design point, and FORM found none" for m in ("sorm", "is") if m in methods}
+            log(f"reliability: {fr['note']}")
     if "sorm" in methods and out["estimates"]["form"]["design_points"]:
         log("reliability: SORM (Hessians by central differences of the gradient)")
         out["estimates"]["sorm"] = rare.sorm_all(ls, out["estimates"]["form"])
