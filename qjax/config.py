@@ -58,7 +58,8 @@ def _known_controller(name: str) -> str:
     try:
         controllers.registry().lookup(name)
     except ConfigError as e:
-        raise ValueError(str(e).removeprefix("controllers: ").replace("; allowed: ", " (allowed ", 1) + ")") from None
+        msg = str(e).removeprefix("controllers: ")
+        raise ValueError(msg.replace("; allowed: ", " (allowed ", 1) + ")" if "; allowed: " in msg else msg) from None  # ")" closes "(allowed"
     return name
 
 

@@ -42,7 +42,7 @@ def _sweep(tmp_path, names, body="", n=6, horizon=3.0):
     return path
 
 
-def test_the_gains_table_is_validated_from_the_laws_own_schema(l1, tmp_path):
+def test_the_gains_table_is_validated_from_the_laws_own_schema(l1, tmp_path, monkeypatch):
     spec = config.validate({"sim": {"controllers": [REF]}, "l1": {"a_v": 2.5}})
     assert spec.l1.a_v == 2.5 and float(config.to_params(spec, REF).controller.plugins.l1.a_v) == 2.5
     for table, why in (({"a_v": -1.0}, "l1.a_v: Input should be greater than 0"), ({"a_x": 1.0}, "l1.a_x: not a gain of this controller; allowed: a_v"),
@@ -53,6 +53,12 @@ def test_the_gains_table_is_validated_from_the_laws_own_schema(l1, tmp_path):
         config.validate({"sim": {"controllers": ["nope"]}})
     with pytest.raises(ConfigError, match=r"cannot be imported \(ModuleNotFoundError"):
         config.validate({"sim": {"controllers": ["no_such_pkg:LAW"]}})
+    (tmp_path / "broken_law.py").write_text("raise TypeError('a bug at import')\n")  # was a traceback, exit 1
+    monkeypatch.syspath_prepend(str(tmp_path))
+    with pytest.raises(ConfigError, match=r"^c.toml: sim.controllers: 'broken_law:LAW' cannot be imported \(TypeError: a bug at import\)$"):
+        config.validate({"sim": {"controllers": ["broken_law:LAW"]}}, "c.toml")
+    with pytest.raises(ConfigError, match=r"^c.toml: sim.controllers.0: 'os:path' is a module, not a qjax.LawSpec$"):  # no stray ")"
+        config.validate({"sim": {"controllers": ["os:path"]}}, "c.toml")
     assert [g["name"] for g in l1.tables["l1"].describe()] == ["a_v", "a_w", "cutoff_thrust", "cutoff_moment"]
     assert l1.tables["l1"].describe()[0]["unit"] == "1/s" and l1.tables["l1"].describe()[0]["bounds"] == {"gt": 0}
 

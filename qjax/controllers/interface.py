@@ -174,7 +174,7 @@ class Registry:
         module, _, attr = ref.partition(":")
         try:
             obj = getattr(importlib.import_module(module), attr)
-        except (ImportError, AttributeError, ValueError) as e:
+        except Exception as e:  # the module's own code may raise anything: it names itself, it does not take qjax down
             raise ConfigError(f"controllers: {ref!r} cannot be imported ({type(e).__name__}: {e})") from None
         if not isinstance(obj, LawSpec):
             raise ConfigError(f"controllers: {ref!r} is a {type(obj).__name__}, not a qjax.LawSpec")
