@@ -137,6 +137,13 @@ class VehicleSpec(_Section):
             r = np.hypot(*np.asarray(self.rotor_positions, float).T)
             if r.min() <= 0:
                 raise ValueError("rotor_positions: a rotor at O_b has no moment arm")
+        _, dirs, spin = self.geometry()
+        # the map from the rotor commands to [Z, K, M, N], each row scaled to unit size: singular, the
+        # allocation's inverse is not finite (rotor_spin = [1, 1, 1, 1] flew as non_finite)
+        rows = np.stack([np.ones(4), dirs[:, 1], -dirs[:, 0], spin])
+        if np.linalg.matrix_rank(rows / np.linalg.norm(rows, axis=1, keepdims=True), tol=1e-9) < 4:
+            raise ValueError("rotor_spin / rotor_positions: the rotors cannot command thrust and all three moments apart "
+                             "(the allocation is singular): spins must not be all equal and the rotors not on one line")
         return self
 
     def geometry(self):

@@ -280,6 +280,9 @@ def test_stress_fits_clear_data_and_tells_a_failed_fit_from_data_that_cannot_loc
     (["run", "configs/paper.toml", "--set", "vehicle.mass=1e300"], "vehicle.mass: must be at most 1e+06 kg"),
     (["run", "configs/paper.toml", "--set", "vehicle.inertia=[[1,0,0],[0,-1,0],[0,0,1]]"], "vehicle.inertia: must be positive definite"),
     (["run", "configs/paper.toml", "--horizon", "10001"], "at most 10000000 control periods (10000 s at dt = 0.001 s), got 10001000 (10001 s)"),
+    # a singular allocation flew as non_finite: all spins equal, or adjacent rotors alike (yaw moves with roll and pitch)
+    (["run", "configs/paper.toml", "--set", "vehicle.rotor_spin=[1,1,1,1]"], "vehicle: rotor_spin / rotor_positions: the rotors cannot command"),
+    (["run", "configs/paper.toml", "--set", "vehicle.rotor_spin=[1,1,-1,-1]"], "(the allocation is singular)"),
 ])  # fmt: skip
 def test_refused_in_the_right_words(capsys, argv, words):
     assert words in one_line_exit_2(capsys, argv)
