@@ -120,7 +120,8 @@ class VehicleSpec(_Section):
             data = {**vehicles.PRESETS[data["preset"]], **data}
         if data.get("layout") == "custom" and data.get("rotor_positions") is not None:
             if "arm_length" in given:
-                raise ValueError("arm_length: a custom layout's arm length is its farthest rotor's distance (from rotor_positions); remove it")
+                which = f"preset {data['preset']!r} is a custom layout, whose" if "layout" not in given else "a custom layout's"
+                raise ValueError(f"arm_length: {which} arm length is its farthest rotor's distance (from rotor_positions); remove it")
             try:
                 pos = np.asarray(data["rotor_positions"], float)
                 data = {**data, "arm_length": float(np.max(np.hypot(pos[:, 0], pos[:, 1])))}

@@ -283,6 +283,7 @@ def test_stress_fits_clear_data_and_tells_a_failed_fit_from_data_that_cannot_loc
     # a singular allocation flew as non_finite: all spins equal, or adjacent rotors alike (yaw moves with roll and pitch)
     (["run", "configs/paper.toml", "--set", "vehicle.rotor_spin=[1,1,1,1]"], "vehicle: rotor_spin / rotor_positions: the rotors cannot command"),
     (["run", "configs/paper.toml", "--set", "vehicle.rotor_spin=[1,1,-1,-1]"], "(the allocation is singular)"),
+    (["run", "configs/paper.toml", "--set", "vehicle.preset='crazyflie'"], "vehicle.arm_length: preset 'crazyflie' is a custom layout, whose arm"),
 ])  # fmt: skip
 def test_refused_in_the_right_words(capsys, argv, words):
     assert words in one_line_exit_2(capsys, argv)
