@@ -24,6 +24,7 @@ from qjax import controllers, vehicles
 from qjax.errors import ConfigError, PrecisionError  # noqa: F401  (re-exported: qjax.config.ConfigError)
 from qjax.rollout import SimConfig, n_steps_for
 from qjax.schema import (  # noqa: F401  (re-exported: the value types of config tables)
+    Degrees,
     Finite,
     NonNegative,
     NonNegVec3,
@@ -329,10 +330,10 @@ class ReferenceSpec(_Section):
 
     kind: Literal["step", "min_jerk", "circle", "helix", "figure8", "lissajous", "waypoints"] = "step"
     position: Vec3 = (1.0, 1.0, 1.0)  # m
-    yaw_deg: Finite = 20.0
+    yaw_deg: Degrees = 20.0
     yaw_mode: Literal["constant", "tangent"] = "constant"
     start_position: Vec3 = (0.0, 0.0, 0.0)  # m, for min_jerk
-    start_yaw_deg: Finite = 0.0
+    start_yaw_deg: Degrees = 0.0
     duration: Positive = 5.0  # s, for min_jerk
     centre: Vec3 = (0.0, 0.0, 1.0)  # m, circle / helix / figure8
     radius: Positive = 1.0  # m
@@ -345,7 +346,7 @@ class ReferenceSpec(_Section):
 
 class InitialSpec(_Section):
     position: Vec3 = (0.0, 0.0, 0.0)
-    euler_deg: Vec3 = (0.0, 0.0, 0.0)
+    euler_deg: tuple[Degrees, Degrees, Degrees] = (0.0, 0.0, 0.0)
     velocity: Vec3 = (0.0, 0.0, 0.0)  # inertial
     omega: Vec3 = (0.0, 0.0, 0.0)  # body
 

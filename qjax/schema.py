@@ -24,6 +24,9 @@ Finite = Annotated[float, Field(strict=True, allow_inf_nan=False)]
 Positive = Annotated[float, Field(strict=True, gt=0, allow_inf_nan=False)]
 NonNegative = Annotated[float, Field(strict=True, ge=0, allow_inf_nan=False)]
 PositiveOrInf = Annotated[float, Field(strict=True, gt=0), AfterValidator(_not_nan)]
+# an angle in degrees, within one turn either way (1e30 deg, finite, was simulated as non-finite:
+# no float holds its fraction of a turn)
+Degrees = Annotated[float, Field(strict=True, ge=-360, le=360, allow_inf_nan=False)]
 Vec2 = tuple[Finite, Finite]
 Vec3 = tuple[Finite, Finite, Finite]
 PosVec3 = tuple[Positive, Positive, Positive]

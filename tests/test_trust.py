@@ -284,6 +284,8 @@ def test_stress_fits_clear_data_and_tells_a_failed_fit_from_data_that_cannot_loc
     (["run", "configs/paper.toml", "--set", "vehicle.rotor_spin=[1,1,1,1]"], "vehicle: rotor_spin / rotor_positions: the rotors cannot command"),
     (["run", "configs/paper.toml", "--set", "vehicle.rotor_spin=[1,1,-1,-1]"], "(the allocation is singular)"),
     (["run", "configs/paper.toml", "--set", "vehicle.preset='crazyflie'"], "vehicle.arm_length: preset 'crazyflie' is a custom layout, whose arm"),
+    (["run", "configs/paper.toml", "--set", "reference.yaw_deg=1e30"], "reference.yaw_deg: Input should be less than or equal to 360"),  # ran as non_finite
+    (["run", "configs/paper.toml", "--set", "initial.euler_deg=[0.0,0.0,-400.0]"], "initial.euler_deg.2: Input should be greater than or equal to -360"),
 ])  # fmt: skip
 def test_refused_in_the_right_words(capsys, argv, words):
     assert words in one_line_exit_2(capsys, argv)
