@@ -105,7 +105,8 @@ class SweepSpec(BaseModel):
     heatmap: tuple[str, str] | None = None  # report axes (sampled paths or columns); default: first two
     on_invalid: Literal["error", "resample", "reject"] = "error"  # drawn values that break a constraint
     sampling: Literal["random", "saltelli"] = "random"  # saltelli: Sobol'-index design, n (axes + 2) draws
-    sensitivity_draws: Annotated[int, Field(strict=True, ge=0)] = 0  # > 0: gradient sensitivity on the first draws
+    # > 0: gradient sensitivity on the first draws, one batch through value_and_grad (its size bounds the memory)
+    sensitivity_draws: Annotated[int, Field(strict=True, ge=0, le=4096)] = 0
     sensitivity_metric: Literal["ise", "final_position_error", "final_window_rms", "peak_tilt"] = "ise"
     axes: dict[str, Dist] = {}
 
