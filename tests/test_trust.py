@@ -291,6 +291,19 @@ def test_refused_in_the_right_words(capsys, argv, words):
     assert words in one_line_exit_2(capsys, argv)
 
 
+def test_a_sweep_whose_every_draw_is_rejected_gets_its_report(tmp_path, capsys):
+    """on_invalid = "reject" with every draw invalid: the table was written, then the report
+    divided by zero draws (ZeroDivisionError, exit 1). It now reports 0/0 with no rate."""
+    from qjax.cli import main
+
+    body = 'on_invalid = "reject"\n' + SWEEP + '[axes."vehicle.mass"]\ndist = "uniform"\nlow = -2.0\nhigh = -1.0\n'
+    assert main(["sweep", str(sweep_file(tmp_path, body)), "--out", str(tmp_path / "o")]) == 0
+    assert "adaptive: 0/0 converged  (status: rejected 6)" in capsys.readouterr().out
+    conv = report.convergence(pd.read_parquet(tmp_path / "o" / "results.parquet"))
+    assert (conv.n == 0).all() and conv.rate.isna().all() and conv.failure_upper_rule_of_three.isna().all()
+    assert "12 rows rejected" in (tmp_path / "o" / "report.html").read_text()
+
+
 def test_num_processes_zero_names_itself(tmp_path, capsys):
     argv = ["sweep", str(sweep_file(tmp_path)), "--out", str(tmp_path / "o"), "--coordinator", "127.0.0.1:1234", "--num-processes", "0", "--process-id", "0"]
     assert "--num-processes: must be >= 1, got 0" in one_line_exit_2(capsys, argv)

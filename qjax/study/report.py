@@ -108,9 +108,9 @@ def convergence(table: pd.DataFrame) -> pd.DataFrame:
         k = int(converged(df).sum())
         lo, hi = stats.wilson(k, n)
         cp_lo, cp_hi = stats.clopper_pearson(k, n)
-        row = {"controller": ctrl, "n": n, "converged": k, "rate": k / n, "wilson_low": lo, "wilson_high": hi,
+        row = {"controller": ctrl, "n": n, "converged": k, "rate": k / n if n else math.nan, "wilson_low": lo, "wilson_high": hi,
                "clopper_pearson_low": cp_lo, "clopper_pearson_high": cp_hi, "half_width": (hi - lo) / 2,
-               "failure_upper_rule_of_three": stats.rule_of_three(n) if k == n else math.nan}  # fmt: skip
+               "failure_upper_rule_of_three": stats.rule_of_three(n) if k == n and n else math.nan}  # fmt: skip
         for status in ("ok", "not_settled", "diverged", "non_finite"):
             row[f"n_{status}"] = int((df.status == status).sum())
         row["n_rejected"] = int(len(df_all) - n)
@@ -460,6 +460,8 @@ def fig_heatmap(table, path, axes, horizon: float):
     narrow range of medians is not stretched over the whole scale), and says the cells' range."""
     ctrls = list(dict.fromkeys(table.controller))
     table = table[table.status != "rejected"]
+    if table.empty:  # every draw rejected: no cell to colour
+        return None
     fig, ax = plt.subplots(len(ctrls), 2, figsize=(11, 4 * len(ctrls)), squeeze=False)
     xa, ya = axes
     xe, _, xl = _bins(table[xa].to_numpy(float))
@@ -559,7 +561,8 @@ def fig_estimate_convergence(table, manifest, path):
     ax.set_xscale("log")
     ax.set(xlabel="draws n (log scale)", ylabel="convergence rate", ylim=(-0.02, 1.02), title="Convergence of the estimate")
     ax.grid(alpha=0.3)
-    ax.legend(fontsize=7)
+    if ax.get_legend_handles_labels()[0]:  # no draw ran (every one rejected): no line to name
+        ax.legend(fontsize=7)
     return _save(fig, path)
 
 
