@@ -272,6 +272,9 @@ def _plan(args) -> int:
         conv = report.convergence(table)
         crit = manifest.get("sweep", {}).get("criterion", "settled")
         for row in conv.itertuples():
+            if row.n == 0:  # every draw rejected: it said "--p: must be in [0, 1], got nan"
+                print(f'{row.controller}: no rate, no draw ran (every one rejected, on_invalid = "reject") -> plan with --p')
+                continue
             print(f"{row.controller}: rate {row.rate:.4g} ({crit}, n = {row.n}) -> {needed(row.rate)} draws for a 95 % half-width of {args.half_width:g}")
         return 0
     args.p = 0.5 if args.p is None else args.p

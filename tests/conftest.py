@@ -73,6 +73,7 @@ SLOW = {
     # 2026-12-21: two searches (22 s)
     "test_worst_with_its_gradient_cost_given_repeats_exactly",
     "test_a_failure_that_is_no_rare_event_says_why_sorm_and_is_did_not_run",  # a CLI run with its compiles (about 20 s)
+    "test_a_sweep_whose_every_draw_is_rejected_gets_its_report",  # sweep, plan, stress and worst from the CLI (about 12 s)
 }  # fmt: skip
 
 

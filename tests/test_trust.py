@@ -302,6 +302,19 @@ def test_a_sweep_whose_every_draw_is_rejected_gets_its_report(tmp_path, capsys):
     conv = report.convergence(pd.read_parquet(tmp_path / "o" / "results.parquet"))
     assert (conv.n == 0).all() and conv.rate.isna().all() and conv.failure_upper_rule_of_three.isna().all()
     assert "12 rows rejected" in (tmp_path / "o" / "report.html").read_text()
+    assert main(["plan", "--half-width", "0.1", "--from", str(tmp_path / "o")]) == 0  # it said "--p: must be in [0, 1], got nan"
+    assert capsys.readouterr().out.count("no rate, no draw ran") == 2
+    # stress said "converged at every level" of no draw, then its figure raised IndexError
+    assert main(["stress", str(sweep_file(tmp_path, body)), "--axis", "wind.force", "--range", "0", "1", "--levels", "2", "--n", "2",
+                 "--rounds", "0", "--out", str(tmp_path / "st")]) == 0  # fmt: skip
+    r = json.loads((tmp_path / "st" / "stress.json").read_text())
+    assert all(b["note"].startswith("no draw ran") for e in r["controllers"].values() for b in e["boundaries"].values())
+    # worst started its ascents from rejected draws and reported one (mass < 0) as the worst case
+    capsys.readouterr()
+    assert main(["worst", str(sweep_file(tmp_path, body)), "--budget", "64", "--out", str(tmp_path / "w")]) == 2
+    err = capsys.readouterr().err.strip().splitlines()  # known after the phase: its progress line, then the refusal
+    assert "all 16 draws of the Monte-Carlo phase were rejected" in err[-1] and "Traceback" not in "".join(err)
+    assert not (tmp_path / "w").exists()
 
 
 def test_num_processes_zero_names_itself(tmp_path, capsys):

@@ -112,6 +112,8 @@ def why_no_fit(x: np.ndarray, k: np.ndarray, n: np.ndarray) -> str | None:
     """Why the data cannot locate a boundary by a probit fit (None when they can): every rollout
     converged, none did, or the levels separate perfectly (all converged below a level and none
     above it: the likelihood has no maximum, the boundary lies in the gap but no fit places it)."""
+    if n.sum() == 0:  # every draw rejected: it said "converged at every level"
+        return "empty"
     if k.sum() == n.sum():
         return "all"
     if k.sum() == 0:
@@ -274,6 +276,8 @@ def stress(sw: sampling.Sweep, axis: str, low: float | None = None, high: float 
 
 
 def _no_fit_note(why: str | None, lo: float, hi: float) -> str:
+    if why == "empty":
+        return 'no draw ran: every one broke a constraint (on_invalid = "reject")'
     if why == "all":
         return f"converged at every level up to {hi:g}: the boundary lies above the range"
     if why == "none":
@@ -300,7 +304,7 @@ def figure(result: dict, path: Path) -> str:
         col, ls = color_of(c, i), linestyle_of(c, i)
         x = np.array([v["level"] for v in e["levels"]])
         rate = np.array([v["rate"] for v in e["levels"]])
-        w = np.array([v["wilson"] for v in e["levels"]])
+        w = np.array([v["wilson"] for v in e["levels"]], float).reshape(-1, 2)  # no level ran: none
         ax.errorbar(x, rate, yerr=np.clip([rate - w[:, 0], w[:, 1] - rate], 0, None), fmt="o", ms=4, capsize=2, color=col,
                     label=f"{c}: rate per level (95 % Wilson)")  # fmt: skip
         if "probit" in e:

@@ -176,6 +176,9 @@ def _phase(sw, run, n: int, keep: int = 0, start: int = 0, chunk: int | None = N
     sur = np.concatenate(sur)
     sur[np.isin(status, BAD)] = np.inf  # a diverged draw is the worst there is
     order = np.argsort(-np.nan_to_num(sur, nan=-np.inf), kind="stable")[:keep]
+    order = order[status[order] != -1]  # a rejected draw (on_invalid = "reject") starts no ascent: it is outside the domain
+    if order.size == 0:
+        return true, status, (order, {}, None)
     values, host, _ = batching.draw_batch_at(sw, order)
     return true, status, (order, values, host)
 
@@ -241,6 +244,10 @@ def search(sw: sampling.Sweep, metric: str = "final_position_error", budget: int
     log(f"worst: Monte-Carlo phase, {n_mc} draws (compiling the forward rollout first)")
     fwd = xla.jit(forward)
     true_mc, status_mc, (sel, values, host) = _phase(sw, fwd, n_mc, keep=starts)
+    if sel.size == 0:  # they started ascents outside the domain, and one was reported as the worst case
+        raise ConfigError(f"{sw.source}: all {n_mc} draws of the Monte-Carlo phase were rejected (on_invalid = \"reject\"): "
+                          "no valid point to start an ascent from; widen the supports or fix the constraint")
+    starts = int(sel.size)
     same_budget = lambda: monte_carlo(sw, cfg, metric, budget, seen=(fwd, true_mc, status_mc))  # noqa: E731  (its first n_mc draws are the phase's)
     base = {"metric": metric, "column": column, "controller": controller, "budget": budget, "monte_carlo_phase": n_mc, "starts": starts,
             "sigmas": sigmas, "gradient_cost_from": "measured" if gradient_cost is None else "given"}  # fmt: skip
