@@ -291,6 +291,17 @@ def test_refused_in_the_right_words(capsys, argv, words):
     assert words in one_line_exit_2(capsys, argv)
 
 
+def test_worsts_search_box_keeps_to_the_values_a_config_accepts(tmp_path):
+    """With on_invalid = "resample" a normal mass may reach below 0 at 3 sigma; the ascent,
+    projected on that box, could step there and report a mass no config accepts as the worst case."""
+    body = 'on_invalid = "resample"\n' + SWEEP + '[axes."vehicle.mass"]\ndist = "normal"\nmean = 0.5\nstd = 0.3\n'
+    sw = sampling.load(sweep_file(tmp_path, body))
+    mass = worst.supports(sw)["vehicle.mass"]
+    assert float(mass.lo) == np.finfo(np.float32).eps and float(np.float32(mass.lo)) > 0 and float(mass.hi) == pytest.approx(1.4)
+    inside = worst.supports(sampling.load(sweep_file(tmp_path, body.replace("std = 0.3", "std = 0.1"))))["vehicle.mass"]
+    assert (float(inside.lo), float(inside.hi)) == pytest.approx((0.2, 0.8))  # a box inside the bounds is left as it is
+
+
 def test_a_sweep_whose_every_draw_is_rejected_gets_its_report(tmp_path, capsys):
     """on_invalid = "reject" with every draw invalid: the table was written, then the report
     divided by zero draws (ZeroDivisionError, exit 1). It now reports 0/0 with no rate."""
