@@ -29,6 +29,7 @@ from qjax.study import batch as batching
 from qjax.study import sampling, sweep
 
 # (sizes, horizon s, NumPy twin horizon s) of `qjax bench`, `--quick` and `--full`
+MAX_SIZE = 1 << 20  # rows of one benchmark batch (--sizes)
 MODES = {
     "default": ((1, 4096), 2.0, 0.25),
     "quick": ((1, 256, 1024), 1.0, 0.05),

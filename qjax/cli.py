@@ -293,8 +293,8 @@ def _bench(args) -> int:
     mode = "quick" if args.quick else "full" if args.full else "default"
     sizes, horizon, np_horizon = bench.MODES[mode]
     sizes = tuple(args.sizes) if args.sizes else sizes
-    if any(n < 1 for n in sizes):
-        raise ConfigError(f"--sizes: every batch size must be >= 1, got {list(sizes)}")
+    if any(not 1 <= n <= bench.MAX_SIZE for n in sizes):  # one batch each: the size bounds the memory
+        raise ConfigError(f"--sizes: every batch size must be in [1, {bench.MAX_SIZE}], got {list(sizes)}")
     horizon = horizon if args.horizon is None else args.horizon
     if not 0 < horizon <= 600:
         raise ConfigError(f"--horizon: must be in (0, 600] s, got {horizon}")
