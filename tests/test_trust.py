@@ -227,7 +227,8 @@ def test_worst_refuses_an_impossible_budget_and_zero_starts(tmp_path, capsys):
     path = str(sweep_file(tmp_path))
     out = str(tmp_path / "w")
     assert "--budget: must be a whole number of rollouts in [1, 1000000]" in one_line_exit_2(capsys, ["worst", path, "--out", out, "--budget", "1000000000000"])
-    assert "--starts: must be >= 1" in one_line_exit_2(capsys, ["worst", path, "--out", out, "--starts", "0"])
+    assert "--starts: must be in [1, 4096]" in one_line_exit_2(capsys, ["worst", path, "--out", out, "--starts", "0"])
+    assert "--starts: must be in [1, 4096] gradient ascents, got 5000" in one_line_exit_2(capsys, ["worst", path, "--out", out, "--starts", "5000"])
     for bad in ("0.5", "nan", "inf"):
         assert "--gradient-cost: must be a number of rollouts per gradient in [1, 1000000]" in one_line_exit_2(
             capsys, ["worst", path, "--out", out, "--gradient-cost", bad])  # fmt: skip

@@ -154,8 +154,8 @@ def _within_bounds(b: dict, lo, hi, eps: float):
 def check_budget(budget, starts, gradient_cost=None) -> None:
     if not isinstance(budget, int) or not 1 <= budget <= MAX_BUDGET:
         raise ConfigError(f"--budget: must be a whole number of rollouts in [1, {MAX_BUDGET}], got {budget}")
-    if not isinstance(starts, int) or starts < 1:
-        raise ConfigError(f"--starts: must be >= 1 gradient ascents, got {starts}")
+    if not isinstance(starts, int) or not 1 <= starts <= MC_CHUNK:  # the starts ascend as one value_and_grad batch
+        raise ConfigError(f"--starts: must be in [1, {MC_CHUNK}] gradient ascents, got {starts}")
     if gradient_cost is not None and not (isinstance(gradient_cost, (int, float)) and 1.0 <= gradient_cost <= MAX_BUDGET):
         raise ConfigError(f"--gradient-cost: must be a number of rollouts per gradient in [1, {MAX_BUDGET}], got {gradient_cost}")
 
