@@ -682,14 +682,36 @@ def _resolve_named(raw: dict, source: str) -> None:
                     raise ConfigError(f"{source}: sim.{e}") from None
 
 
-def validate(raw: dict, source: str = "config") -> RunSpec:
+def validate(raw: dict, source: str = "config", origins: dict | None = None) -> RunSpec:
+    """``origins``: ``{dotted key: file}`` for keys an override file set, so that a refusal of
+    one names that file rather than ``source`` (it named the base config)."""
     _resolve_named(raw, source)
     try:
-        spec = run_model().model_validate(raw)
-    except ValidationError as e:
-        raise ConfigError(format_validation_error(e, source)) from None
-    check_range(spec.model_dump(), spec.sim.dtype, source)
+        try:
+            spec = run_model().model_validate(raw)
+        except ValidationError as e:
+            raise ConfigError(format_validation_error(e)) from None
+        check_range(spec.model_dump(), spec.sim.dtype, "")
+    except ConfigError as e:
+        raise ConfigError(f"{_origin(str(e).split(': ', 1)[0], origins or {}, source)}: {e}") from None
     return spec
+
+
+def _origin(key: str, origins: dict, default: str) -> str:
+    """The file that set ``key`` or the table above it (the last one to set it), else ``default``."""
+    parts = key.split(".")
+    for n in range(len(parts), 0, -1):
+        if ".".join(parts[:n]) in origins:
+            return origins[".".join(parts[:n])]
+    below = [f for k, f in origins.items() if k.startswith(f"{key}.")]  # a table the file added (an unknown one)
+    return below[-1] if below else default
+
+
+def _leaf_keys(tree: dict, prefix: str = "") -> list[str]:
+    out = []
+    for k, v in tree.items():
+        out += _leaf_keys(v, f"{prefix}{k}.") if isinstance(v, dict) else [f"{prefix}{k}"]
+    return out
 
 
 def check_range(tree, dtype: str, source: str, key: str = "") -> None:
@@ -703,7 +725,7 @@ def check_range(tree, dtype: str, source: str, key: str = "") -> None:
         for v in tree:
             check_range(v, dtype, source, key)
     elif isinstance(tree, float) and math.isfinite(tree) and abs(tree) > top:
-        raise ConfigError(f"{source}: {key}: {tree:g} is beyond {dtype}'s range (|x| <= {top:.4g}); use sim.dtype = \"float64\"")
+        raise ConfigError(f"{source}: " * bool(source) + f"{key}: {tree:g} is beyond {dtype}'s range (|x| <= {top:.4g}); use sim.dtype = \"float64\"")
 
 
 def merge(raw: dict, other: dict) -> dict:
@@ -720,14 +742,18 @@ def load(path: str | Path, overrides: list[str] | tuple[str, ...] = (), files: l
     """Read, override and validate a run config: override ``files`` (TOML, e.g. the
     ``tuned_gains.toml`` of ``qjax tune``) are merged first, then ``KEY=VALUE`` overrides;
     ``requirements`` (tables) are added to the config's ``[[requirement]]`` list."""
-    raw = read_toml(path)
+    raw, origins = read_toml(path), {}
     for f in files:
-        merge(raw, read_toml(f))
+        table = read_toml(f)
+        origins.update(dict.fromkeys(_leaf_keys(table), str(f)))
+        merge(raw, table)
     if requirements:
         raw["requirement"] = [*raw.get("requirement", []), *requirements]
     for text in overrides:
-        set_path(raw, *parse_override(text))
-    return validate(raw, str(path))
+        key, value = parse_override(text)
+        origins.pop(".".join(key), None)  # a --set after the file: the base config's line names it
+        set_path(raw, key, value)
+    return validate(raw, str(path), origins)
 
 
 # ----------------------------------------------------------------------------- to pytrees

@@ -330,6 +330,19 @@ def test_a_sweep_whose_every_draw_is_rejected_gets_its_report(tmp_path, capsys):
     assert not (tmp_path / "w").exists()
 
 
+def test_a_bad_key_of_an_override_file_is_refused_naming_that_file(tmp_path, capsys):
+    """--override FILE with a bad value or an unknown table was refused naming the base config."""
+    for text, words in (('[vehicle]\nmass = "x"\n', "ov.toml: vehicle.mass: Input should be a valid number"),
+                        ("[nope]\nk = 1\n", "ov.toml: nope: Extra inputs are not permitted"),
+                        ("[wind]\nforce = [1e39, 0.0, 0.0]\n", "ov.toml: wind.force: 1e+39 is beyond float32's range")):  # fmt: skip
+        (tmp_path / "ov.toml").write_text(text)
+        err = one_line_exit_2(capsys, ["run", "configs/paper.toml", "--override", str(tmp_path / "ov.toml"), "--out", str(tmp_path / "o")])
+        assert err.startswith(f"qjax: error: {tmp_path / 'ov.toml'}: ") and words in err, err
+    (tmp_path / "ov.toml").write_text('[vehicle]\nmass = "x"\n')  # a --set of the key after the file: the base config's line
+    err = one_line_exit_2(capsys, ["run", "configs/paper.toml", "--override", str(tmp_path / "ov.toml"), "--set", "vehicle.mass=-1.0"])
+    assert err.startswith("qjax: error: configs/paper.toml: vehicle.mass: Input should be greater than 0")
+
+
 def test_num_processes_zero_names_itself(tmp_path, capsys):
     argv = ["sweep", str(sweep_file(tmp_path)), "--out", str(tmp_path / "o"), "--coordinator", "127.0.0.1:1234", "--num-processes", "0", "--process-id", "0"]
     assert "--num-processes: must be >= 1, got 0" in one_line_exit_2(capsys, argv)
