@@ -232,12 +232,14 @@ def load(path: str | Path) -> TuneSpec:
     return spec.model_copy(update={"sweep": str(sweep_path), "gains": gains})
 
 
-def problem(spec: TuneSpec, dtype: str | None = None) -> Problem:
+def problem(spec: TuneSpec, dtype: str | None = None, source: str | None = None) -> Problem:
+    """``source``: the tune file, which a refusal of its own keys names (default: the sweep)."""
     over = {"controllers": [spec.controller], "horizon": spec.horizon}
     sw = sampling.load(spec.sweep, over)
     names = [r.name for r in sw.run.requirement]
     if spec.loss.requirement is not None and spec.loss.requirement not in names:
-        raise ConfigError(f"{spec.sweep}: loss.requirement: {spec.loss.requirement!r} is not a [[requirement]] of the sweep; its requirements: {', '.join(names) or '(none)'}")
+        raise ConfigError(f"{source or spec.sweep}: loss.requirement: {spec.loss.requirement!r} is not a [[requirement]] of the sweep "
+                          f"{spec.sweep}; its requirements: {', '.join(names) or '(none)'}")  # fmt: skip
     if dtype is not None:
         sw = sw.with_sim(dtype=dtype)
     cfg = dataclasses.replace(
@@ -459,7 +461,7 @@ def run(path: str | Path, out_dir: str | Path, log=print) -> dict:
     spec = load(path)
     with storage.nothing_left_on_refusal(out_dir):
         out = storage.check_writable(out_dir)
-        pb = problem(spec)  # draws only: the numbers are checked against the sweep's dtype before anything compiles
+        pb = problem(spec, source=str(path))  # draws only: the numbers are checked against the sweep's dtype before anything compiles
         config.check_range(spec.model_dump(exclude={"sweep", "gains"}), pb.sweep.run.sim.dtype, str(path))
         result = optimize(pb, log=log)
     write_gains_toml(result["gains_after"], out / "tuned_gains.toml", family_of(spec.controller))

@@ -321,6 +321,8 @@ def test_cli_numbers_out_of_range(done, tmp_path, capsys):
     for key in ("n_train", "n_val"):  # each is one batch, run and differentiated at once: unbounded, a large one would exhaust memory
         tune.write_text(f'sweep = "{os.path.abspath("sweeps/wind_com.toml")}"\n{key} = 1000000\n')
         assert f"{key}: Input should be less than or equal to 65536" in one_line_exit_2(capsys, ["tune", str(tune), "--out", str(tmp_path / "tune")])
+    tune.write_text(f'sweep = "{os.path.abspath("sweeps/wind_com.toml")}"\nloss = {{ requirement = "nope" }}\n')  # it named the sweep
+    assert one_line_exit_2(capsys, ["tune", str(tune), "--out", str(tmp_path / "tune")]).startswith(f"qjax: error: {tune}: loss.requirement: 'nope'")
     tune.write_text(f'sweep = "{os.path.abspath("sweeps/wind_com.toml")}"\nlearning_rate = 1e39\n')  # a float32 tune ran it as inf
     assert "t.toml: learning_rate: 1e+39 is beyond float32's range" in one_line_exit_2(capsys, ["tune", str(tune), "--out", str(tmp_path / "tune")])
     assert not (tmp_path / "tune").exists()
