@@ -54,6 +54,20 @@ def _violates(b: dict, lo, hi) -> bool:
                 or ("lt" in b and np.max(hi) >= b["lt"]) or ("le" in b and np.max(hi) > b["le"]))  # fmt: skip
 
 
+def within_bounds(b: dict, lo, hi, eps: float):
+    """The box ``[lo, hi]`` clipped to bounds ``b`` (:func:`bounds_of`): with on_invalid =
+    "resample" or "reject" a distribution may reach past them (a normal mass 3 sigma below 0),
+    and worst's ascent, projected on its box, stepped there. A strict
+    bound keeps a margin of the run dtype's ``eps`` (relative, at least absolute), so the value
+    stays inside it once rounded to that dtype."""
+    margin = lambda x: max(abs(x), 1.0) * eps  # noqa: E731
+    if "ge" in b or "gt" in b:
+        lo = np.maximum(lo, b["ge"] if "ge" in b else b["gt"] + margin(b["gt"]))
+    if "le" in b or "lt" in b:
+        hi = np.minimum(hi, b["le"] if "le" in b else b["lt"] - margin(b["lt"]))
+    return lo, np.maximum(hi, lo)
+
+
 def _meets(b: dict, flat: np.ndarray) -> np.ndarray:
     ok = np.ones(flat.shape[0], bool)
     for k, op in (("gt", np.greater), ("ge", np.greater_equal), ("lt", np.less), ("le", np.less_equal)):

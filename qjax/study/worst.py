@@ -126,26 +126,12 @@ def supports(sw: sampling.Sweep, sigmas: float = 3.0) -> dict[str, Support]:
             continue
         else:
             continue
-        lo, hi = _within_bounds(constraints.bounds_of(path), lo, hi, np.finfo(sw.run.sim.dtype).eps)
+        lo, hi = constraints.within_bounds(constraints.bounds_of(path), lo, hi, np.finfo(sw.run.sim.dtype).eps)
         scale = np.maximum((hi - lo) / 2, 1e-12)
         if np.all(hi - lo <= 0):
             continue
         out[path] = Support(path, "box", scale, lo=lo, hi=hi)
     return out
-
-
-def _within_bounds(b: dict, lo, hi, eps: float):
-    """A box clipped to the values a config accepts: with on_invalid = "resample" or "reject" a
-    distribution may reach past them (a normal mass 3 sigma below 0), and the ascent, projected
-    on the box, stepped there and reported a point no config accepts as the worst case. A strict
-    bound keeps a margin of the run dtype's ``eps`` (relative, at least absolute), so the value
-    stays inside it once rounded to that dtype."""
-    margin = lambda x: max(abs(x), 1.0) * eps  # noqa: E731
-    if "ge" in b or "gt" in b:
-        lo = np.maximum(lo, b["ge"] if "ge" in b else b["gt"] + margin(b["gt"]))
-    if "le" in b or "lt" in b:
-        hi = np.minimum(hi, b["le"] if "le" in b else b["lt"] - margin(b["lt"]))
-    return lo, np.maximum(hi, lo)
 
 
 # ----------------------------------------------------------------------------- search
