@@ -426,10 +426,6 @@ class RunSpec(_Section):
                 stl.windows(r.tree(), self.sim.dt, n)
             except ValueError as e:  # a FormulaError, from parsing or from the windows
                 raise ValueError(f"requirement.{r.name}.formula: {str(e).removeprefix('formula: ')}") from None
-            top = float(np.finfo(self.sim.dtype).max)
-            for _, signal, op, value in stl.atoms_of(r.tree()):  # in float32, 1e39 was compared as inf
-                if abs(value) > top:
-                    raise ValueError(f"requirement.{r.name}.formula: {signal} {op} {value:g}: beyond {self.sim.dtype}'s range (|x| <= {top:.4g})")
         return self
 
     def requirements(self) -> tuple:
@@ -685,6 +681,8 @@ def _resolve_named(raw: dict, source: str) -> None:
 def validate(raw: dict, source: str = "config", origins: dict | None = None) -> RunSpec:
     """``origins``: ``{dotted key: file}`` for keys an override file set, so that a refusal of
     one names that file rather than ``source`` (it named the base config)."""
+    from qjax.sim import stl
+
     _resolve_named(raw, source)
     try:
         try:
@@ -692,6 +690,8 @@ def validate(raw: dict, source: str = "config", origins: dict | None = None) -> 
         except ValidationError as e:
             raise ConfigError(format_validation_error(e)) from None
         check_range(spec.model_dump(), spec.sim.dtype, "")
+        # the requirements' thresholds too (in float32, pos_err < 1e39 was compared against inf)
+        check_range({f"requirement.{r.name}.formula": [a[3] for a in stl.atoms_of(r.tree())] for r in spec.requirement}, spec.sim.dtype, "")
     except ConfigError as e:
         raise ConfigError(f"{_origin(str(e).split(': ', 1)[0], origins or {}, source)}: {e}") from None
     return spec

@@ -27,6 +27,7 @@ from pathlib import Path
 import numpy as np
 from scipy.special import ndtr, ndtri
 
+from qjax import config
 from qjax.errors import ConfigError
 from qjax.rollout import STATUS_NAMES, rollout_mixed, summarize
 from qjax.study import batch as batching
@@ -208,9 +209,9 @@ def stress(sw: sampling.Sweep, axis: str, low: float | None = None, high: float 
         first = np.broadcast_to(np.asarray(dist.points()[0], float), shape).tolist()
         axes = {p: (sampling.Fixed(dist="fixed", value=first) if p == path else d) for p, (d, _) in sw.axes.items()}
         sw = sampling.Sweep(sw.spec.model_copy(update={"axes": axes, "heatmap": None}), sw.run, sw.source, sw.text)
-    top, dtype = float(np.finfo(sw.run.sim.dtype).max), sw.run.sim.dtype  # in float32, a level of 1e39 ran as inf
-    if not (math.isfinite(lo) and math.isfinite(hi) and lo < hi and max(abs(lo), abs(hi)) <= top):
-        raise ConfigError(f"--range: needs LOW < HIGH, both finite and within {dtype}'s range (|x| <= {top:.4g}), got {lo}, {hi}")
+    if not (math.isfinite(lo) and math.isfinite(hi) and lo < hi):
+        raise ConfigError(f"--range: needs LOW < HIGH, both finite, got {lo}, {hi}")
+    config.check_range({"--range": [float(lo), float(hi)]}, sw.run.sim.dtype, "")  # in float32, a level of 1e39 ran as inf
     controllers = list(sw.spec.controllers)
     cfg = sw.sim_config()
     rows: dict[str, list] = {c: [] for c in controllers}  # (level, converged) per rollout
