@@ -20,8 +20,8 @@ import jax.numpy as jnp
 import numpy as np
 from pydantic import AfterValidator, Field, ValidationError, create_model, model_validator
 
-from qjax import controllers, vehicles
-from qjax.errors import ConfigError, PrecisionError  # noqa: F401  (re-exported: qjax.config.ConfigError)
+from qjax import controllers, rollout, vehicles
+from qjax.errors import ConfigError, LawError, PrecisionError  # noqa: F401  (re-exported: qjax.config.ConfigError)
 from qjax.rollout import SimConfig, n_steps_for
 from qjax.schema import (  # noqa: F401  (re-exported: the value types of config tables)
     Degrees,
@@ -678,9 +678,10 @@ def _resolve_named(raw: dict, source: str) -> None:
                     raise ConfigError(f"{source}: sim.{e}") from None
 
 
-def validate(raw: dict, source: str = "config", origins: dict | None = None) -> RunSpec:
+def validate(raw: dict, source: str = "config", origins: dict | None = None, laws: bool = True) -> RunSpec:
     """``origins``: ``{dotted key: file}`` for keys an override file set, so that a refusal of
-    one names that file rather than ``source`` (it named the base config)."""
+    one names that file rather than ``source`` (it named the base config). ``laws``: trace the
+    plug-in laws it names (:func:`check_laws`; a sweep does that itself, naming its file)."""
     from qjax.sim import stl
 
     _resolve_named(raw, source)
@@ -694,7 +695,29 @@ def validate(raw: dict, source: str = "config", origins: dict | None = None) -> 
         check_range({f"requirement.{r.name}.formula": [a[3] for a in stl.atoms_of(r.tree())] for r in spec.requirement}, spec.sim.dtype, "")
     except ConfigError as e:
         raise ConfigError(f"{_origin(str(e).split(': ', 1)[0], origins or {}, source)}: {e}") from None
+    if laws:
+        check_laws(spec, source)
     return spec
+
+
+_LAWS_CHECKED: set = set()  # (family, id of its LawSpec) of the plug-in laws this process has traced
+
+
+def check_laws(spec: RunSpec, source: str) -> None:
+    """Each plug-in law of ``spec.sim.controllers`` is traced once per process (one step,
+    abstractly: :func:`qjax.rollout.check_law`) when a config first names it, so that one that
+    breaks its contract is refused in one line, naming ``source``, before anything runs.
+    qjax's own laws are not (their tests hold them to it)."""
+    for name in spec.sim.controllers:
+        law = controllers.spec_of(name)
+        key = (law.family, id(law))
+        if controllers.is_builtin(law) or key in _LAWS_CHECKED or (spec.sim.dtype == "float64" and not jax.config.jax_enable_x64):
+            continue  # (float64 without x64: the run is refused later, for its precision; the trace guard still holds)
+        try:
+            rollout.check_law(to_params(spec, name), dataclasses.replace(spec.sim_config(trace_every=0), controller=law.family))
+        except LawError as e:
+            raise LawError(f"{source}: controllers: {name}: {e}") from None
+        _LAWS_CHECKED.add(key)
 
 
 def _origin(key: str, origins: dict, default: str) -> str:
@@ -738,7 +761,8 @@ def merge(raw: dict, other: dict) -> dict:
     return raw
 
 
-def load(path: str | Path, overrides: list[str] | tuple[str, ...] = (), files: list | tuple = (), requirements: list | tuple = ()) -> RunSpec:
+def load(path: str | Path, overrides: list[str] | tuple[str, ...] = (), files: list | tuple = (), requirements: list | tuple = (),
+         laws: bool = True) -> RunSpec:
     """Read, override and validate a run config: override ``files`` (TOML, e.g. the
     ``tuned_gains.toml`` of ``qjax tune``) are merged first, then ``KEY=VALUE`` overrides;
     ``requirements`` (tables) are added to the config's ``[[requirement]]`` list."""
@@ -753,7 +777,7 @@ def load(path: str | Path, overrides: list[str] | tuple[str, ...] = (), files: l
         key, value = parse_override(text)
         origins.pop(".".join(key), None)  # a --set after the file: the base config's line names it
         set_path(raw, key, value)
-    return validate(raw, str(path), origins)
+    return validate(raw, str(path), origins, laws)
 
 
 # ----------------------------------------------------------------------------- to pytrees

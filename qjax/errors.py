@@ -38,3 +38,10 @@ class ChunksMissing(FolderError):
 
 class DiskFull(QjaxError):
     """No space left for a file: the message names the folder, the size and the free space."""
+
+
+class LawError(QjaxError):
+    """A control law that breaks the :class:`~qjax.LawSpec` contract: one of its functions
+    raised while the rollout was traced, or returned what the rollout cannot use (see
+    :mod:`qjax.controllers.contract`). The message names the law, the function, what was
+    expected and the line of the law's code where it failed."""

@@ -644,6 +644,20 @@ def _result(p: Params, cfg: SimConfig, md: Model, carry: Carry, trace, window_e)
     )
 
 
+def check_law(p: Params, cfg: SimConfig) -> None:
+    """Trace ``cfg``'s law through one step and the result, for one rollout's params and
+    abstractly (nothing runs, nothing compiles): a law from outside qjax that breaks its
+    contract raises :class:`~qjax.errors.LawError` here (see :mod:`qjax.controllers.contract`),
+    before a study computes anything."""
+
+    def one(p, on):
+        md = model(p, cfg)
+        carry, _ = step(cfg, p, md, start(p, cfg), gate_of(cfg, on))
+        return _result(p, cfg, md, carry, None, None)
+
+    jax.eval_shape(one, p, jnp.asarray(True))
+
+
 def event_time(p: Params, cfg: SimConfig):
     """The time of the last scenario event (payload, end of the gust, end of the wind ramp,
     rotor fault); 0 when there is none."""

@@ -112,6 +112,112 @@ def test_tune_differentiates_through_a_plugin_gain(l1):
     assert tune.section_of("a_v", "l1_geometric") == "l1" and tune.section_of("k_x", "l1_geometric") == "geometric"
 
 
+BROKEN = """
+from typing import Any, NamedTuple
+import jax.numpy as jnp
+import qjax
+from qjax.controllers.common import Command, Estimates
+from qjax.schema import Positive, gain
+
+class S(NamedTuple):
+    a: Any
+
+def law(c):
+    return (c.gamma_z0,)
+
+def good(state, lw, ref, meas, dt, ref_at, t):
+    z = jnp.zeros_like(lw[0])
+    return Command(lw[0], z, z, z, z, z, ref.yaw), S(state.a + dt)
+
+def estimates(state, lw):
+    z = jnp.zeros_like(lw[0])
+    return Estimates(lw[0], z, z, z, z, z)
+
+def two_states(state, *a):
+    return good(state, *a)[0], (state.a, state.a)
+
+def no_command(state, *a):
+    cmd, nxt = good(state, *a)
+    return tuple(cmd), nxt
+
+def raises(state, *a):
+    return undefined_name
+
+def vector(state, *a):
+    cmd, nxt = good(state, *a)
+    return cmd._replace(z=jnp.stack([cmd.z, cmd.z])), nxt
+
+def wrong_dtype(state, *a):
+    cmd, nxt = good(state, *a)
+    return cmd, S(jnp.int32(1))
+
+def spec(name, control, est=estimates):
+    class Gains(qjax.GainTable):
+        k: Positive = gain(1.0, "1")
+    return qjax.LawSpec(name, law, lambda c: S(jnp.zeros_like(c.gamma_z0)), control, est, tables={name: Gains},
+                        variants={name: qjax.Variant()}, needs=("mass",))
+
+GOOD = spec("c_good", good)
+TWO_STATES = spec("c_two", two_states)
+NO_COMMAND = spec("c_nocmd", no_command)
+RAISES = spec("c_raises", raises)
+VECTOR = spec("c_vector", vector)
+WRONG_DTYPE = spec("c_dtype", wrong_dtype)
+NO_ESTIMATES = spec("c_noest", good, lambda s, lw: lw)
+"""
+
+
+@pytest.mark.parametrize("name, why", [
+    ("TWO_STATES", r"c_two.control\(\) returned a next state of structure PyTreeDef\(\(\*, \*\)\), where the state it was given "
+                   r"\(initial_state\(\)'s\) is PyTreeDef\(CustomNode\(namedtuple\[S\], \[\*\]\)\)"),
+    ("NO_COMMAND", r"c_nocmd.control\(\) must return first a qjax.controllers.common.Command, got a tuple"),
+    ("RAISES", r"c_raises.control\(\) raised NameError: name 'undefined_name' is not defined \(at broken_laws.py:\d+, in raises\)"),
+    ("VECTOR", r"c_vector.control\(\) returned Command.z as float32\[2\]; each field is one floating-point scalar per rollout"),
+    ("WRONG_DTYPE", r"c_dtype.control\(\) returned the next state's .a as int32\[\], where the state it was given has float32\[\]"),
+    ("NO_ESTIMATES", r"c_noest.estimates\(\) must return a qjax.controllers.common.Estimates, got a tuple"),
+])  # fmt: skip
+def test_a_law_that_breaks_its_contract_is_refused_in_one_line_before_anything_runs(tmp_path, monkeypatch, capsys, name, why):
+    """Each of these ended in a JAX traceback of 70-106 lines (exit 1), after the sweep had made
+    its folder (manifest, lock, chunks)."""
+    import re
+
+    from qjax.cli import main
+
+    (tmp_path / "broken_laws.py").write_text(BROKEN)
+    monkeypatch.syspath_prepend(str(tmp_path))
+    body = '[axes."vehicle.mass"]\ndist = "relative"\nspread = 0.1\n'
+    out = tmp_path / "out"
+    rc = main(["sweep", str(_sweep(tmp_path, [f"broken_laws:{name}"], body, n=2, horizon=0.1)), "--out", str(out), "--no-report"])
+    err = capsys.readouterr().err.strip()
+    assert rc == 2 and "\n" not in err and re.fullmatch(rf"qjax: error: \S*s.toml: controllers: broken_laws:{name}: {why}", err), err
+    assert not out.exists()
+
+
+def test_the_contract_passes_every_builtin_law_and_a_good_plugin_and_guards_a_traced_rollout(tmp_path, monkeypatch):
+    """The checker accepts what the rollout can run: the four built-in families, held to the
+    plug-ins' contract here, and a minimal good law, which then runs. Its guard also holds
+    inside a traced rollout (not only in the pre-flight of a config)."""
+    from qjax import rollout as rolling
+    from qjax.controllers import contract
+    from qjax.errors import LawError
+
+    spec = config.validate({"sim": {"trace_every": 0, "horizon": 0.05}})
+    cfg = spec.sim_config()
+    for name in ("adaptive", "adaptive_full", "pid", "geometric"):
+        law = controllers.spec_of(name)
+        monkeypatch.setattr(controllers, "family", lambda f, law=law: contract.checked(law))
+        rolling.check_law(config.to_params(spec, name), dataclasses.replace(cfg, controller=law.family))
+    monkeypatch.undo()
+    (tmp_path / "broken_laws.py").write_text(BROKEN)
+    monkeypatch.syspath_prepend(str(tmp_path))
+    good = config.validate({"sim": {"controllers": ["broken_laws:GOOD"], "trace_every": 0, "horizon": 0.05}})
+    res = rollout(config.to_params(good, "broken_laws:GOOD"), dataclasses.replace(good.sim_config(), controller="c_good"))
+    assert float(res.gamma_z) == pytest.approx(1.49 * 9.81, rel=1e-6)
+    bad = config.validate({"sim": {"controllers": ["broken_laws:VECTOR"], "trace_every": 0, "horizon": 0.05}}, laws=False)
+    with pytest.raises(LawError, match=r"^c_vector.control\(\) returned Command.z as float32\[2\]"):
+        jax.jit(rollout, static_argnums=1)(config.to_params(bad, "broken_laws:VECTOR"), dataclasses.replace(bad.sim_config(), controller="c_vector"))
+
+
 def test_register_controller_refuses_a_clash_and_non_specs():
     with pytest.raises(ConfigError, match="registered already"):
         controllers.register_controller(controllers.LawSpec("pid", *[None] * 4, tables={}, variants={"x": controllers.Variant()}))

@@ -22,22 +22,30 @@ channel; ``adapt_com`` switches CoM estimation.
 
 from __future__ import annotations
 
-from qjax.controllers import adaptive, adaptive_full, geometric, pid
+from qjax.controllers import adaptive, adaptive_full, contract, geometric, pid
 from qjax.controllers.interface import LawSpec, Variant, register_controller, registry
 
-for _spec in (adaptive.LAW, adaptive_full.LAW, pid.LAW, geometric.LAW):
+_BUILTIN_LAWS = (adaptive.LAW, adaptive_full.LAW, pid.LAW, geometric.LAW)
+for _spec in _BUILTIN_LAWS:
     register_controller(_spec)
 BUILTIN = ("adaptive", "non_adaptive", "adaptive_full", "pid", "geometric", "geometric_integral")
 
-__all__ = ["LawSpec", "Variant", "register_controller", "registry", "family", "family_of", "spec_of", "switches", "names", "BUILTIN"]
+__all__ = ["LawSpec", "Variant", "register_controller", "registry", "family", "is_builtin", "family_of", "spec_of", "switches", "names", "BUILTIN"]
 
 
 def family(name: str) -> LawSpec:
-    """The law of a family name (``SimConfig.controller``)."""
+    """The law of a family name (``SimConfig.controller``), as the rollout calls it: a law from
+    outside qjax is held to its contract while it is traced (:mod:`.contract`)."""
     try:
-        return registry().families[name]
+        spec = registry().families[name]
     except KeyError:
         raise ValueError(f"sim.controller: unknown family {name!r}; allowed: {', '.join(registry().families)}") from None
+    return spec if is_builtin(spec) else contract.checked(spec)
+
+
+def is_builtin(spec: LawSpec) -> bool:
+    """Is ``spec`` one of qjax's own laws?"""
+    return any(spec is law for law in _BUILTIN_LAWS)
 
 
 def spec_of(controller: str) -> LawSpec:

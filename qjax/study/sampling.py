@@ -421,9 +421,10 @@ def load(path: str | Path, overrides: dict | None = None, files: list | tuple = 
         sets.append(f"sim.final_window={spec.final_window}")
     sets.append(f"sim.controllers={json.dumps(list(spec.controllers))}")
     try:
-        run = config.load(base, sets, files, spec.requirement)
+        run = config.load(base, sets, files, spec.requirement, laws=False)
     except ConfigError as e:  # the sweep's own keys (horizon, set, controllers) are checked here too
         raise ConfigError(f"{path}: {e}") from None
+    config.check_laws(run, str(path))  # its controllers are the sweep's
     return Sweep(spec, run, str(path), text)
 
 
