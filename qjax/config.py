@@ -255,8 +255,9 @@ class WindSpec(_Section):
 
     @model_validator(mode="after")
     def _needs_air(self):
-        if self.model == "force" and (self.turbulence.on or self.gust.peak != 0 or any(self.air_velocity)):
-            raise ValueError("model: turbulence, gusts and air_velocity act through drag: set model = \"air\" or \"auto\"")
+        step = any(self.step_velocity) and math.isfinite(self.step_time)  # (was ignored without a word under "force")
+        if self.model == "force" and (self.turbulence.on or self.gust.peak != 0 or any(self.air_velocity) or step):
+            raise ValueError("model: turbulence, gusts, air_velocity and wind steps act through drag: set model = \"air\" or \"auto\"")
         return self
 
 
@@ -678,10 +679,11 @@ def _resolve_named(raw: dict, source: str) -> None:
                     raise ConfigError(f"{source}: sim.{e}") from None
 
 
-def validate(raw: dict, source: str = "config", origins: dict | None = None, laws: bool = True) -> RunSpec:
+def validate(raw: dict, source: str = "config", origins: dict | None = None, alone: bool = True) -> RunSpec:
     """``origins``: ``{dotted key: file}`` for keys an override file set, so that a refusal of
-    one names that file rather than ``source`` (it named the base config). ``laws``: trace the
-    plug-in laws it names (:func:`check_laws`; a sweep does that itself, naming its file)."""
+    one names that file rather than ``source`` (it named the base config). ``alone``: the
+    config is a study of its own; a sweep's base config is not (``False``), and the sweep runs
+    :func:`check_laws` and :func:`check_inert` itself, with its file and its axes in view."""
     from qjax.sim import stl
 
     _resolve_named(raw, source)
@@ -695,9 +697,29 @@ def validate(raw: dict, source: str = "config", origins: dict | None = None, law
         check_range({f"requirement.{r.name}.formula": [a[3] for a in stl.atoms_of(r.tree())] for r in spec.requirement}, spec.sim.dtype, "")
     except ConfigError as e:
         raise ConfigError(f"{_origin(str(e).split(': ', 1)[0], origins or {}, source)}: {e}") from None
-    if laws:
+    if alone:
+        check_inert(spec, source)
         check_laws(spec, source)
     return spec
+
+
+def check_inert(spec: RunSpec, source: str, swept=frozenset()) -> None:
+    """Refuse a setting that its partner leaves without effect (a study would read it as
+    simulated): a rotor's lost effectiveness without a fault time, a fault time without a lost
+    effectiveness, a wind step without its time, a step time without a step. ``swept``: the
+    params paths a sweep draws (a drawn partner gives the setting its effect)."""
+    a, w = spec.actuator, spec.wind
+    lost, at = any(e != 1.0 for e in a.effectiveness), math.isfinite(a.fault_time)
+    step, when = any(w.step_velocity), math.isfinite(w.step_time)
+    pairs = (
+        (lost and not at, "actuator.effectiveness", "actuator.fault_time", "it applies from actuator.fault_time, which is inf: set it (0: the whole flight)"),
+        (at and not lost, "actuator.fault_time", "actuator.effectiveness", "actuator.effectiveness is 1 for every rotor: set the lost rotor's below 1"),
+        (step and not when, "wind.step_velocity", "wind.step_time", "it starts at wind.step_time, which is inf: set it"),
+        (when and not step, "wind.step_time", "wind.step_velocity", "wind.step_velocity is 0: set it"),
+    )  # fmt: skip
+    for inert, key, partner, why in pairs:
+        if inert and key not in swept and partner not in swept:
+            raise ConfigError(f"{source}: {key}: has no effect: {why}")
 
 
 _LAWS_CHECKED: set = set()  # (family, id of its LawSpec) of the plug-in laws this process has traced
@@ -762,7 +784,7 @@ def merge(raw: dict, other: dict) -> dict:
 
 
 def load(path: str | Path, overrides: list[str] | tuple[str, ...] = (), files: list | tuple = (), requirements: list | tuple = (),
-         laws: bool = True) -> RunSpec:
+         alone: bool = True) -> RunSpec:
     """Read, override and validate a run config: override ``files`` (TOML, e.g. the
     ``tuned_gains.toml`` of ``qjax tune``) are merged first, then ``KEY=VALUE`` overrides;
     ``requirements`` (tables) are added to the config's ``[[requirement]]`` list."""
@@ -777,7 +799,7 @@ def load(path: str | Path, overrides: list[str] | tuple[str, ...] = (), files: l
         key, value = parse_override(text)
         origins.pop(".".join(key), None)  # a --set after the file: the base config's line names it
         set_path(raw, key, value)
-    return validate(raw, str(path), origins, laws)
+    return validate(raw, str(path), origins, alone)
 
 
 # ----------------------------------------------------------------------------- to pytrees

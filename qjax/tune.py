@@ -430,7 +430,7 @@ def compare(pb: Problem, gains_after: dict, out: Path) -> dict:
             raw = sw.run.model_dump(mode="json")
             for section, table in gains_tables(gains, family_of(spec.controller)).items():
                 raw[section] = {**raw[section], **table}
-            sw = sampling.Sweep(sw.spec, config.validate(raw), sw.source, sw.text)
+            sw = sampling.Sweep(sw.spec, config.validate(raw, sw.source, alone=False), sw.source, sw.text)
         res = sweep.run(sw, out / name, quiet=True)
         tables.append(res.table.assign(controller=name))
         manifest = manifest or res.manifest

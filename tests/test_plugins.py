@@ -213,7 +213,7 @@ def test_the_contract_passes_every_builtin_law_and_a_good_plugin_and_guards_a_tr
     good = config.validate({"sim": {"controllers": ["broken_laws:GOOD"], "trace_every": 0, "horizon": 0.05}})
     res = rollout(config.to_params(good, "broken_laws:GOOD"), dataclasses.replace(good.sim_config(), controller="c_good"))
     assert float(res.gamma_z) == pytest.approx(1.49 * 9.81, rel=1e-6)
-    bad = config.validate({"sim": {"controllers": ["broken_laws:VECTOR"], "trace_every": 0, "horizon": 0.05}}, laws=False)
+    bad = config.validate({"sim": {"controllers": ["broken_laws:VECTOR"], "trace_every": 0, "horizon": 0.05}}, alone=False)
     with pytest.raises(LawError, match=r"^c_vector.control\(\) returned Command.z as float32\[2\]"):
         jax.jit(rollout, static_argnums=1)(config.to_params(bad, "broken_laws:VECTOR"), dataclasses.replace(bad.sim_config(), controller="c_vector"))
 

@@ -441,7 +441,12 @@ def test_gradients_flow_through_a_stochastic_rollout_with_the_key_fixed():
         # a point mass added to a valid body always leaves the inertia about the new CoM positive
         # definite; the only way to an indefinite one is a negative payload mass
         ("payload.mass=-0.1", "payload.mass: Input should be greater than or equal to 0"),
-        ("wind.model='force'", "wind.model: turbulence, gusts and air_velocity act through drag"),
+        ("wind.model='force'", "wind.model: turbulence, gusts, air_velocity and wind steps act through drag"),
+        # a setting that its partner leaves without effect was accepted and not simulated
+        ("actuator.effectiveness=[0.5, 1, 1, 1]", "actuator.effectiveness: has no effect: it applies from actuator.fault_time, which is inf"),
+        ("actuator.fault_time=1.0", "actuator.fault_time: has no effect: actuator.effectiveness is 1 for every rotor"),
+        ("wind.step_velocity=[1.0, 0.0, 0.0]", "wind.step_velocity: has no effect: it starts at wind.step_time, which is inf"),
+        ("wind.step_time=1.0", "wind.step_time: has no effect: wind.step_velocity is 0"),
     ],
 )
 def test_bad_scenario_values_name_the_key(override, needle):
@@ -451,6 +456,42 @@ def test_bad_scenario_values_name_the_key(override, needle):
     with pytest.raises(ConfigError) as e:
         config.load(PAPER, [*extra, override])
     assert needle in str(e.value) and "\n" not in str(e.value)
+
+
+def test_a_wind_step_under_the_force_model_and_inert_partners_in_a_sweep(tmp_path):
+    """Under ``wind.model = "force"`` a wind step was ignored without a word; a sweep that draws
+    a setting's partner gives it its effect, one that does not is refused naming both files."""
+    with pytest.raises(ConfigError, match="wind.model: turbulence, gusts, air_velocity and wind steps act through drag"):
+        config.load(PAPER, ["wind.model='force'", "wind.step_time=1.0", "wind.step_velocity=[1.0, 0.0, 0.0]"])
+    base = tmp_path / "base.toml"
+    base.write_text("[actuator]\neffectiveness = [0.5, 1.0, 1.0, 1.0]\n")
+    head = f'base = "{base}"\nn = 4\nhorizon = 1.0\n'
+    drawn = tmp_path / "drawn.toml"
+    drawn.write_text(head + '[axes."actuator.fault_time"]\ndist = "uniform"\nlow = 0.2\nhigh = 0.8\n')
+    assert sampling.load(drawn).features()["rotor_fault"]
+    alone = tmp_path / "alone.toml"
+    alone.write_text(head + '[axes."vehicle.mass"]\ndist = "relative"\nspread = 0.1\n')
+    with pytest.raises(ConfigError, match=rf"^{alone}: {base}: actuator.effectiveness: has no effect: it applies from actuator.fault_time"):
+        sampling.load(alone)
+
+
+def test_a_rotor_fault_is_a_weaker_rotor_from_its_time_on():
+    """A uniform loss ``e`` from t = 0 flies as a vehicle whose thrust and drag coefficients are
+    ``e`` times those the allocation assumes (a second path through the code: the body, not the
+    actuator); a fault on one rotor at 0.5 s leaves the flight before it bit for bit."""
+    sets = ["sim.dtype='float64'", "sim.horizon=2.0", "sim.trace_every=1"]
+    run = lambda *more: rollout_jit(config.to_params(spec := config.load(PAPER, sets + list(more))), spec.sim_config())  # noqa: E731
+    faulted = run("actuator.effectiveness=[0.8, 0.8, 0.8, 0.8]", "actuator.fault_time=0.0")
+    weaker = run("vehicle.thrust_coeff=0.8", "vehicle.drag_coeff=0.8", "controller.assumed_thrust_coeff=1.0", "controller.assumed_drag_coeff=1.0")
+    for a, b in ((faulted.trace.position, weaker.trace.position), (faulted.trace.euler, weaker.trace.euler), (faulted.gamma_z, weaker.gamma_z)):
+        np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-9, atol=1e-12)
+    nominal, one = run(), run("actuator.effectiveness=[0.7, 1, 1, 1]", "actuator.fault_time=0.5")
+    t = np.asarray(nominal.trace.t)
+    before, after = t <= 0.5, t > 0.5 + 1e-9
+    assert np.array_equal(np.asarray(nominal.trace.position)[before], np.asarray(one.trace.position)[before])
+    assert np.all(np.asarray(nominal.trace.position)[after][:1] != np.asarray(one.trace.position)[after][:1])
+    dz = np.asarray(one.trace.position)[:, 2] - np.asarray(nominal.trace.position)[:, 2]
+    assert dz[t > 0.6].min() < -1e-4  # the lost thrust drops the vehicle before the law's altitude adaptation answers
 
 
 def test_final_window_metrics_equal_those_of_the_full_trace():

@@ -245,14 +245,14 @@ class Sweep:
         """The same sweep with ``sim`` settings of the base run config changed (e.g. dtype)."""
         raw = self.run.model_dump(mode="json")
         raw["sim"] = {**raw["sim"], **changes}
-        return Sweep(self.spec, config.validate(raw, self.source), self.source, self.text)
+        return Sweep(self.spec, config.validate(raw, self.source, alone=False), self.source, self.text)
 
     def with_config(self, overrides: dict) -> "Sweep":
         """The same sweep with base-config values changed by dotted key (validated again)."""
         raw = self.run.model_dump(mode="json")
         for key, value in overrides.items():
             config.set_path(raw, key.split("."), value)
-        return Sweep(self.spec, config.validate(raw, self.source), self.source, self.text)
+        return Sweep(self.spec, config.validate(raw, self.source, alone=False), self.source, self.text)
 
     def features(self) -> dict:
         """The base config's scenario switches, plus those that a swept axis needs."""
@@ -421,7 +421,8 @@ def load(path: str | Path, overrides: dict | None = None, files: list | tuple = 
         sets.append(f"sim.final_window={spec.final_window}")
     sets.append(f"sim.controllers={json.dumps(list(spec.controllers))}")
     try:
-        run = config.load(base, sets, files, spec.requirement, laws=False)
+        run = config.load(base, sets, files, spec.requirement, alone=False)
+        config.check_inert(run, str(base), {canonical(a) for a in spec.axes})  # a drawn partner gives a setting its effect
     except ConfigError as e:  # the sweep's own keys (horizon, set, controllers) are checked here too
         raise ConfigError(f"{path}: {e}") from None
     config.check_laws(run, str(path))  # its controllers are the sweep's

@@ -875,7 +875,7 @@ def from_manifest(out_dir: str | Path) -> tuple[sampling.Sweep, dict]:
     man = storage.read_manifest(path)
     try:
         spec = sampling.SweepSpec.model_validate(man["sweep"])
-        run_spec = config.validate(man["run_config"], f"{path} (corrupt)")
+        run_spec = config.validate(man["run_config"], f"{path} (corrupt)", alone=False)
         return sampling.Sweep(spec, run_spec, man["sweep_file"], man["sweep_text"]), man
     except KeyError as e:
         raise ConfigError(f"{path}: corrupt (no {e.args[0]!r})") from None
