@@ -4,6 +4,7 @@ tracebacks and refusals in the wrong words. Each test names the defect it holds 
 Sweeps here are tiny (0.2 s horizons, a few draws): what is tested is the bookkeeping."""
 
 import json
+import math
 import time
 
 import jax.numpy as jnp
@@ -86,6 +87,21 @@ def test_worst_reports_a_diverged_rollout_first(tmp_path):
     assert "qjax run" in r["replay"] and f"sim.noise_sample={d['sample']}" in r["replay"]
     assert r["monte_carlo_same_budget"]["diverged"] > 0 and r["monte_carlo_same_budget"]["max"] == np.inf
     json.dumps(r)  # worst.json is written from it
+
+
+def test_worsts_figure_draws_a_search_whose_every_rollout_diverged(tmp_path):
+    """With every rollout diverged (value, history and running maximum all +inf) the figure
+    raised matplotlib's "Data cannot be log-scaled" after the search, and worst.json was never
+    written; it now says so on the figure. A partly diverged search draws its finite values."""
+    import matplotlib.image
+
+    inf = math.inf
+    every = {"monte_carlo_same_budget": {"running_max": [inf] * 64}, "history": [{"used": 16, "best": inf}], "starts": 4, "value": inf,
+             "metric": "final_position_error", "column": "final_position_error_m", "controller": "adaptive"}  # fmt: skip
+    assert worst.figure(every, tmp_path / "every.png") == "every.png"
+    some = {**every, "monte_carlo_same_budget": {"running_max": [0.1, 0.2] + [inf] * 62}, "history": [{"used": 16, "best": 0.2}]}
+    assert worst.figure(some, tmp_path / "some.png") == "some.png"
+    assert matplotlib.image.imread(tmp_path / "every.png").shape[2] in (3, 4)
 
 
 def test_worst_with_its_gradient_cost_given_repeats_exactly(tmp_path):

@@ -410,17 +410,24 @@ def figure(result: dict, path: Path) -> str:
     from qjax.study.figures import save
 
     fig, ax = plt.subplots(figsize=(7, 4))
-    mc = np.asarray(result["monte_carlo_same_budget"]["running_max"])
-    ax.plot(np.arange(1, mc.size + 1), mc, color="#D55E00", ls="--", label="plain Monte-Carlo: running maximum")
+    mc = np.asarray(result["monte_carlo_same_budget"]["running_max"], float)
     h = result["history"]
-    ax.plot([e["used"] for e in h], [e["best"] for e in h], color="#0072B2", marker="o", ms=3,
+    used, best = np.asarray([e["used"] for e in h], float), np.asarray([e["best"] for e in h], float)
+    # a diverged rollout counts as +inf: only the finite values are drawn (every rollout diverged: none)
+    k, f = np.arange(1, mc.size + 1), np.isfinite(mc)
+    ax.plot(k[f], mc[f], color="#D55E00", ls="--", label="plain Monte-Carlo: running maximum")
+    ax.plot(used[np.isfinite(best)], best[np.isfinite(best)], color="#0072B2", marker="o", ms=3,
             label=f"Monte-Carlo phase, then projected gradient ascent ({result['starts']} starts)")  # fmt: skip
-    ax.axhline(result["value"], color="gray", lw=1, ls=":", label=f"found: {result['value']:.4g}")
+    if math.isfinite(result["value"]):
+        ax.axhline(result["value"], color="gray", lw=1, ls=":", label=f"found: {result['value']:.4g}")
+    if not (f.any() or np.isfinite(best).any()):
+        ax.text(0.5, 0.5, "every rollout drawn diverged: no finite value to draw", transform=ax.transAxes, ha="center")
     req = result["metric"].removeprefix("requirement:")
     ylabel = f"minus the robustness of {req} (> 0: violated)" if req != result["metric"] else f"worst {result['column']}"
     ax.set(xlabel="budget used [rollouts; a gradient counted at its measured cost]", ylabel=ylabel,
            title=f"Worst case of {result['controller']}: gradient search vs Monte-Carlo")  # fmt: skip
     ax.set_xscale("log")
+    ax.set_xlim(0.8, max(mc.size, float(used.max(initial=1.0))) * 1.25)
     ax.grid(alpha=0.3)
     ax.legend(fontsize=8)
     return save(fig, path).name
