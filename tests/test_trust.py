@@ -5,7 +5,9 @@ Sweeps here are tiny (0.2 s horizons, a few draws): what is tested is the bookke
 
 import json
 import math
+import textwrap
 import time
+from pathlib import Path
 
 import jax.numpy as jnp
 import numpy as np
@@ -318,6 +320,35 @@ def test_worsts_search_box_keeps_to_the_values_a_config_accepts(tmp_path):
     assert float(mass.lo) == np.finfo(np.float32).eps and float(np.float32(mass.lo)) > 0 and float(mass.hi) == pytest.approx(1.4)
     inside = worst.supports(sampling.load(sweep_file(tmp_path, body.replace("std = 0.3", "std = 0.1"))))["vehicle.mass"]
     assert (float(inside.lo), float(inside.hi)) == pytest.approx((0.2, 0.8))  # a box inside the bounds is left as it is
+
+
+def test_worsts_ascent_stays_inside_the_joint_rule_of_mass_inertia_and_com(tmp_path):
+    """The projection holds each value in its own support, not the rule they make together: a
+    CoM far enough out leaves no positive definite inertia about it (|com| < sqrt(I / m) =
+    0.0816 m here). The ascent stepped past it and reported |com| = 0.113 m, an impossible
+    vehicle whose replay command no config accepts, as a divergence found by gradient ascent.
+    Each such step is now halved back inside."""
+    import shlex
+
+    body = textwrap.dedent("""\
+        base = "%s"
+        n = 64
+        horizon = 0.3
+        controllers = ["adaptive"]
+        on_invalid = "resample"
+        set = { "vehicle.inertia" = [0.01, 0.01, 0.02], "vehicle.com" = [0.0, 0.0, 0.0], "gains.k_p_att" = 1.0, "gains.k_v_att" = 0.2 }
+        [axes."vehicle.com"]
+        dist = "disk"
+        radius = 0.12
+        """) % (Path(__file__).resolve().parent.parent / "configs" / "paper.toml")  # fmt: skip
+    (tmp_path / "s.toml").write_text(body)
+    r = worst.search(sampling.load(tmp_path / "s.toml"), budget=96, starts=4, gradient_cost=4.0, log=lambda *_: None)
+    assert r["found_by"] == "gradient ascent" and r["steps_shortened"] > 0
+    com = np.asarray(r["params"]["vehicle.com"])
+    assert np.linalg.norm(com) < math.sqrt(0.01 / 1.5) and com[2] == 0.0
+    words = shlex.split(r["replay"])
+    sets = [words[i + 1] for i, w in enumerate(words) if w == "--set"]
+    config.load(words[2], sets)  # the point replays: the config is accepted
 
 
 def test_a_sweep_whose_every_draw_is_rejected_gets_its_report(tmp_path, capsys):

@@ -210,8 +210,9 @@ def _gradient_cost(vg, objective, u, batch) -> float:
     return max(1.0, xla.cost_ratio(lambda: vg(u, batch), lambda: objective(u, batch)))
 
 
-def _ascend(vg, objective, u, batch, sup, scales, iterations: int, learning_rate: float, on_step):
-    """Adam ascent projected onto the supports. ``on_step(it, true, status, u)`` sees every
+def _ascend(vg, objective, u, batch, sup, scales, iterations: int, learning_rate: float, on_step, inside=None):
+    """Adam ascent projected onto the supports, each step then kept inside the domain by
+    ``inside(u, prev)`` (see :func:`_back_inside`). ``on_step(it, true, status, u)`` sees every
     point evaluated and may stop the ascent by returning a value; returns (u, that value)."""
     import optax
 
@@ -224,8 +225,9 @@ def _ascend(vg, objective, u, batch, sup, scales, iterations: int, learning_rate
             return u, stop
         g = jax.tree.map(lambda a: -jnp.nan_to_num(a), g)  # ascent
         upd, state = opt.update(g, state, u)
-        u = optax.apply_updates(u, upd)
+        prev, u = u, optax.apply_updates(u, upd)
         u = {p: jnp.asarray(sup[p].project(np.asarray(u[p]) * sup[p].scale) / sup[p].scale) for p in u}
+        u = u if inside is None else inside(u, prev)
     _, (_, true, status) = objective(u, batch)  # the end points
     return u, on_step(iterations, np.asarray(true, float), status, u)
 
@@ -251,7 +253,7 @@ def search(sw: sampling.Sweep, metric: str = "final_position_error", budget: int
     starts = int(sel.size)
     same_budget = lambda: monte_carlo(sw, cfg, metric, budget, seen=(fwd, true_mc, status_mc))  # noqa: E731  (its first n_mc draws are the phase's)
     base = {"metric": metric, "column": column, "controller": controller, "budget": budget, "monte_carlo_phase": n_mc, "starts": starts,
-            "sigmas": sigmas, "gradient_cost_from": "measured" if gradient_cost is None else "given"}  # fmt: skip
+            "sigmas": sigmas, "gradient_cost_from": "measured" if gradient_cost is None else "given", "steps_shortened": 0}  # fmt: skip
     diverged = divergence(sw, controller, sel, values, status_mc, "monte-carlo phase")
     if diverged is not None:  # the worst case there is: report it, no ascent needed
         log(f"worst: {diverged['count']} of {n_mc} Monte-Carlo draws diverged inside the supports (first: sample {diverged['sample']})")
@@ -292,7 +294,12 @@ def search(sw: sampling.Sweep, metric: str = "final_position_error", budget: int
             history.append({"used": n_mc + (it + 1) * step_cost, "best": max(best["true"], history[0]["best"])})
         return None
 
-    u, hit = _ascend(vg, objective, u, batch, sup, scales, iterations, learning_rate, on_step)
+    shortened = []  # per step, the starts whose step would have left the domain (a joint rule the projection does not hold)
+    u, hit = _ascend(vg, objective, u, batch, sup, scales, iterations, learning_rate, on_step,
+                     lambda u, prev: _back_inside(u, prev, lambda x: _outside(sw, values, x, scales), shortened))  # fmt: skip
+    base["steps_shortened"] = sum(shortened)
+    if base["steps_shortened"]:
+        log(f"worst: {base['steps_shortened']} ascent steps were shortened to stay inside the sweep's domain ({_domain_rule(sw)})")
     log(f"worst: plain Monte-Carlo with the same budget, {budget} draws (the first {n_mc} are the Monte-Carlo phase's)")
     mc = same_budget()
     if hit is not None:
@@ -304,6 +311,37 @@ def search(sw: sampling.Sweep, metric: str = "final_position_error", budget: int
             "start_sample": sample, "used": n_mc + iterations * step_cost + starts, "iterations": iterations, "gradient_cost_rollouts": ratio,
             "history": history, "monte_carlo_same_budget": mc, "diverged": None,
             "replay": replay_command(sw, controller, {**held, **{p: np.asarray(v).tolist() for p, v in point.items()}}, sample)}  # fmt: skip
+
+
+def _back_inside(u, prev, outside, shortened: list, halvings: int = 20):
+    """The rows of ``u`` that left the domain (``outside(u)``: a mask) moved back towards
+    ``prev`` (inside: the starts are valid draws), halving their step until they are inside, or
+    back at ``prev``; ``shortened`` gets the number of rows moved. The
+    projection onto the supports holds each value in its own; a joint rule (the inertia about
+    the CoM) it cannot, and an ascent that crossed one reported an impossible vehicle, whose
+    replay command no config accepts, as the worst case."""
+    rows = lambda mask, a: mask.reshape((-1,) + (1,) * (a.ndim - 1))  # noqa: E731
+    out = outside(u)
+    shortened.append(int(out.sum()))
+    for _ in range(halvings):
+        if not out.any():
+            return u
+        u = {p: jnp.where(rows(out, u[p]), (u[p] + prev[p]) / 2, u[p]) for p in u}
+        out = outside(u)
+    return {p: jnp.where(rows(out, u[p]), prev[p], u[p]) for p in u}
+
+
+def _outside(sw, values, u, scales) -> np.ndarray:
+    """Which of the ascent's current points (one per start) break a rule of the sweep's domain
+    that the projection onto the supports does not hold: a joint one, such as a positive
+    definite inertia about the CoM (:func:`constraints.invalid`, as for the draws)."""
+    point = {p: np.asarray(v) for p, v in values.items() if p in sw.axes}
+    point.update({p: np.asarray(u[p] * scales[p], float) for p in u})
+    return constraints.invalid(sw, point, int(np.asarray(next(iter(u.values()))).shape[0]))[0]
+
+
+def _domain_rule(sw) -> str:
+    return "the inertia about the centre of mass" if any(p in sw.axes for p in constraints.BODY) else "a bound of a swept value"
 
 
 def _pick(sw, sup, sel, values, true_mc, best):
