@@ -163,6 +163,11 @@ def test_form_keeps_both_design_points_of_a_two_sided_failure():
     (["--requirement", "x_within", "--seed", "-1"], "--seed: must be a whole number >= 0, got -1"),  # was numpy's traceback, and an empty --out
     (["--requirement", "x_within", "--level-size", "1"], "--level-size: must be a whole number in [100, 1000000], got 1"),
     (["--requirement", "x_within", "--starts", "65"], "--starts: must be a whole number in [1, 64], got 65"),
+    # every rollout fails a threshold <= 0 (FORM compiled, then ran until it was stopped), and in
+    # float32 1e39 was inf: nothing failed, and subset simulation ran to its budget
+    (["--metric", "final_position_error", "--threshold", "-1"], "--threshold: must be > 0 (final_position_error is >= 0, so a threshold of -1 fails"),
+    (["--metric", "ise", "--threshold", "1e39"], "--threshold: 1e+39 is beyond float32's range (|x| <= 3.403e+38)"),
+    (["--requirement", "x_within", "--method", "form,is,form"], "--method: form listed twice (each method runs once)"),
 ])  # fmt: skip
 def test_bad_reliability_input_is_one_line_and_leaves_nothing(tmp_path, capsys, args, needle):
     out = tmp_path / "out"

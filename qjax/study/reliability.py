@@ -28,7 +28,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from qjax import xla
+from qjax import config, xla
 from qjax.controllers import family_of
 from qjax.errors import ConfigError
 from qjax.rollout import BAD_STATUSES, STATUS_NAMES, rollout, summarize
@@ -70,8 +70,13 @@ def check_args(methods, target_cov, budget, threshold, metric) -> tuple[str, ...
         raise ConfigError(f"--target-cov: must be in (0, 1), got {target_cov}")
     if not isinstance(budget, int) or not 16 <= budget <= MAX_BUDGET:
         raise ConfigError(f"--budget: must be a whole number of rollouts in [16, {MAX_BUDGET}] per method, got {budget}")
+    twice = sorted({m for m in methods if methods.count(m) > 1})
+    if twice:
+        raise ConfigError(f"--method: {', '.join(twice)} listed twice (each method runs once)")
     if not metric.startswith(objectives.REQUIREMENT) and (threshold is None or not math.isfinite(threshold)):
         raise ConfigError(f"--threshold: --metric {metric} needs a finite threshold (failure: the metric >= it), got {threshold}")
+    if not metric.startswith(objectives.REQUIREMENT) and threshold <= 0:  # every metric is >= 0: P = 1, no rare event to estimate
+        raise ConfigError(f"--threshold: must be > 0 ({metric} is >= 0, so a threshold of {threshold:g} fails every rollout), got {threshold:g}")
     return methods
 
 
@@ -82,6 +87,8 @@ def problem(sw: sampling.Sweep, metric: str, threshold: float | None, controller
         raise ConfigError(f"{sw.source}: reliability needs on_invalid = \"error\" and sampling = \"random\" (a rejection or a design changes the distribution)")
     if not isinstance(noise_sample, int) or not 0 <= noise_sample < sw.n_samples:
         raise ConfigError(f"--noise-sample: must be a sample of the sweep in [0, {sw.n_samples - 1}], got {noise_sample}")
+    if threshold is not None:  # in float32, 1e39 was compared as inf: nothing ever failed, and subset simulation ran to its budget
+        config.check_range({"--threshold": threshold}, sw.run.sim.dtype, "")
     sw, controller = batching.one_controller(sw, controller)
     bases = {p: sampling.get_path(sw.base_params, p) for p in sw.axes}
     transform = standard.Transform(sw.axes, bases, sw.source)
