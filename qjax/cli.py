@@ -382,7 +382,9 @@ def _stress(args) -> int:
             located = lev is not None and b.get("inside_range", True)
             parts.append(f"{float(q):.0%} at {lev:.4g} [{b['ci_low']:.4g}, {b['ci_high']:.4g}]" if located else f"{float(q):.0%}: {b['note']}")
         print(f"{c:>18}: " + "; ".join(parts))
-    print(f"{r['draws']} draws per controller along {r['axis']}; wrote {Path(args.out) / 'stress.json'}")
+    skipped = sum(x["draws"] for x in r["rejected"])
+    ran = f" ({skipped} broke a constraint and did not run)" if skipped else ""
+    print(f"{r['draws']} draws per controller along {r['axis']}{ran}; wrote {Path(args.out) / 'stress.json'}")
     return 0
 
 

@@ -351,6 +351,24 @@ def test_worsts_ascent_stays_inside_the_joint_rule_of_mass_inertia_and_com(tmp_p
     config.load(words[2], sets)  # the point replays: the config is accepted
 
 
+def test_stress_refuses_levels_an_axis_cannot_take_and_counts_the_draws_it_could_not_run(tmp_path, capsys):
+    """``--range -1 1`` on the mass ran only the level 1 (the others broke mass > 0 and were
+    dropped without a word), said "24 draws" and "converged at no level from -1". A CoM level
+    past the inertia's limit (0.129 m here) is known only per draw: those draws are counted, and
+    the notes speak of the levels that ran."""
+    sw = sampling.load(sweep_file(tmp_path))
+    one_line_exit_2(capsys, ["stress", str(sweep_file(tmp_path)), "--axis", "vehicle.com", "--range", "-0.1", "0.5", "--out", str(tmp_path / "a")])
+    with pytest.raises(ConfigError, match=r"^--range: -1 to 1 reaches past what vehicle.mass may be: vehicle.mass must be > 0$"):
+        stress.stress(sampling.load(sweep_file(tmp_path, SWEEP + '[axes."vehicle.mass"]\ndist = "relative"\nspread = 0.1\n')), "vehicle.mass", -1.0, 1.0)
+    r = stress.stress(sw, "vehicle.com", 0.0, 0.5, levels=3, n=4, rounds=0, log=lambda *_: None)
+    assert r["draws"] == 12 and [(x["level"], x["draws"]) for x in r["rejected"]] == [(0.25, 4), (0.5, 4)]
+    assert r["rejected"][0]["reason"] == "the inertia about the centre of mass must be positive definite"
+    for entry in r["controllers"].values():
+        assert [lv["level"] for lv in entry["levels"]] == [0.0]
+        assert all("from -" not in b["note"] and ("above it (the levels above broke" in b["note"] or "below the range" in b["note"])
+                   for b in entry["boundaries"].values())  # fmt: skip
+
+
 def test_a_sweep_whose_every_draw_is_rejected_gets_its_report(tmp_path, capsys):
     """on_invalid = "reject" with every draw invalid: the table was written, then the report
     divided by zero draws (ZeroDivisionError, exit 1). It now reports 0/0 with no rate."""

@@ -54,6 +54,12 @@ def _violates(b: dict, lo, hi) -> bool:
                 or ("lt" in b and np.max(hi) >= b["lt"]) or ("le" in b and np.max(hi) > b["le"]))  # fmt: skip
 
 
+def range_breaks(path: str, lo: float, hi: float) -> str | None:
+    """Why levels ``lo`` to ``hi`` of ``path`` break its bounds (None if they keep to them)."""
+    b = bounds_of(path)
+    return f"{path} must {_rule(b)}" if b and _violates(b, lo, hi) else None
+
+
 def within_bounds(b: dict, lo, hi, eps: float):
     """The box ``[lo, hi]`` clipped to bounds ``b`` (:func:`bounds_of`): with on_invalid =
     "resample" or "reject" a distribution may reach past them (a normal mass 3 sigma below 0),

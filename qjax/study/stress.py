@@ -212,17 +212,20 @@ def stress(sw: sampling.Sweep, axis: str, low: float | None = None, high: float 
     if not (math.isfinite(lo) and math.isfinite(hi) and lo < hi):
         raise ConfigError(f"--range: needs LOW < HIGH, both finite, got {lo}, {hi}")
     config.check_range({"--range": [float(lo), float(hi)]}, sw.run.sim.dtype, "")  # in float32, a level of 1e39 ran as inf
+    _check_levels(sw, path, lo, hi)
     controllers = list(sw.spec.controllers)
     cfg = sw.sim_config()
     rows: dict[str, list] = {c: [] for c in controllers}  # (level, converged) per rollout
-    counter = [0]
+    counter, rejected = [0], {}  # draws so far; level -> (draws that broke a constraint, the first one's reason)
 
     def run_level(level: float):
         idx = np.arange(counter[0], counter[0] + n)
         counter[0] += n
         values, _ = sampling.draw(sw, idx)
         values[path] = level_values(sw, path, values[path], level)
-        bad = constraints.invalid(sw, values, n)[0]
+        bad, why = constraints.invalid(sw, values, n)
+        if bad.any():  # not run: a CoM out past the inertia, say (they were dropped without a word)
+            rejected[level] = (rejected.get(level, (0, ""))[0] + int(bad.sum()), why[int(np.flatnonzero(bad)[0])])
         host = batching.params_for(sw, values, idx, rejected=bad)
         res = rollout_mixed(host, cfg, batching.row_families(controllers, n))
         conv = _converged(sw, res, cfg).reshape(n, len(controllers))
@@ -257,12 +260,18 @@ def stress(sw: sampling.Sweep, axis: str, low: float | None = None, high: float 
             run_level(level)
         log(f"stress: round {r + 1}: {len(targets)} levels at the boundaries, {counter[0]} draws so far")
     f = fits()
-    result = {"axis": path, "range": [lo, hi], "thresholds": list(thresholds), "draws": counter[0], "controllers": {}}
+    result = {"axis": path, "range": [lo, hi], "thresholds": list(thresholds), "draws": counter[0], "controllers": {},
+              "rejected": [{"level": x, "draws": k, "reason": r} for x, (k, r) in sorted(rejected.items())]}  # fmt: skip
+    if rejected:
+        k, (x, (_, r)) = sum(v[0] for v in rejected.values()), min(rejected.items())
+        log(f"stress: {k} of {counter[0]} draws broke a constraint and did not run, at {len(rejected)} level(s) (first at {x:g}: {r})")
     for c, (u, k, m, fit) in f.items():
         entry = {"levels": [{"level": float(x), "n": int(mm), "converged": int(kk), "rate": kk / mm,
                              "wilson": list(stats.wilson(int(kk), int(mm)))} for x, kk, mm in zip(u, k, m)]}  # fmt: skip
         if fit is None:
-            entry["boundaries"] = {str(q): {"level": None, "note": _no_fit_note(why_no_fit(u, k, m), lo, hi)} for q in thresholds}
+            ran = (float(u.min()), float(u.max())) if u.size else (lo, hi)  # the levels that ran, not the range asked for
+            note = _no_fit_note(why_no_fit(u, k, m), *ran, cut=(ran[0] > lo, ran[1] < hi))
+            entry["boundaries"] = {str(q): {"level": None, "note": note} for q in thresholds}
         else:
             entry["probit"] = {"a": fit[0], "b": fit[1]}
             entry["boundaries"] = {}
@@ -276,13 +285,24 @@ def stress(sw: sampling.Sweep, axis: str, low: float | None = None, high: float 
     return result
 
 
-def _no_fit_note(why: str | None, lo: float, hi: float) -> str:
+def _check_levels(sw: sampling.Sweep, path: str, lo: float, hi: float) -> None:
+    """Refuse a range of levels the axis cannot take: a scalar's bounds (a mass > 0), or a
+    negative norm of a vector axis (the level is its norm)."""
+    shape = sw.axes[path][1]
+    why = constraints.range_breaks(path, lo, hi) if not shape else ("the level of a vector axis is its norm, >= 0" if lo < 0 else None)
+    if why is not None:
+        raise ConfigError(f"--range: {lo:g} to {hi:g} reaches past what {path} may be: {why}")
+
+
+def _no_fit_note(why: str | None, lo: float, hi: float, cut=(False, False)) -> str:
+    """``lo``, ``hi``: the lowest and highest levels that ran; ``cut``: whether levels below,
+    above them broke a constraint and did not run."""
     if why == "empty":
-        return 'no draw ran: every one broke a constraint (on_invalid = "reject")'
+        return "no draw ran: every one broke a constraint"
     if why == "all":
-        return f"converged at every level up to {hi:g}: the boundary lies above the range"
+        return f"converged at every level up to {hi:g}: the boundary lies above " + ("it (the levels above broke a constraint)" if cut[1] else "the range")
     if why == "none":
-        return f"converged at no level from {lo:g}: the boundary lies below the range"
+        return f"converged at no level from {lo:g}: the boundary lies below " + ("it (the levels below broke a constraint)" if cut[0] else "the range")
     if why is not None:
         return f"the data {why}: the boundary lies in that gap, but no probit fit can place it; add levels or draws there"
     return "the probit fit failed on these data (no maximum found)"
