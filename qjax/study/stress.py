@@ -265,24 +265,28 @@ def stress(sw: sampling.Sweep, axis: str, low: float | None = None, high: float 
     if rejected:
         k, (x, (_, r)) = sum(v[0] for v in rejected.values()), min(rejected.items())
         log(f"stress: {k} of {counter[0]} draws broke a constraint and did not run, at {len(rejected)} level(s) (first at {x:g}: {r})")
-    for c, (u, k, m, fit) in f.items():
-        entry = {"levels": [{"level": float(x), "n": int(mm), "converged": int(kk), "rate": kk / mm,
-                             "wilson": list(stats.wilson(int(kk), int(mm)))} for x, kk, mm in zip(u, k, m)]}  # fmt: skip
-        if fit is None:
-            ran = (float(u.min()), float(u.max())) if u.size else (lo, hi)  # the levels that ran, not the range asked for
-            note = _no_fit_note(why_no_fit(u, k, m), *ran, cut=(ran[0] > lo, ran[1] < hi))
-            entry["boundaries"] = {str(q): {"level": None, "note": note} for q in thresholds}
-        else:
-            entry["probit"] = {"a": fit[0], "b": fit[1]}
-            entry["boundaries"] = {}
-            for q in thresholds:
-                bd = boundary(fit, q, data=(u, k, m))
-                bd["inside_range"] = bool(lo <= bd["level"] <= hi)
-                if not bd["inside_range"]:
-                    bd["note"] = f"outside the searched range [{lo:g}, {hi:g}]: the fit extrapolates to {bd['level']:.4g}"
-                entry["boundaries"][str(q)] = bd
-        result["controllers"][c] = entry
+    result["controllers"] = {c: _entry(u, k, m, fit, lo, hi, thresholds) for c, (u, k, m, fit) in f.items()}
     return result
+
+
+def _entry(u, k, m, fit, lo: float, hi: float, thresholds) -> dict:
+    """One controller's levels (rate, Wilson band) and boundaries, from its fit (None: a note)."""
+    entry = {"levels": [{"level": float(x), "n": int(mm), "converged": int(kk), "rate": kk / mm,
+                         "wilson": list(stats.wilson(int(kk), int(mm)))} for x, kk, mm in zip(u, k, m)]}  # fmt: skip
+    if fit is None:
+        ran = (float(u.min()), float(u.max())) if u.size else (lo, hi)  # the levels that ran, not the range asked for
+        note = _no_fit_note(why_no_fit(u, k, m), *ran, cut=(ran[0] > lo, ran[1] < hi))
+        entry["boundaries"] = {str(q): {"level": None, "note": note} for q in thresholds}
+        return entry
+    entry["probit"] = {"a": fit[0], "b": fit[1]}
+    entry["boundaries"] = {}
+    for q in thresholds:
+        bd = boundary(fit, q, data=(u, k, m))
+        bd["inside_range"] = bool(lo <= bd["level"] <= hi)
+        if not bd["inside_range"]:
+            bd["note"] = f"outside the searched range [{lo:g}, {hi:g}]: the fit extrapolates to {bd['level']:.4g}"
+        entry["boundaries"][str(q)] = bd
+    return entry
 
 
 def _check_levels(sw: sampling.Sweep, path: str, lo: float, hi: float) -> None:
