@@ -36,7 +36,7 @@ from typing import Annotated, Literal
 import jax
 import jax.numpy as jnp
 import numpy as np
-from pydantic import BaseModel, ConfigDict, Field, ValidationError
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
 
 from qjax import config, controllers, xla
 from qjax import rollout as rolling
@@ -113,6 +113,14 @@ class TuneSpec(BaseModel):
     holdout_n: Annotated[int, Field(strict=True, ge=0)] = 512  # before/after comparison draws
     holdout_seed: Annotated[int, Field(strict=True, ge=0)] = 300
     holdout_horizon: Positive | None = None  # s, default: the sweep's
+
+    @model_validator(mode="after")
+    def _pairs(self):
+        if self.tilt_margin_deg >= self.tilt_bound_deg:  # every validation rollout was "within the margin": no gains were ever kept
+            raise ValueError(f"tilt_margin_deg: must be below tilt_bound_deg ({self.tilt_bound_deg:g}), got {self.tilt_margin_deg:g}")
+        if self.eval_every > self.steps:  # no validation ran, so no step's gains could be kept
+            raise ValueError(f"eval_every: must be at most steps ({self.steps}), got {self.eval_every}")
+        return self
 
 
 # ----------------------------------------------------------------------------- the loss
@@ -232,10 +240,27 @@ def load(path: str | Path) -> TuneSpec:
     return spec.model_copy(update={"sweep": str(sweep_path), "gains": gains})
 
 
+def sweep_at(spec: TuneSpec, horizon: float, key: str, source: str | None = None) -> sampling.Sweep:
+    """The tune file's sweep for its controller over ``horizon``; a horizon the sweep's base
+    config refuses names the tune file's ``key`` (it named the sweep and its base config)."""
+    try:
+        return sampling.load(spec.sweep, {"controllers": [spec.controller], "horizon": horizon})
+    except ConfigError as e:
+        head, sep, why = str(e).partition("sim.horizon: ")
+        if not sep or source is None:
+            raise
+        raise ConfigError(f"{source}: {key}: {why}") from None
+
+
 def problem(spec: TuneSpec, dtype: str | None = None, source: str | None = None) -> Problem:
     """``source``: the tune file, which a refusal of its own keys names (default: the sweep)."""
-    over = {"controllers": [spec.controller], "horizon": spec.horizon}
-    sw = sampling.load(spec.sweep, over)
+    sw = sweep_at(spec, spec.horizon, "horizon", source)
+    if spec.holdout_horizon is not None:  # checked now: the comparison runs after the tuning
+        sweep_at(spec, spec.holdout_horizon, "holdout_horizon", source)
+    steps = sw.sim_config().n_steps
+    if source is not None and spec.checkpoint_every > steps:  # a tune file's chunk longer than the rollout: no checkpoints, and
+        raise ConfigError(f"{source}: checkpoint_every: must be at most the horizon's {steps} steps (0: no checkpoints), "  # none of
+                          f"got {spec.checkpoint_every}")  # fmt: skip  (the memory they save)
     names = [r.name for r in sw.run.requirement]
     if spec.loss.requirement is not None and spec.loss.requirement not in names:
         raise ConfigError(f"{source or spec.sweep}: loss.requirement: {spec.loss.requirement!r} is not a [[requirement]] of the sweep "

@@ -141,12 +141,34 @@ def test_tuning_lowers_validation_loss_and_gains_round_trip(tmp_path):
         ("stepz = 3\n", "stepz: Extra inputs are not permitted"),
         ('controller = "pid"\ngains = ["k_p", "k_rc"]\n', "gains: 'k_rc' is not a tunable gain of pid; allowed: k_p, k_d, k_i, k_p_att, k_v_att"),
         ('controller = "lqr"\n', "controller: unknown 'lqr' (allowed adaptive, non_adaptive"),
+        # every validation rollout was "within the margin" of the bound: no step's gains could be kept
+        ("tilt_bound_deg = 40.0\ntilt_margin_deg = 45.0\n", "tilt_margin_deg: must be below tilt_bound_deg (40), got 45"),
+        ("steps = 60\neval_every = 1000\n", "eval_every: must be at most steps (60), got 1000"),  # no validation ever ran
     ],
 )
 def test_bad_tune_config_names_the_key(tmp_path, body, needle):
     with pytest.raises(ConfigError) as e:
         tune.load(tune_file(tmp_path, body))
     assert needle in str(e.value) and "\n" not in str(e.value)
+
+
+@pytest.mark.parametrize("body, needle", [
+    # named the sweep and its base config, though the key is the tune file's
+    ("horizon = 1e-9\n", "horizon: must be a positive multiple of sim.dt=0.001, got 1e-09"),
+    # refused by the held-out comparison only, after the whole tuning had run
+    ("holdout_horizon = 1e9\n", "holdout_horizon: at most 10000000 control periods (10000 s at dt = 0.001 s)"),
+    ("holdout_horizon = 0.0015\n", "holdout_horizon: must be a positive multiple of sim.dt=0.001, got 0.0015"),
+    # a chunk longer than the rollout: no checkpoints (and none of the memory they save)
+    ("horizon = 2.0\ncheckpoint_every = 100000000\n", "checkpoint_every: must be at most the horizon's 2000 steps (0: no checkpoints)"),
+])  # fmt: skip
+def test_tune_values_checked_against_the_sweep_name_the_tune_file_before_anything_runs(tmp_path, capsys, body, needle):
+    from qjax.cli import main
+
+    path, out = tune_file(tmp_path, body), tmp_path / "out"
+    assert main(["tune", str(path), "--out", str(out)]) == 2
+    err = capsys.readouterr().err.strip()
+    assert err == f"qjax: error: {path}: {needle}" or err.startswith(f"qjax: error: {path}: {needle}"), err
+    assert "\n" not in err and not out.exists()
 
 
 @pytest.mark.parametrize("controller", ["pid", "geometric_integral"])
