@@ -30,6 +30,7 @@ from __future__ import annotations
 import collections
 import glob
 import linecache
+import os
 import re
 import tempfile
 import time
@@ -145,8 +146,17 @@ def part_of(frames: tuple[Frame, ...], anchor: str) -> str | None:
     hit = next((f for f in frames if f.function == anchor), None)
     if hit is None:
         return None
-    text = linecache.getline(hit.file, hit.line).strip()
-    return f"{hit.file.rsplit('/', 1)[-1]}:{hit.line}  {text[:60]}"
+    return f"{hit.file.rsplit('/', 1)[-1]}:{hit.line}  {source_line(hit.file, hit.line)[:60]}"
+
+
+def source_line(file: str, line: int) -> str:
+    """The text of ``file:line``. A program from the persistent compilation cache names the
+    files of the checkout that compiled it, which may be gone (a CI clone): then the file of
+    the same name in this qjax (the part charged stayed without its text)."""
+    text = linecache.getline(file, line)
+    if not text and "/qjax/" in file:
+        text = linecache.getline(os.path.join(os.path.dirname(os.path.abspath(__file__)), file.rsplit("/qjax/", 1)[1]), line)
+    return text.strip()
 
 
 def _kind_of(kernel: str) -> str:

@@ -140,3 +140,15 @@ def test_the_profile_charges_kernels_to_their_lines_through_nested_frames_and_di
             profiling.direction_of("jit(f)/transpose(jvp(f))/cond/branch_1_fun/jvp()/sin"),
             profiling.direction_of("jit(f)/transpose(jvp(f))/cond/branch_1_fun/transpose(jvp())/mul"),
             profiling.direction_of("jit(f)/jvp(f)/while/body/sin")} == set(profiling.DIRECTIONS)  # fmt: skip
+
+
+def test_a_cached_programs_frames_find_their_source_in_this_checkout():
+    """A program from the persistent cache names the files of the checkout that compiled it; a
+    CI clone since deleted left the profile's parts without their text, and its test failed."""
+    import inspect
+
+    from qjax import rollout
+
+    line = inspect.getsourcelines(rollout.step)[1]
+    assert profiling.source_line("/gone/clone/qjax/rollout.py", line) == "def step(cfg: SimConfig, p: Params, md: Model, carry: Carry, gate=None):"
+    assert profiling.source_line("/gone/elsewhere.py", 1) == ""
