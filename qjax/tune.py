@@ -244,7 +244,7 @@ def sweep_at(spec: TuneSpec, horizon: float, key: str, source: str | None = None
     """The tune file's sweep for its controller over ``horizon``; a horizon the sweep's base
     config refuses names the tune file's ``key`` (it named the sweep and its base config)."""
     try:
-        return sampling.load(spec.sweep, {"controllers": [spec.controller], "horizon": horizon})
+        return sampling.load(spec.sweep, {"controllers": [spec.controller], "horizon": horizon, "keep_traces": 0})  # no traces: tune runs none
     except ConfigError as e:
         head, sep, why = str(e).partition("sim.horizon: ")
         if not sep or source is None:

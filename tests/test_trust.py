@@ -291,6 +291,8 @@ def test_stress_fits_clear_data_and_tells_a_failed_fit_from_data_that_cannot_loc
     (["bench", "--devices", "1000"], "--devices: must be in [0, "),
     (["tune", "configs/tune.toml", "--out", "/tmp/qjax-never", "--devices", "-1"], "--devices: must be in [0, "),
     (["bench", "--horizon", "0"], "--horizon: must be in (0, 600] s, got 0"),
+    # named the sweep and its base config, after a first progress line
+    (["bench", "--quick", "--horizon", "0.0015"], "--horizon: must be a positive multiple of sim.dt=0.001, got 0.0015"),
     (["bench", "--sizes", "100000000"], "--sizes: every batch size must be in [1, 1048576], got [100000000]"),  # one batch: unbounded
     (["bench", "--profile", "--horizon", "10"], "--horizon: with --profile must be in (0, 2] s"),
     (["bench", "--profile", "--fusion"], "--profile and --fusion: each of --profile"),

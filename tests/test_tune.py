@@ -161,6 +161,7 @@ def test_bad_tune_config_names_the_key(tmp_path, body, needle):
     # a chunk longer than the rollout: no checkpoints (and none of the memory they save)
     ("horizon = 2.0\ncheckpoint_every = 100000000\n", "checkpoint_every: must be at most the horizon's 2000 steps (0: no checkpoints)"),
 ])  # fmt: skip
+
 def test_tune_values_checked_against_the_sweep_name_the_tune_file_before_anything_runs(tmp_path, capsys, body, needle):
     from qjax.cli import main
 
@@ -169,6 +170,15 @@ def test_tune_values_checked_against_the_sweep_name_the_tune_file_before_anythin
     err = capsys.readouterr().err.strip()
     assert err == f"qjax: error: {path}: {needle}" or err.startswith(f"qjax: error: {path}: {needle}"), err
     assert "\n" not in err and not out.exists()
+
+
+def test_a_tune_horizon_shorter_than_the_sweeps_trace_period_is_accepted(tmp_path):
+    """Tune records no traces, but a horizon under the sweep's trace_every (20 steps, with
+    keep_traces > 0) was refused for the sweep's trace_every, a key the tune file does not have."""
+    sweep = tmp_path / "s.toml"
+    sweep.write_text(f'base = "{BASE}"\nn = 4\nkeep_traces = 2\ntrace_every = 20\n[axes."vehicle.mass"]\ndist = "relative"\nspread = 0.1\n')
+    (tmp_path / "t.toml").write_text(f'sweep = "{sweep}"\nhorizon = 0.015\ncheckpoint_every = 5\n')
+    assert tune.problem(tune.load(tmp_path / "t.toml"), source="t.toml").cfg.n_steps == 15
 
 
 @pytest.mark.parametrize("controller", ["pid", "geometric_integral"])
