@@ -299,13 +299,12 @@ def _bench(args) -> int:
     if not 0 < horizon <= 600:
         raise ConfigError(f"--horizon: must be in (0, 600] s, got {horizon}")
     from qjax import config
-    from qjax.rollout import n_steps_for
     from qjax.study import sampling
 
     try:  # the benchmarks run the main sweep's control period (it named the sweep and its base config, after a first line)
-        n_steps_for(horizon, sampling.load(config.MAIN_SWEEP).run.sim.dt)
+        config.steps_of(horizon, sampling.load(config.MAIN_SWEEP).run.sim.dt, "--horizon")
     except ValueError as e:
-        raise ConfigError(f"--{e}") from None
+        raise ConfigError(str(e)) from None
     if args.json:
         from qjax.study import storage
 

@@ -9,6 +9,7 @@ validation, so they are checked by the same rules.
 from __future__ import annotations
 
 import dataclasses
+import functools
 import math
 import tomllib
 import typing
@@ -53,6 +54,15 @@ from qjax.sim.params import (
     Wind,
 )
 from qjax.sim.pytrees import Table
+
+
+def steps_of(horizon: float, dt: float, key: str = "horizon") -> int:
+    """The control periods of a horizon a config accepts: a positive whole multiple of ``dt``,
+    at most ``MAX_STEPS`` (a ValueError naming ``key`` otherwise)."""
+    n = n_steps_for(horizon, dt, key)
+    if n > MAX_STEPS:
+        raise ValueError(f"{key}: at most {MAX_STEPS} control periods ({MAX_STEPS * dt:g} s at dt = {dt:g} s), got {n} ({horizon:g} s)")
+    return n
 
 
 def _known_controller(name: str) -> str:
@@ -386,9 +396,7 @@ class SimSpec(_Section):
 
     @model_validator(mode="after")
     def _horizon(self):
-        n = n_steps_for(self.horizon, self.dt)  # raises with the key named
-        if n > MAX_STEPS:
-            raise ValueError(f"horizon: at most {MAX_STEPS} control periods ({MAX_STEPS * self.dt:g} s at dt = {self.dt:g} s), got {n} ({self.horizon:g} s)")
+        n = steps_of(self.horizon, self.dt)
         if self.trace_every > n:
             raise ValueError(f"trace_every: must be at most the number of steps ({n}), got {self.trace_every}")
         check_controllers(self.controllers)
@@ -703,23 +711,32 @@ def validate(raw: dict, source: str = "config", origins: dict | None = None, alo
     return spec
 
 
+# settings that act only beside a partner: key -> partner; OFF: each one's value while it is
+# off (a rotor fault applies from its time, a wind step starts at its time)
+PARTNER = {"actuator.effectiveness": "actuator.fault_time", "actuator.fault_time": "actuator.effectiveness",
+           "wind.step_velocity": "wind.step_time", "wind.step_ramp": "wind.step_time", "wind.step_time": "wind.step_velocity"}  # fmt: skip
+OFF = {"actuator.effectiveness": 1.0, "actuator.fault_time": math.inf, "wind.step_velocity": 0.0, "wind.step_ramp": 0.0, "wind.step_time": math.inf}
+
+
+def acts(key: str, value) -> bool:
+    """Is ``value`` of a :data:`PARTNER` key other than its off value (in any component)?"""
+    return bool(np.any(np.asarray(value, float) != OFF[key]))
+
+
+def partner_off(partner: str) -> str:
+    """Why a setting has no effect: its partner is off."""
+    return f"{partner} is {OFF[partner]:g}" + " for every rotor" * (partner == "actuator.effectiveness") + f": set {partner}"
+
+
 def check_inert(spec: RunSpec, source: str, swept=frozenset()) -> None:
     """Refuse a setting that its partner leaves without effect (a study would read it as
-    simulated): a rotor's lost effectiveness without a fault time, a fault time without a lost
-    effectiveness, a wind step without its time, a step time without a step. ``swept``: the
-    params paths a sweep draws (a drawn partner gives the setting its effect)."""
-    a, w = spec.actuator, spec.wind
-    lost, at = any(e != 1.0 for e in a.effectiveness), math.isfinite(a.fault_time)
-    step, when = any(w.step_velocity), math.isfinite(w.step_time)
-    pairs = (
-        (lost and not at, "actuator.effectiveness", "actuator.fault_time", "it applies from actuator.fault_time, which is inf: set it (0: the whole flight)"),
-        (at and not lost, "actuator.fault_time", "actuator.effectiveness", "actuator.effectiveness is 1 for every rotor: set the lost rotor's below 1"),
-        (step and not when, "wind.step_velocity", "wind.step_time", "it starts at wind.step_time, which is inf: set it"),
-        (when and not step, "wind.step_time", "wind.step_velocity", "wind.step_velocity is 0: set it"),
-    )  # fmt: skip
-    for inert, key, partner, why in pairs:
-        if inert and key not in swept and partner not in swept:
-            raise ConfigError(f"{source}: {key}: has no effect: {why}")
+    simulated): a rotor's lost effectiveness without a fault time, a wind step without its time,
+    and the reverse. ``swept``: the params paths a sweep draws (a drawn partner gives the setting
+    its effect; a drawn setting is the sweep's to check)."""
+    value = lambda key: functools.reduce(getattr, key.split("."), spec)  # noqa: E731
+    for key, partner in PARTNER.items():
+        if key not in swept and partner not in swept and acts(key, value(key)) and not acts(partner, value(partner)):
+            raise ConfigError(f"{source}: {key}: has no effect: {partner_off(partner)}")
 
 
 _LAWS_CHECKED: set = set()  # (family, id of its LawSpec) of the plug-in laws this process has traced

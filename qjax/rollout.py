@@ -822,9 +822,10 @@ def soft_peak_tilt_deg(m: Metrics, cfg: SimConfig):
     return jnp.degrees(jnp.arccos(jnp.clip(1.0 - lse, -1.0, 1.0)))
 
 
-def n_steps_for(horizon: float, dt: float) -> int:
-    """Number of control periods in ``horizon`` (must be a whole multiple of ``dt``)."""
+def n_steps_for(horizon: float, dt: float, key: str = "horizon") -> int:
+    """Number of control periods in ``horizon`` (must be a whole multiple of ``dt``; the
+    ValueError names ``key``)."""
     n = horizon / dt
     if not math.isfinite(n) or not math.isclose(n, round(n), rel_tol=0, abs_tol=1e-6) or round(n) < 1:
-        raise ValueError(f"horizon: must be a positive multiple of sim.dt={dt}, got {horizon}")
+        raise ValueError(f"{key}: must be a positive multiple of sim.dt={dt}, got {horizon}")
     return int(round(n))

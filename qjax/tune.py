@@ -241,15 +241,16 @@ def load(path: str | Path) -> TuneSpec:
 
 
 def sweep_at(spec: TuneSpec, horizon: float, key: str, source: str | None = None) -> sampling.Sweep:
-    """The tune file's sweep for its controller over ``horizon``; a horizon the sweep's base
-    config refuses names the tune file's ``key`` (it named the sweep and its base config)."""
-    try:
-        return sampling.load(spec.sweep, {"controllers": [spec.controller], "horizon": horizon, "keep_traces": 0})  # no traces: tune runs none
-    except ConfigError as e:
-        head, sep, why = str(e).partition("sim.horizon: ")
-        if not sep or source is None:
-            raise
-        raise ConfigError(f"{source}: {key}: {why}") from None
+    """The tune file's sweep for its controller over ``horizon`` (without traces: tune records
+    none). With ``source``, a horizon the sweep's control period refuses names the tune file's
+    ``key`` (it named the sweep and its base config)."""
+    over = {"controllers": [spec.controller], "keep_traces": 0}
+    if source is not None:
+        try:
+            config.steps_of(horizon, sampling.load(spec.sweep, over).run.sim.dt, key)
+        except ValueError as e:
+            raise ConfigError(f"{source}: {e}") from None
+    return sampling.load(spec.sweep, {**over, "horizon": horizon})
 
 
 def problem(spec: TuneSpec, dtype: str | None = None, source: str | None = None) -> Problem:

@@ -443,10 +443,11 @@ def test_gradients_flow_through_a_stochastic_rollout_with_the_key_fixed():
         ("payload.mass=-0.1", "payload.mass: Input should be greater than or equal to 0"),
         ("wind.model='force'", "wind.model: turbulence, gusts, air_velocity and wind steps act through drag"),
         # a setting that its partner leaves without effect was accepted and not simulated
-        ("actuator.effectiveness=[0.5, 1, 1, 1]", "actuator.effectiveness: has no effect: it applies from actuator.fault_time, which is inf"),
-        ("actuator.fault_time=1.0", "actuator.fault_time: has no effect: actuator.effectiveness is 1 for every rotor"),
-        ("wind.step_velocity=[1.0, 0.0, 0.0]", "wind.step_velocity: has no effect: it starts at wind.step_time, which is inf"),
-        ("wind.step_time=1.0", "wind.step_time: has no effect: wind.step_velocity is 0"),
+        ("actuator.effectiveness=[0.5, 1, 1, 1]", "actuator.effectiveness: has no effect: actuator.fault_time is inf: set actuator.fault_time"),
+        ("actuator.fault_time=1.0", "actuator.fault_time: has no effect: actuator.effectiveness is 1 for every rotor: set actuator.effectiveness"),
+        ("wind.step_velocity=[1.0, 0.0, 0.0]", "wind.step_velocity: has no effect: wind.step_time is inf: set wind.step_time"),
+        ("wind.step_time=1.0", "wind.step_time: has no effect: wind.step_velocity is 0: set wind.step_velocity"),
+        ("wind.step_ramp=0.5", "wind.step_ramp: has no effect: wind.step_time is inf: set wind.step_time"),
     ],
 )
 def test_bad_scenario_values_name_the_key(override, needle):
@@ -471,7 +472,7 @@ def test_a_wind_step_under_the_force_model_and_inert_partners_in_a_sweep(tmp_pat
     assert sampling.load(drawn).features()["rotor_fault"]
     alone = tmp_path / "alone.toml"
     alone.write_text(head + '[axes."vehicle.mass"]\ndist = "relative"\nspread = 0.1\n')
-    with pytest.raises(ConfigError, match=rf"^{alone}: {base}: actuator.effectiveness: has no effect: it applies from actuator.fault_time"):
+    with pytest.raises(ConfigError, match=rf"^{alone}: {base}: actuator.effectiveness: has no effect: actuator.fault_time is inf"):
         sampling.load(alone)
 
 

@@ -309,14 +309,9 @@ def _inert_reason(sw: "Sweep", path: str) -> str | None:
         return "the base config's wind.turbulence.intensity is 0: set it > 0"
     if path.startswith("wind.gust.") and path != "wind.gust.peak" and not swept("wind.gust.peak") and not np.any(base("wind.gust.peak")):
         return "the base config has no gust (wind.gust.peak = 0): set wind.gust.peak"
-    if path in ("wind.step_velocity", "wind.step_ramp") and not swept("wind.step_time") and not np.isfinite(base("wind.step_time")):
-        return "the base config has no wind step (wind.step_time = inf): set wind.step_time"
-    if path == "wind.step_time" and not swept("wind.step_velocity") and not np.any(base("wind.step_velocity")):
-        return "the base config's wind.step_velocity is 0: set it"
-    if path == "actuator.effectiveness" and not swept("actuator.fault_time") and not np.isfinite(base("actuator.fault_time")):
-        return "the base config has no rotor fault (actuator.fault_time = inf): set actuator.fault_time"
-    if path == "actuator.fault_time" and not swept("actuator.effectiveness") and np.all(base("actuator.effectiveness") == 1):
-        return "the base config's actuator.effectiveness is 1 for every rotor: set it below 1"
+    partner = config.PARTNER.get(path)
+    if partner is not None and not swept(partner) and not config.acts(partner, base(partner)):
+        return "the base config's " + config.partner_off(partner)
     laws = [spec_of(c) for c in sw.spec.controllers]
     if path.startswith(gain_tables()) and not any(path.startswith(law.read_prefixes()) for law in laws):
         return f"none of the sweep's controllers ({', '.join(sw.spec.controllers)}) reads it"

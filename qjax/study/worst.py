@@ -294,12 +294,13 @@ def search(sw: sampling.Sweep, metric: str = "final_position_error", budget: int
             history.append({"used": n_mc + (it + 1) * step_cost, "best": max(best["true"], history[0]["best"])})
         return None
 
-    shortened = []  # per step, the starts whose step would have left the domain (a joint rule the projection does not hold)
+    shortened = []  # per step: the starts whose step would have left the domain (a joint rule the projection does not hold), why
     u, hit = _ascend(vg, objective, u, batch, sup, scales, iterations, learning_rate, on_step,
                      lambda u, prev: _back_inside(u, prev, lambda x: _outside(sw, values, x, scales), shortened))  # fmt: skip
-    base["steps_shortened"] = sum(shortened)
+    base["steps_shortened"] = sum(k for k, _ in shortened)
     if base["steps_shortened"]:
-        log(f"worst: {base['steps_shortened']} ascent steps were shortened to stay inside the sweep's domain ({_domain_rule(sw)})")
+        why = next(r for k, r in shortened if k)
+        log(f"worst: {base['steps_shortened']} ascent steps were shortened to stay inside the sweep's domain (first: {why})")
     log(f"worst: plain Monte-Carlo with the same budget, {budget} draws (the first {n_mc} are the Monte-Carlo phase's)")
     mc = same_budget()
     if hit is not None:
@@ -316,32 +317,28 @@ def search(sw: sampling.Sweep, metric: str = "final_position_error", budget: int
 def _back_inside(u, prev, outside, shortened: list, halvings: int = 20):
     """The rows of ``u`` that left the domain (``outside(u)``: a mask) moved back towards
     ``prev`` (inside: the starts are valid draws), halving their step until they are inside, or
-    back at ``prev``; ``shortened`` gets the number of rows moved. The
+    back at ``prev``; ``shortened`` gets the number of rows moved and the first one's reason. The
     projection onto the supports holds each value in its own; a joint rule (the inertia about
     the CoM) it cannot, and an ascent that crossed one reported an impossible vehicle, whose
     replay command no config accepts, as the worst case."""
     rows = lambda mask, a: mask.reshape((-1,) + (1,) * (a.ndim - 1))  # noqa: E731
-    out = outside(u)
-    shortened.append(int(out.sum()))
+    out, why = outside(u)
+    shortened.append((int(out.sum()), why[int(np.argmax(out))] if out.any() else ""))
     for _ in range(halvings):
         if not out.any():
             return u
         u = {p: jnp.where(rows(out, u[p]), (u[p] + prev[p]) / 2, u[p]) for p in u}
-        out = outside(u)
+        out = outside(u)[0]
     return {p: jnp.where(rows(out, u[p]), prev[p], u[p]) for p in u}
 
 
-def _outside(sw, values, u, scales) -> np.ndarray:
+def _outside(sw, values, u, scales) -> tuple[np.ndarray, list[str]]:
     """Which of the ascent's current points (one per start) break a rule of the sweep's domain
-    that the projection onto the supports does not hold: a joint one, such as a positive
-    definite inertia about the CoM (:func:`constraints.invalid`, as for the draws)."""
+    that the projection onto the supports does not hold, and why: a joint one, such as a
+    positive definite inertia about the CoM (:func:`constraints.invalid`, as for the draws)."""
     point = {p: np.asarray(v) for p, v in values.items() if p in sw.axes}
     point.update({p: np.asarray(u[p] * scales[p], float) for p in u})
-    return constraints.invalid(sw, point, int(np.asarray(next(iter(u.values()))).shape[0]))[0]
-
-
-def _domain_rule(sw) -> str:
-    return "the inertia about the centre of mass" if any(p in sw.axes for p in constraints.BODY) else "a bound of a swept value"
+    return constraints.invalid(sw, point, int(np.asarray(next(iter(u.values()))).shape[0]))
 
 
 def _pick(sw, sup, sel, values, true_mc, best):
