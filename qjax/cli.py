@@ -9,6 +9,7 @@ from pathlib import Path
 
 import qjax
 import qjax.controllers
+from qjax import xla
 from qjax.errors import ConfigError, PrecisionError, QjaxError
 
 
@@ -195,9 +196,12 @@ def _replay(args) -> int:
     # row itself is recomputed exactly by the sweep's own programs
     _note("recomputing the table row with the sweep's own programs (another compile)")
     rows = sweep.replay_row(sw, args.sample, controllers)
+    here = xla.bits_class() if man.get("platform") == "cpu" else man.get("isa")
+    same = man.get("isa") == here  # bits hold per class (qjax.xla)
+    label = "bit for bit" if same else f"computed for {man.get('isa')}, this process compiles for {here}: the last bits may differ"
     for name in controllers:
         row = rows[name]
-        print(f"{name:>13}: sweep row, bit for bit: status={STATUS_NAMES[int(row['status'])]}, final |e_p| = {float(row['final_position_error_m']):.9g} m")
+        print(f"{name:>13}: sweep row, {label}: status={STATUS_NAMES[int(row['status'])]}, final |e_p| = {float(row['final_position_error_m']):.9g} m")
     print(f"wrote {len(paths)} files to {out}")
     return 0
 
@@ -621,6 +625,7 @@ def main(argv: list[str] | None = None) -> int:
     args.argv = argv
     if argv is None:  # the command line itself (a test or a notebook calling main() keeps its own JAX settings)
         use_compilation_cache()
+        xla.use_multi_output_fusion()  # before JAX's backend starts (see qjax.xla)
     try:
         try:
             return args.func(args)

@@ -19,6 +19,16 @@ approximation than on AVX2, so the float64 paper case differs in its last bits (
 dtypes only the float64 ``rsqrt`` differs. :func:`isa_class` names the
 class a process compiles for; the golden values are recorded per class, and a sweep's manifest
 states it, so a replay on another class is not mistaken for a lost bit.
+
+XLA's CPU multi-output fusion (off by default in XLA) merges sibling loops that read the same
+operands into one loop with several outputs: the step's 377 kernels per all-off env-step become
+210 and its executed operations 2659 -> 1693, and all-off runs 1.53x, all-on 1.11x as fast
+(``examples/multi_output_fusion.py``; the performance page). It is a backend option that only ``XLA_FLAGS`` sets (``xla_backend_extra_options`` is a
+map, which a program's ``compiler_options`` cannot carry), so it is a choice for the whole
+process: :func:`use_multi_output_fusion` makes it before JAX's backend starts, and the command
+line does. It moves the last bits (it changes where LLVM contracts multiply-adds), so it is part
+of the class that bits hold for: :func:`bits_class`, read from a compiled probe rather than from
+the environment.
 """
 
 from __future__ import annotations
@@ -52,6 +62,40 @@ def isa_class() -> str:
     cap = re.search(r"--xla_cpu_max_isa=(\w+)", os.environ.get("XLA_FLAGS", ""))
     capped = cap.group(1).upper() if cap and cap.group(1).upper() in X86_ISAS else best
     return min(best, capped, key=X86_ISAS.index).lower()
+
+
+MULTI_OUTPUT_FUSION = "--xla_backend_extra_options=xla_cpu_use_multi_output_fusion"
+OPT_OUT = "QJAX_MULTI_OUTPUT_FUSION"  # "0": the command line leaves XLA's default fusion alone
+
+
+def use_multi_output_fusion() -> bool:
+    """Ask XLA for multi-output fusion in this process (appended to ``XLA_FLAGS``): no effect
+    once JAX's backend has started, where ``XLA_FLAGS`` already sets backend options (the user's
+    own are kept), or with ``QJAX_MULTI_OUTPUT_FUSION=0``. Returns whether it asked; whether it
+    took effect is :func:`multi_output_fusion`."""
+    flags = os.environ.get("XLA_FLAGS", "")
+    if os.environ.get(OPT_OUT, "1") == "0" or "xla_backend_extra_options" in flags:
+        return False
+    os.environ["XLA_FLAGS"] = f"{flags} {MULTI_OUTPUT_FUSION}".strip()
+    return True
+
+
+@functools.cache
+def multi_output_fusion() -> bool:
+    """Whether this process's XLA CPU programs are compiled with multi-output fusion: two
+    sibling loops over one operand, compiled, come out as one fusion with a tuple of outputs
+    (False off CPU)."""
+    if jax.default_backend() != "cpu":
+        return False
+    x = jax.ShapeDtypeStruct((256,), np.float32)
+    hlo = jax.jit(lambda v: (jax.numpy.exp(v) + 1.0, jax.numpy.exp(v) * 2.0)).lower(x).compile().as_text()
+    return any(re.search(r"= \(.*\) fusion\(", line) for line in hlo.splitlines())
+
+
+def bits_class() -> str:
+    """The class that results hold bit for bit in: :func:`isa_class`, with ``+mof`` where
+    :func:`multi_output_fusion` is on (``"avx2+mof"``)."""
+    return isa_class() + ("+mof" if multi_output_fusion() else "")
 
 
 @functools.cache

@@ -208,26 +208,48 @@ sweep.run(sampling.load({str(path)!r}), {str(out)!r}, quiet=True)
     pd.testing.assert_frame_equal(pd.read_parquet(out / "results.parquet"), sweep.run(sampling.load(path), quiet=True).table)
 
 
-def test_a_process_capped_at_avx2_reproduces_the_avx2_golden_values():
-    """The bits hold per vector ISA class (qjax.xla): a process whose XLA_FLAGS cap it at AVX2
-    says so and computes the AVX2 class's golden values, both dtypes, on an AVX-512 machine too
-    (where the suite's own process checks the AVX-512 class)."""
+@pytest.mark.parametrize("fusion", [False, True], ids=["xla-default", "multi-output-fusion"])
+def test_a_process_capped_at_avx2_reproduces_the_avx2_golden_values(fusion):
+    """The bits hold per class (qjax.xla): a process whose XLA_FLAGS cap it at AVX2 says so and
+    computes that class's golden values, both dtypes, on an AVX-512 machine too (where the
+    suite's own process checks the AVX-512 class); with multi-output fusion asked for as the
+    command line asks (xla.use_multi_output_fusion), the "avx2+mof" class's."""
     import platform
 
     if platform.machine().lower() not in ("x86_64", "amd64"):
         pytest.skip("xla_cpu_max_isa caps x86-64 ISAs only")
-    code = """
+    code = f"""
 import jax
 jax.config.update("jax_enable_x64", True)
 from qjax import xla
+assert xla.use_multi_output_fusion() if {fusion} else True
 from tests.data.record_golden import mismatches
-assert xla.isa_class() == "avx2", xla.isa_class()
+assert xla.bits_class() == {"avx2+mof" if fusion else "avx2"!r}, xla.bits_class()
 for dtype in ("float32", "float64"):
-    assert mismatches(dtype) == {}, dtype
+    assert mismatches(dtype) == {{}}, dtype
 """
-    env = {**os.environ, "XLA_FLAGS": (os.environ.get("XLA_FLAGS", "") + " --xla_cpu_max_isa=AVX2").strip()}
+    flags = (os.environ.get("XLA_FLAGS", "") + " --xla_cpu_max_isa=AVX2").strip()
+    env = {k: v for k, v in {**os.environ, "XLA_FLAGS": flags}.items() if k != "QJAX_MULTI_OUTPUT_FUSION"}
     proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300, env=env)
     assert proc.returncode == 0, proc.stderr[-3000:]
+
+
+def test_multi_output_fusion_is_asked_before_the_backend_starts_and_read_from_a_compile():
+    """use_multi_output_fusion appends the option to XLA_FLAGS; the class is read from a
+    compiled probe, so a request made after JAX's backend started, an opt-out, or the user's own
+    backend options (kept as they are) all leave it off, and say so."""
+    probe = "from qjax import xla; {pre}asked = xla.use_multi_output_fusion(); print(asked, xla.multi_output_fusion(), xla.bits_class())"
+    cases = {  # (code before the request, extra environment) -> (asked, in effect)
+        ("", ()): ("True", "True"),
+        ("import jax.numpy as jnp; jnp.ones(3); ", ()): ("True", "False"),
+        ("", (("QJAX_MULTI_OUTPUT_FUSION", "0"),)): ("False", "False"),
+        ("", (("XLA_FLAGS", "--xla_backend_extra_options=xla_cpu_flatten_after_fusion"),)): ("False", "False"),
+    }
+    base = {k: v for k, v in os.environ.items() if k not in ("QJAX_MULTI_OUTPUT_FUSION", "XLA_FLAGS")}
+    for (pre, extra), want in cases.items():
+        proc = subprocess.run([sys.executable, "-c", probe.format(pre=pre)], capture_output=True, text=True, timeout=300, env={**base, **dict(extra)})
+        asked, on, cls = proc.stdout.split()
+        assert proc.returncode == 0 and (asked, on) == want and cls.endswith("+mof") == (on == "True"), (pre, extra, proc.stdout, proc.stderr[-2000:])
 
 
 def test_the_docs_python_examples_run(tmp_path):

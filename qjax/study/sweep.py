@@ -440,7 +440,7 @@ def _manifest(sweep, plan: _Plan, cfg, rule: dict, n_devices: int) -> dict:
         "discrete_axes": [p for p, (d, _) in sweep.axes.items() if isinstance(d, (sampling.Grid, sampling.Choice))],
         "heatmap_columns": sweep.heatmap_columns, "on_invalid": sweep.spec.on_invalid, "stopping_rule": rule,
         "versions": versions(), "devices": [str(d) for d in jax.devices()[:n_devices]], "platform": platform_,
-        "isa": xla.isa_class() if platform_ == "cpu" else None, "complete": False,
+        "isa": xla.bits_class() if platform_ == "cpu" else None, "complete": False,
     }  # fmt: skip
 
 
@@ -505,9 +505,9 @@ def _open(folder: _Folder, plan: _Plan, manifest: dict, resume: bool, rule: dict
         if old.get("stopping_rule", NO_RULE) != rule:
             raise ConfigError(f"{out}: --resume: the folder was started with {describe_rule(old.get('stopping_rule', NO_RULE))}, this run asks "
                               f"for {describe_rule(rule)}; resume with the same stopping rule (or choose another --out)")  # fmt: skip
-        if old.get("isa", manifest["isa"]) != manifest["isa"]:  # see qjax.xla: bits hold per vector ISA
+        if old.get("isa", manifest["isa"]) != manifest["isa"]:  # see qjax.xla: bits hold per class
             _say(f"qjax: {out}: its chunks were computed for {old['isa']}, this process compiles for {manifest['isa']}: "
-                 "the new chunks' float64 values may differ from theirs in the last bits", folder.quiet)  # fmt: skip
+                 "the new chunks' values may differ from theirs in the last bits", folder.quiet)  # fmt: skip
         manifest.update({k + "_before": old[k] for k in ("wall_s", "compile_s") if k in old})  # kept from the runs that computed the chunks
     elif folder.existing():
         if not resume:
