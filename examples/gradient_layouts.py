@@ -14,6 +14,13 @@ one device) against its ``jax.value_and_grad`` laid out three ways:
   step's residuals kept, so no forward work is done twice), the gradients summed: the loss's
   mean is a sum over rows. Memory grows with the horizon: about 0.5 KB per row and step.
 
+With ``--devices`` the process runs as the command line does (one device per core, XLA's
+multi-output fusion) and compares one batch with the layout ``qjax tune`` trains with where it
+can (``tune.blocked_value_and_grad``: each device's rows in blocks, each block's value_and_grad
+whole):
+
+    python3 examples/gradient_layouts.py --devices --n 4096 --horizon 10 --blocks 512 256 --rounds 2
+
 Prints each one's median time against the forward pass, XLA's temporaries and how far its
 gradient is from the checkpointed one's.
 """
@@ -31,7 +38,7 @@ from jax.flatten_util import ravel_pytree
 
 from qjax import xla
 from qjax.rollout import rollout
-from qjax.tune import TuneSpec, aggregate, batch_loss, problem, sample_loss, smooth_robustness, with_gains
+from qjax.tune import TuneSpec, aggregate, batch_loss, blocked_value_and_grad, problem, sample_loss, smooth_robustness, with_gains
 
 SWEEP = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), "sweeps", "wind_com.toml")
 
@@ -46,11 +53,16 @@ def in_blocks(batch, b: int):
     return jax.tree.map(lambda a: a.reshape((a.shape[0] // b, b) + a.shape[1:]), batch)
 
 
-def layouts(pb, blocks):
+def layouts(pb, blocks, devices: bool = False):
     """name -> the function of ``(theta, batch)`` each layout compiles."""
     cfg, loss, n = pb.cfg, pb.spec.loss, pb.spec.n_train
     plain = dataclasses.replace(cfg, checkpoint_every=0)
     out = {"forward": lambda th, bt: batch_loss(th, bt, cfg, loss), "checkpointed": jax.value_and_grad(lambda th, bt: batch_loss(th, bt, cfg, loss))}
+    if devices:
+        nd = len(jax.devices())
+        for b in blocks:
+            out[f"{nd} devices, blocks {b} (tune)"] = lambda th, bt, b=b: blocked_value_and_grad(th, bt, cfg, loss, (nd, b))
+        return out
     for b in blocks:
         mapped = lambda th, bt, b=b: aggregate(jax.lax.map(lambda r: per_row(th, r, cfg, loss), in_blocks(bt, b)).reshape(n), loss)  # noqa: E731
         out[f"blocks {b}, checkpointed"] = jax.value_and_grad(mapped)
@@ -70,17 +82,24 @@ def main() -> None:
     ap.add_argument("--horizon", type=float, default=1.0)
     ap.add_argument("--blocks", type=int, nargs="*", default=[512, 256])
     ap.add_argument("--rounds", type=int, default=3)
+    ap.add_argument("--devices", action="store_true", help="one device per core and multi-output fusion, as the command line runs")
     a = ap.parse_args()
+    if a.devices:
+        import qjax
+
+        qjax.use_cpu_devices()
+        xla.use_multi_output_fusion()
     pb = problem(TuneSpec(sweep=SWEEP, horizon=a.horizon, n_train=a.n, n_val=1, checkpoint_every=25), dtype="float32")
-    if pb.spec.loss.aggregate != "mean" or any(a.n % b for b in a.blocks):
+    if pb.spec.loss.aggregate != "mean" or any(a.n % (b * len(jax.devices())) for b in a.blocks):
         raise SystemExit("the block layouts need the mean loss and blocks that divide --n")
     args = (pb.theta0, pb.train)
-    progs = {name: xla.jit(f).lower(*args).compile() for name, f in layouts(pb, a.blocks).items()}
+    progs = {name: xla.jit(f).lower(*args).compile() for name, f in layouts(pb, a.blocks, a.devices).items()}
     outs = {name: p(*args) for name, p in progs.items()}
     ref = ravel_pytree(outs["checkpointed"][1])[0]
     times = xla.interleaved_times({name: (lambda p=p: p(*args)) for name, p in progs.items()}, a.rounds)
     fwd = float(np.median(times["forward"]))
-    print(f"tune's loss, N = {a.n} over {a.horizon:g} s, float32, {a.rounds} interleaved rounds: forward {fwd:.3f} s")
+    print(f"tune's loss, N = {a.n} over {a.horizon:g} s, float32, {len(jax.devices())} devices ({xla.bits_class()}), "
+          f"{a.rounds} interleaved rounds: forward {fwd:.3f} s")  # fmt: skip
     for name, p in progs.items():
         if name == "forward":
             continue

@@ -179,8 +179,57 @@ def with_gains(batch: Params, theta: dict, family: str = "adaptive") -> Params:
 
 
 def batch_loss(theta: dict, batch: Params, cfg: SimConfig, loss: LossSpec):
+    return aggregate(sample_losses(theta, batch, cfg, loss), loss)
+
+
+def sample_losses(theta: dict, batch: Params, cfg: SimConfig, loss: LossSpec):
+    """The loss of each rollout of ``batch`` under the gains ``theta``."""
     res = jax.vmap(rollout, in_axes=(0, None))(with_gains(batch, theta, cfg.controller), cfg)
-    return aggregate(sample_loss(res.metrics, loss, cfg.horizon, smooth_robustness(res, cfg, loss)), loss)
+    return sample_loss(res.metrics, loss, cfg.horizon, smooth_robustness(res, cfg, loss))
+
+
+def grad_blocks(n: int, loss: LossSpec) -> tuple[int, int] | None:
+    """``(devices, rows per block)`` where the training gradient runs in blocks, else None.
+
+    On CPU the mean loss's gradient runs each device's rows in blocks that fit its L2 cache
+    (``batching.rows_per_device``), each block's value_and_grad whole (forward, checkpointed
+    recompute and transpose while its rows are in the cache), the blocks' sums then added:
+    N = 4096 over 1 s on 2 cores, with XLA's multi-output fusion, 1.31x faster than one batch
+    (``examples/gradient_layouts.py --devices``; the performance page). CVaR sorts the whole
+    batch, so it keeps one batch, as does a batch that the devices and blocks do not divide."""
+    n_dev, per = len(jax.devices()), batching.rows_per_device()
+    if loss.aggregate != "mean" or per is None or n % n_dev or n // n_dev <= per or (n // n_dev) % per:
+        return None
+    return n_dev, per
+
+
+def blocked_value_and_grad(theta: dict, batch: Params, cfg: SimConfig, loss: LossSpec, layout: tuple[int, int]):
+    """:func:`batch_loss` and its gradient in the blocks of ``layout`` (:func:`grad_blocks`):
+    the batch split over the devices (``shard_map``), each device's rows mapped over in blocks."""
+    from jax.sharding import PartitionSpec
+
+    n_dev, per = layout
+    n = jax.tree.leaves(batch)[0].shape[0]
+    one = jax.value_and_grad(lambda th, rows: jnp.sum(sample_losses(th, rows, cfg, loss)))
+
+    def local(th, rows):
+        split = jax.tree.map(lambda a: a.reshape((a.shape[0] // per, per) + a.shape[1:]), rows)
+        vals, grads = jax.lax.map(lambda r: one(th, r), split)
+        total = lambda x: jax.lax.psum(jnp.sum(x, 0), "batch") / n  # noqa: E731  (the mean: a sum over rows)
+        return total(vals), jax.tree.map(total, grads)
+
+    mesh = batching.sharding(n_dev).mesh
+    spec = (PartitionSpec(), PartitionSpec("batch"))
+    return jax.shard_map(local, mesh=mesh, in_specs=spec, out_specs=(PartitionSpec(), PartitionSpec()), check_vma=False)(theta, batch)
+
+
+def train_value_and_grad(n: int, loss: LossSpec):
+    """The jitted ``(theta, batch, cfg, loss) -> (loss, gradient)`` that tune trains with: in
+    blocks where :func:`grad_blocks` says so, else ``jax.value_and_grad`` of :func:`batch_loss`."""
+    layout = grad_blocks(n, loss)
+    if layout is None:
+        return xla.jit(jax.value_and_grad(batch_loss), static_argnums=(2, 3))
+    return xla.jit(lambda th, b, cfg, ls: blocked_value_and_grad(th, b, cfg, ls, layout), static_argnums=(2, 3))
 
 
 def smooth_robustness(res, cfg: SimConfig, loss: LossSpec):
@@ -302,7 +351,7 @@ def optimize(pb: Problem, log=print) -> dict:
 
     spec = pb.spec
     opt = optax.chain(optax.clip_by_global_norm(spec.clip_norm), optax.inject_hyperparams(optax.adam)(learning_rate=spec.learning_rate))
-    value_and_grad = xla.jit(jax.value_and_grad(batch_loss), static_argnums=(2, 3))
+    value_and_grad = train_value_and_grad(spec.n_train, spec.loss)
     val_eval = xla.jit(evaluate, static_argnums=(2, 3))
 
     theta, state = pb.theta0, opt.init(pb.theta0)
@@ -529,8 +578,8 @@ def bench_grad(n: int = 256, horizon: float = 20.0, checkpoint_every: int = 25, 
     pb = problem(spec, dtype="float32")
     args = (pb.theta0, pb.train)
     fwd = xla.jit(batch_loss, static_argnums=(2, 3)).lower(*args, pb.cfg, spec.loss).compile()
-    vg = xla.jit(jax.value_and_grad(batch_loss), static_argnums=(2, 3)).lower(*args, pb.cfg, spec.loss).compile()
-    out = {"n": n, "horizon_s": horizon, "checkpoint_every": checkpoint_every}
+    vg = train_value_and_grad(n, spec.loss).lower(*args, pb.cfg, spec.loss).compile()  # what tune trains with
+    out = {"n": n, "horizon_s": horizon, "checkpoint_every": checkpoint_every, "blocks": grad_blocks(n, spec.loss)}
     progs = {"forward": fwd, "value_and_grad": vg}
     jax.block_until_ready([f(*args) for f in progs.values()])
     for name, times in xla.interleaved_times({k: (lambda f=f: f(*args)) for k, f in progs.items()}, rounds).items():
@@ -547,7 +596,8 @@ def bench_grad(n: int = 256, horizon: float = 20.0, checkpoint_every: int = 25, 
     # value_and_grad = the checkpointed forward + per chunk its recomputed forward, which keeps
     # each step's residuals + per step its transpose: the scheme cannot cost less than 1 + that ratio
     out["grad_over_forward_bound"] = 1.0 + out["step_vjp_over_step"]
-    log(f"grad N={n}, {horizon:g} s: forward {out['forward_s']:.2f} s, value_and_grad {out['value_and_grad_s']:.2f} s "
+    layout = "one batch" if out["blocks"] is None else f"blocks of {out['blocks'][1]} rows on each of {out['blocks'][0]} devices"
+    log(f"grad N={n}, {horizon:g} s: forward {out['forward_s']:.2f} s, value_and_grad {out['value_and_grad_s']:.2f} s in {layout} "
         f"({out['grad_over_forward']:.2f}x); XLA temporaries: forward {out['forward_temp_mb']:.2f} MB, value_and_grad "
         f"{out['value_and_grad_temp_mb']:.1f} MB checkpointed every {checkpoint_every} steps, "
         f"{out['value_and_grad_unchecked_temp_mb']:.0f} MB without; one step's vjp (its forward, keeping the residuals, and its transpose into the carry and the gains) costs "

@@ -109,6 +109,23 @@ def test_the_held_adjoint_is_jaxs_own_gradient_with_fewer_kernels(fd_problem):
         jax.jvp(lambda th: f(th, on), (pb.theta0,), (ones,))
 
 
+def test_the_blocked_gradient_is_the_batch_gradient(fd_problem, monkeypatch):
+    """Tune's training gradient in blocks of rows (tune.grad_blocks: each block's value_and_grad
+    whole, the sums added) equals value_and_grad of the batch's mean loss, and the layout is
+    chosen only where it can be: a mean loss, rows that the devices and blocks divide."""
+    pb = fd_problem
+    v0, g0 = VALUE_AND_GRAD(pb.theta0, pb.train, pb.cfg, pb.spec.loss)
+    v1, g1 = jax.jit(tune.blocked_value_and_grad, static_argnums=(2, 3, 4))(pb.theta0, pb.train, pb.cfg, pb.spec.loss, (1, 1))
+    assert float(v1) == pytest.approx(float(v0), rel=1e-13)
+    for k in g0:
+        np.testing.assert_allclose(g1[k], g0[k], rtol=1e-11)
+    monkeypatch.setattr(tune.batching, "rows_per_device", lambda: 256)
+    nd, mean, cvar = len(jax.devices()), pb.spec.loss, pb.spec.loss.model_copy(update={"aggregate": "cvar"})
+    assert tune.grad_blocks(nd * 1024, mean) == (nd, 256)
+    assert tune.grad_blocks(nd * 1024, cvar) is None and tune.grad_blocks(nd * 256, mean) is None  # CVaR sorts; one block is the batch
+    assert tune.grad_blocks(nd * 1000, mean) is None  # 256 does not divide a device's rows
+
+
 def test_cvar_is_the_mean_of_the_tail():
     x = jnp.arange(10.0)
     assert float(tune.aggregate(x, tune.LossSpec(aggregate="cvar", alpha=0.8))) == pytest.approx(8.5)
