@@ -18,9 +18,11 @@ def _run(args) -> int:
     from qjax.study import simulate, storage
 
     overrides = list(args.set or [])
+    named = {text: f"--set {text}" for text in overrides}  # a refused value names the option that gave it
     if args.horizon is not None:
         overrides.append(f"sim.horizon={args.horizon}")
-    spec = config.load(args.config, overrides, args.override or [])
+        named[overrides[-1]] = f"--horizon {args.horizon:g}"
+    spec = config.load(args.config, overrides, args.override or [], named=named)
     if spec.sim.trace_every < 1:
         raise ConfigError(f"{args.config}: sim.trace_every: qjax run records traces, so it must be >= 1 (got {spec.sim.trace_every})")
     storage.check_writable(args.out)  # before the simulation, not after it

@@ -801,10 +801,12 @@ def merge(raw: dict, other: dict) -> dict:
 
 
 def load(path: str | Path, overrides: list[str] | tuple[str, ...] = (), files: list | tuple = (), requirements: list | tuple = (),
-         alone: bool = True) -> RunSpec:
+         alone: bool = True, named: dict | None = None) -> RunSpec:
     """Read, override and validate a run config: override ``files`` (TOML, e.g. the
     ``tuned_gains.toml`` of ``qjax tune``) are merged first, then ``KEY=VALUE`` overrides;
-    ``requirements`` (tables) are added to the config's ``[[requirement]]`` list."""
+    ``requirements`` (tables) are added to the config's ``[[requirement]]`` list. ``named``:
+    ``{override: the option that gave it}`` (``{"sim.horizon=5": "--horizon 5"}``), so that a
+    refusal of its key names the config and that option."""
     raw, origins = read_toml(path), {}
     for f in files:
         table = read_toml(f)
@@ -814,7 +816,9 @@ def load(path: str | Path, overrides: list[str] | tuple[str, ...] = (), files: l
         raw["requirement"] = [*raw.get("requirement", []), *requirements]
     for text in overrides:
         key, value = parse_override(text)
-        origins.pop(".".join(key), None)  # a --set after the file: the base config's line names it
+        origins.pop(".".join(key), None)  # after the files: the base config's line, or the option, names it
+        if named and text in named:
+            origins[".".join(key)] = f"{path} {named[text]}"
         set_path(raw, key, value)
     return validate(raw, str(path), origins, alone)
 

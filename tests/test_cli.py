@@ -39,7 +39,9 @@ def test_qjax_run_bad_config_is_one_line(tmp_path, capsys):
     rc = main(["run", "configs/paper.toml", "--out", str(tmp_path), "--set", "vehicle.mass=-1"])
     err = capsys.readouterr().err
     assert rc == 2
-    assert err.strip() == "qjax: error: configs/paper.toml: vehicle.mass: Input should be greater than 0 (got -1)"
+    assert err.strip() == "qjax: error: configs/paper.toml --set vehicle.mass=-1: vehicle.mass: Input should be greater than 0 (got -1)"
     assert not any(tmp_path.iterdir())  # nothing half-written
+    assert main(["run", "configs/paper.toml", "--out", str(tmp_path), "--horizon", "0.0005"]) == 2  # the option that gave it is named
+    assert capsys.readouterr().err.startswith("qjax: error: configs/paper.toml --horizon 0.0005: sim.horizon: must be a positive multiple")
     rc = main(["run", str(tmp_path / "missing.toml"), "--out", str(tmp_path)])
     assert rc == 2 and "missing.toml: file not found" in capsys.readouterr().err

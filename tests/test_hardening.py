@@ -309,7 +309,8 @@ def test_corrupt_folders_are_one_line_for_report_replay_and_resume(done, tmp_pat
 def test_cli_numbers_out_of_range(done, tmp_path, capsys):
     # accepted, 1e39 was simulated in float32 as inf (status non_finite); float64 holds it
     err = one_line_exit_2(capsys, ["run", "configs/paper.toml", "--set", "wind.force=[1e39, 0.0, 0.0]", "--out", str(tmp_path / "r")])
-    assert err.endswith('configs/paper.toml: wind.force: 1e+39 is beyond float32\'s range (|x| <= 3.403e+38); use sim.dtype = "float64"')
+    assert err.endswith('configs/paper.toml --set wind.force=[1e39, 0.0, 0.0]: wind.force: 1e+39 is beyond float32\'s range (|x| <= 3.403e+38); '
+                        'use sim.dtype = "float64"')  # fmt: skip
     assert not (tmp_path / "r").exists()
     config.load("configs/paper.toml", ["sim.dtype='float64'", "wind.force=[1e39, 0.0, 0.0]"])
     assert "--worst: must be >= 0" in one_line_exit_2(capsys, ["report", str(done[1]), "--worst", "-5"])

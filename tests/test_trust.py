@@ -405,9 +405,9 @@ def test_a_bad_key_of_an_override_file_is_refused_naming_that_file(tmp_path, cap
         (tmp_path / "ov.toml").write_text(text)
         err = one_line_exit_2(capsys, ["run", "configs/paper.toml", "--override", str(tmp_path / "ov.toml"), "--out", str(tmp_path / "o")])
         assert err.startswith(f"qjax: error: {tmp_path / 'ov.toml'}: ") and words in err, err
-    (tmp_path / "ov.toml").write_text('[vehicle]\nmass = "x"\n')  # a --set of the key after the file: the base config's line
+    (tmp_path / "ov.toml").write_text('[vehicle]\nmass = "x"\n')  # a --set of the key after the file: the config and that option
     err = one_line_exit_2(capsys, ["run", "configs/paper.toml", "--override", str(tmp_path / "ov.toml"), "--set", "vehicle.mass=-1.0"])
-    assert err.startswith("qjax: error: configs/paper.toml: vehicle.mass: Input should be greater than 0")
+    assert err.startswith("qjax: error: configs/paper.toml --set vehicle.mass=-1.0: vehicle.mass: Input should be greater than 0")
 
 
 def test_num_processes_zero_names_itself(tmp_path, capsys):
