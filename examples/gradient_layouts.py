@@ -14,8 +14,8 @@ one device) against its ``jax.value_and_grad`` laid out three ways:
   step's residuals kept, so no forward work is done twice), the gradients summed: the loss's
   mean is a sum over rows. Memory grows with the horizon: about 0.5 KB per row and step.
 
-With ``--devices`` the process runs as the command line does (one device per core, XLA's
-multi-output fusion) and compares one batch with the layout ``qjax tune`` trains with where it
+With ``--devices`` the process runs one device per core, as the command line does, with XLA's
+multi-output fusion (opt in: see ``qjax.xla``), and compares one batch with the layout ``qjax tune`` trains with where it
 can (``tune.blocked_value_and_grad``: each device's rows in blocks, each block's value_and_grad
 whole):
 
@@ -82,7 +82,7 @@ def main() -> None:
     ap.add_argument("--horizon", type=float, default=1.0)
     ap.add_argument("--blocks", type=int, nargs="*", default=[512, 256])
     ap.add_argument("--rounds", type=int, default=3)
-    ap.add_argument("--devices", action="store_true", help="one device per core and multi-output fusion, as the command line runs")
+    ap.add_argument("--devices", action="store_true", help="one device per core, with XLA's multi-output fusion")
     a = ap.parse_args()
     if a.devices:
         import qjax

@@ -622,12 +622,21 @@ def use_compilation_cache() -> None:
     jax.config.update("jax_persistent_cache_min_compile_time_secs", 1.0)
 
 
+def use_xla_options() -> None:
+    """XLA's multi-output fusion with ``QJAX_MULTI_OUTPUT_FUSION=1``, before JAX's backend starts
+    (opt in: see qjax.xla)."""
+    import os
+
+    if os.environ.get(xla.OPT_IN) == "1":
+        xla.use_multi_output_fusion()
+
+
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     args.argv = argv
     if argv is None:  # the command line itself (a test or a notebook calling main() keeps its own JAX settings)
         use_compilation_cache()
-        xla.use_multi_output_fusion()  # before JAX's backend starts (see qjax.xla)
+        use_xla_options()
     try:
         try:
             return args.func(args)

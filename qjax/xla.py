@@ -23,12 +23,18 @@ states it, so a replay on another class is not mistaken for a lost bit.
 XLA's CPU multi-output fusion (off by default in XLA) merges sibling loops that read the same
 operands into one loop with several outputs: the step's 377 kernels per all-off env-step become
 210 and its executed operations 2659 -> 1693, and all-off runs 1.53x, all-on 1.11x as fast
-(``examples/multi_output_fusion.py``; the performance page). It is a backend option that only ``XLA_FLAGS`` sets (``xla_backend_extra_options`` is a
-map, which a program's ``compiler_options`` cannot carry), so it is a choice for the whole
-process: :func:`use_multi_output_fusion` makes it before JAX's backend starts, and the command
-line does. It moves the last bits (it changes where LLVM contracts multiply-adds), so it is part
-of the class that bits hold for: :func:`bits_class`, read from a compiled probe rather than from
-the environment.
+(``examples/multi_output_fusion.py``; the performance page). It is opt in, because it
+miscompiles: jaxlib 0.10.2 gives tune's loss a wrong value (247.7 for 2.139, at N = 256 over
+1 s) when value_and_grad runs checkpointed chunks whose conditionals JAX transposes itself
+(``SimConfig.held_adjoint = False``), a pattern that a plug-in law's own ``lax.cond`` can make
+too. The default programs agreed with XLA's default to rounding in every test and check run
+here, but a pass that is wrong once is not trusted silently. It is a backend option that only
+``XLA_FLAGS`` sets (``xla_backend_extra_options`` is a map, which a program's
+``compiler_options`` cannot carry), so it is a choice for the whole process:
+:func:`use_multi_output_fusion` makes it before JAX's backend starts, and the command line does
+with ``QJAX_MULTI_OUTPUT_FUSION=1``. It moves the last bits (it changes where LLVM contracts
+multiply-adds), so it is part of the class that bits hold for: :func:`bits_class`, read from a
+compiled probe rather than from the environment.
 """
 
 from __future__ import annotations
@@ -65,16 +71,16 @@ def isa_class() -> str:
 
 
 MULTI_OUTPUT_FUSION = "--xla_backend_extra_options=xla_cpu_use_multi_output_fusion"
-OPT_OUT = "QJAX_MULTI_OUTPUT_FUSION"  # "0": the command line leaves XLA's default fusion alone
+OPT_IN = "QJAX_MULTI_OUTPUT_FUSION"  # "1": the command line asks for multi-output fusion (see above)
 
 
 def use_multi_output_fusion() -> bool:
-    """Ask XLA for multi-output fusion in this process (appended to ``XLA_FLAGS``): no effect
-    once JAX's backend has started, where ``XLA_FLAGS`` already sets backend options (the user's
-    own are kept), or with ``QJAX_MULTI_OUTPUT_FUSION=0``. Returns whether it asked; whether it
-    took effect is :func:`multi_output_fusion`."""
+    """Ask XLA for multi-output fusion in this process (appended to ``XLA_FLAGS``; read the
+    module doc first: it is opt in because it miscompiled a gradient): no effect once JAX's
+    backend has started, or where ``XLA_FLAGS`` already sets backend options (the user's own are
+    kept). Returns whether it asked; whether it took effect is :func:`multi_output_fusion`."""
     flags = os.environ.get("XLA_FLAGS", "")
-    if os.environ.get(OPT_OUT, "1") == "0" or "xla_backend_extra_options" in flags:
+    if "xla_backend_extra_options" in flags:
         return False
     os.environ["XLA_FLAGS"] = f"{flags} {MULTI_OUTPUT_FUSION}".strip()
     return True

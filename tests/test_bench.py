@@ -56,9 +56,11 @@ def test_blocks_concatenate_in_row_order_with_the_last_padded():
 
 
 def test_held_values_are_computed_once_and_change_only_rounding():
-    """The step's shared values behind conditionals (SimConfig.held): XLA then runs far fewer
-    operations (it would not if it folded the always-true gate), and the rollout agrees with
-    the freely fused one to float32 rounding."""
+    """The step's shared values behind conditionals (SimConfig.held): under XLA's default fusion
+    (the test process's class) XLA then runs far fewer operations (it would not if it folded
+    the always-true gate), and the rollout agrees with the freely fused one to float32
+    rounding. (Under multi-output fusion the counts are about equal, and held still runs
+    faster: qjax bench --fusion.)"""
     import dataclasses
 
     from qjax import config

@@ -96,16 +96,17 @@ def test_resume_after_a_kill_before_the_merge_keeps_the_timings(done, tmp_path):
 
 
 def test_resume_on_another_vector_isa_says_so(done, tmp_path, capsys):
-    """The bits hold per vector ISA class (qjax.xla): the manifest states the class, and a
-    resume on another class says that its float64 values may differ in the last bits."""
+    """The bits hold per class (qjax.xla: the vector ISA, with or without multi-output fusion):
+    the manifest states the class, and a resume on another class says that its values may
+    differ in the last bits."""
     path, src, table, _ = done
     out = copy_folder(src, tmp_path / "isa")
     man = json.loads((out / "manifest.json").read_text())
-    assert man["isa"] == xla.isa_class()
+    assert man["isa"] == xla.bits_class()
     (out / "results.parquet").unlink()
     (out / "manifest.json").write_text(json.dumps({**man, "complete": False, "isa": "sse4_2"}))
     sweep.run(sampling.load(path), out, resume=True)
-    assert f"its chunks were computed for sse4_2, this process compiles for {xla.isa_class()}" in capsys.readouterr().err
+    assert f"its chunks were computed for sse4_2, this process compiles for {xla.bits_class()}" in capsys.readouterr().err
     pd.testing.assert_frame_equal(pd.read_parquet(out / "results.parquet"), table)
 
 

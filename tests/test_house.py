@@ -228,28 +228,60 @@ assert xla.bits_class() == {"avx2+mof" if fusion else "avx2"!r}, xla.bits_class(
 for dtype in ("float32", "float64"):
     assert mismatches(dtype) == {{}}, dtype
 """
-    flags = (os.environ.get("XLA_FLAGS", "") + " --xla_cpu_max_isa=AVX2").strip()
+    inherited = [f for f in os.environ.get("XLA_FLAGS", "").split() if "xla_backend_extra_options" not in f]  # each case sets its own
+    flags = " ".join([*inherited, "--xla_cpu_max_isa=AVX2"])
     env = {k: v for k, v in {**os.environ, "XLA_FLAGS": flags}.items() if k != "QJAX_MULTI_OUTPUT_FUSION"}
     proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300, env=env)
     assert proc.returncode == 0, proc.stderr[-3000:]
 
 
-def test_multi_output_fusion_is_asked_before_the_backend_starts_and_read_from_a_compile():
-    """use_multi_output_fusion appends the option to XLA_FLAGS; the class is read from a
-    compiled probe, so a request made after JAX's backend started, an opt-out, or the user's own
-    backend options (kept as they are) all leave it off, and say so."""
-    probe = "from qjax import xla; {pre}asked = xla.use_multi_output_fusion(); print(asked, xla.multi_output_fusion(), xla.bits_class())"
-    cases = {  # (code before the request, extra environment) -> (asked, in effect)
-        ("", ()): ("True", "True"),
-        ("import jax.numpy as jnp; jnp.ones(3); ", ()): ("True", "False"),
-        ("", (("QJAX_MULTI_OUTPUT_FUSION", "0"),)): ("False", "False"),
-        ("", (("XLA_FLAGS", "--xla_backend_extra_options=xla_cpu_flatten_after_fusion"),)): ("False", "False"),
+def test_multi_output_fusion_is_opt_in_asked_before_the_backend_starts_and_read_from_a_compile():
+    """The command line asks for XLA's multi-output fusion only with QJAX_MULTI_OUTPUT_FUSION=1
+    (opt in: it miscompiles, see the next test); use_multi_output_fusion appends the option to
+    XLA_FLAGS, and the class is read from a compiled probe, so a request made after JAX's backend
+    started, or the user's own backend options (kept as they are), leave it off and say so."""
+    probe = "from qjax import cli, xla; {pre}asked = {ask}; print(asked, xla.multi_output_fusion(), xla.bits_class())"
+    lib, cli = "xla.use_multi_output_fusion()", "cli.use_xla_options()"
+    cases = {  # (code before the request, the request, extra environment) -> (asked, in effect)
+        ("", lib, ()): ("True", "True"),
+        ("import jax.numpy as jnp; jnp.ones(3); ", lib, ()): ("True", "False"),
+        ("", lib, (("XLA_FLAGS", "--xla_backend_extra_options=xla_cpu_flatten_after_fusion"),)): ("False", "False"),
+        ("", cli, ()): ("None", "False"),
+        ("", cli, (("QJAX_MULTI_OUTPUT_FUSION", "1"),)): ("None", "True"),
     }
     base = {k: v for k, v in os.environ.items() if k not in ("QJAX_MULTI_OUTPUT_FUSION", "XLA_FLAGS")}
-    for (pre, extra), want in cases.items():
-        proc = subprocess.run([sys.executable, "-c", probe.format(pre=pre)], capture_output=True, text=True, timeout=300, env={**base, **dict(extra)})
+    for (pre, ask, extra), want in cases.items():
+        proc = subprocess.run([sys.executable, "-c", probe.format(pre=pre, ask=ask)], capture_output=True, text=True, timeout=300,
+                              env={**base, **dict(extra)})  # fmt: skip
         asked, on, cls = proc.stdout.split()
-        assert proc.returncode == 0 and (asked, on) == want and cls.endswith("+mof") == (on == "True"), (pre, extra, proc.stdout, proc.stderr[-2000:])
+        assert proc.returncode == 0 and (asked, on) == want and cls.endswith("+mof") == (on == "True"), (pre, ask, extra, proc.stdout, proc.stderr[-2000:])
+
+
+def test_multi_output_fusion_still_miscompiles_a_checkpointed_gradient_so_it_stays_opt_in():
+    """Why the command line leaves XLA's multi-output fusion off: with jaxlib's pinned version it
+    gives value_and_grad of tune's loss a wrong value when the checkpointed chunks' conditionals
+    are transposed by JAX (held_adjoint off); XLA's default gives the forward pass's value. When
+    this fails, the fusion no longer miscompiles here: test it again as a default."""
+    code = """
+import dataclasses, sys, jax
+sys.path.insert(0, "examples")
+from held_adjoint import tune_loss
+from qjax import xla
+{ask}
+loss, theta, batch, cfg = tune_loss(256, 1.0)
+cfg = dataclasses.replace(cfg, held_adjoint=False)
+value = xla.jit(jax.value_and_grad(loss), static_argnums=2)(theta, batch, cfg)[0]
+print(xla.bits_class(), float(value) / float(xla.jit(loss, static_argnums=2)(theta, batch, cfg)))
+"""
+    base = {k: v for k, v in os.environ.items() if k not in ("QJAX_MULTI_OUTPUT_FUSION", "XLA_FLAGS")}
+    out = {}
+    for fusion in (False, True):
+        proc = subprocess.run([sys.executable, "-c", code.format(ask="xla.use_multi_output_fusion()" * fusion)], capture_output=True, text=True,
+                              timeout=600, env=base)  # fmt: skip
+        assert proc.returncode == 0, proc.stderr[-3000:]
+        cls, ratio = proc.stdout.split()
+        out[cls.endswith("+mof")] = float(ratio)
+    assert abs(out[False] - 1) < 1e-5 and abs(out[True] - 1) > 0.01, out
 
 
 def test_the_docs_python_examples_run(tmp_path):

@@ -1,6 +1,5 @@
 """Scale-out: job-array shards, the sequential stopping rule, progress within a chunk."""
 
-import json
 import os
 import subprocess
 import sys
@@ -33,10 +32,7 @@ def _file(tmp_path, text=SWEEP):
 
 
 def _qjax(*args):
-    """The command line in this process's class of bits (qjax.xla: no multi-output fusion), so
-    that its tables compare exactly with the ones this process computes."""
-    env = {**os.environ, "QJAX_MULTI_OUTPUT_FUSION": "0"}
-    return subprocess.Popen([sys.executable, "-m", "qjax", *args], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env)
+    return subprocess.Popen([sys.executable, "-m", "qjax", *args], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
 
 
 def test_three_concurrent_shards_then_merge_equal_an_unsharded_run(tmp_path, capsys):
@@ -153,8 +149,7 @@ def test_two_processes_equal_one_and_a_killed_peer_loses_no_chunk(tmp_path):
         return [subprocess.Popen(args(i), stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env, start_new_session=True) for i in range(2)]
 
     single = tmp_path / "single"
-    code = (f"import qjax; qjax.use_cpu_devices(2); from qjax import xla; xla.use_multi_output_fusion(); "  # the command line's class (qjax.xla)
-            f"from qjax.study import sampling, sweep; sweep.run(sampling.load({str(s)!r}), {str(single)!r}, quiet=True)")
+    code = f"import qjax; qjax.use_cpu_devices(2); from qjax.study import sampling, sweep; sweep.run(sampling.load({str(s)!r}), {str(single)!r}, quiet=True)"
     subprocess.run([sys.executable, "-c", code], check=True, timeout=300, env=env)
     ref = pd.read_parquet(single / "results.parquet")
 
@@ -162,7 +157,6 @@ def test_two_processes_equal_one_and_a_killed_peer_loses_no_chunk(tmp_path):
     outs = [p.communicate(timeout=300) for p in procs]
     assert [p.returncode for p in procs] == [0, 0], outs
     pd.testing.assert_frame_equal(ref, pd.read_parquet(tmp_path / "two" / "results.parquet"), check_exact=True)
-    assert json.loads((tmp_path / "two" / "manifest.json").read_text())["isa"].endswith("+mof")  # the command line asks for it (qjax.xla)
 
     killed = tmp_path / "killed"
     p0, p1 = pair(killed, _free_port())

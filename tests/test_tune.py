@@ -88,7 +88,8 @@ def test_checkpointed_and_plain_gradients_agree(fd_problem):
 def test_the_held_adjoint_is_jaxs_own_gradient_with_fewer_kernels(fd_problem):
     """SimConfig.held_adjoint (the held values' cotangents computed once, plant.held) leaves
     the loss bit for bit and the float64 gradient to rounding, runs fewer kernels in the
-    gradient, and must be off for forward mode, which cannot pass its custom_vjp."""
+    gradient under XLA's default fusion (the test process's class; under multi-output fusion
+    0.87 as many), and must be off for forward mode, which cannot pass its custom_vjp."""
     pb = fd_problem
     on = dataclasses.replace(pb.cfg, checkpoint_every=64)
     off = dataclasses.replace(on, held_adjoint=False)
