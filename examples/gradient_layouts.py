@@ -14,12 +14,12 @@ one device) against its ``jax.value_and_grad`` laid out three ways:
   step's residuals kept, so no forward work is done twice), the gradients summed: the loss's
   mean is a sum over rows. Memory grows with the horizon: about 0.5 KB per row and step.
 
-With ``--devices`` the process runs one device per core, as the command line does, with XLA's
-multi-output fusion (opt in: see ``qjax.xla``), and compares one batch with the layout ``qjax tune`` trains with where it
+With ``--devices`` the process runs one device per core, as the command line does (with
+``--fusion`` also XLA's multi-output fusion, opt in: see ``qjax.xla``), and compares one batch with the layout ``qjax tune`` trains with where it
 can (``tune.blocked_value_and_grad``: each device's rows in blocks, each block's value_and_grad
 whole):
 
-    python3 examples/gradient_layouts.py --devices --n 4096 --horizon 10 --blocks 512 256 --rounds 2
+    python3 examples/gradient_layouts.py --devices [--fusion] --n 4096 --horizon 10 --blocks 512 256 --rounds 2
 
 Prints each one's median time against the forward pass, XLA's temporaries and how far its
 gradient is from the checkpointed one's.
@@ -82,13 +82,15 @@ def main() -> None:
     ap.add_argument("--horizon", type=float, default=1.0)
     ap.add_argument("--blocks", type=int, nargs="*", default=[512, 256])
     ap.add_argument("--rounds", type=int, default=3)
-    ap.add_argument("--devices", action="store_true", help="one device per core, with XLA's multi-output fusion")
+    ap.add_argument("--devices", action="store_true", help="one device per core")
+    ap.add_argument("--fusion", action="store_true", help="XLA's multi-output fusion (with --devices)")
     a = ap.parse_args()
     if a.devices:
         import qjax
 
         qjax.use_cpu_devices()
-        xla.use_multi_output_fusion()
+        if a.fusion:
+            xla.use_multi_output_fusion()
     pb = problem(TuneSpec(sweep=SWEEP, horizon=a.horizon, n_train=a.n, n_val=1, checkpoint_every=25), dtype="float32")
     if pb.spec.loss.aggregate != "mean" or any(a.n % (b * len(jax.devices())) for b in a.blocks):
         raise SystemExit("the block layouts need the mean loss and blocks that divide --n")

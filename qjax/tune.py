@@ -191,14 +191,16 @@ def sample_losses(theta: dict, batch: Params, cfg: SimConfig, loss: LossSpec):
 def grad_blocks(n: int, loss: LossSpec) -> tuple[int, int] | None:
     """``(devices, rows per block)`` where the training gradient runs in blocks, else None.
 
-    On CPU the mean loss's gradient runs each device's rows in blocks that fit its L2 cache
-    (``batching.rows_per_device``), each block's value_and_grad whole (forward, checkpointed
-    recompute and transpose while its rows are in the cache), the blocks' sums then added:
-    N = 4096 over 1 s on 2 cores, with XLA's multi-output fusion, 1.31x faster than one batch
-    (``examples/gradient_layouts.py --devices``; the performance page). CVaR sorts the whole
-    batch, so it keeps one batch, as does a batch that the devices and blocks do not divide."""
+    Under XLA's multi-output fusion (``qjax.xla``, opt in) the mean loss's gradient runs each
+    device's rows in blocks that fit its L2 cache (``batching.rows_per_device``), each block's
+    value_and_grad whole (forward, checkpointed recompute and transpose while its rows are in the
+    cache), the blocks' sums then added. N = 4096 over 10 s on 2 cores
+    (``examples/gradient_layouts.py --devices [--fusion]``; the performance page): 1.24x faster
+    than one batch with the fusion, 0.95x without it, so XLA's default keeps one batch. CVaR
+    sorts the whole batch, so it keeps one batch, as does a batch that the devices and blocks do
+    not divide."""
     n_dev, per = len(jax.devices()), batching.rows_per_device()
-    if loss.aggregate != "mean" or per is None or n % n_dev or n // n_dev <= per or (n // n_dev) % per:
+    if loss.aggregate != "mean" or per is None or n % n_dev or n // n_dev <= per or (n // n_dev) % per or not xla.multi_output_fusion():
         return None
     return n_dev, per
 

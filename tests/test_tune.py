@@ -113,7 +113,8 @@ def test_the_held_adjoint_is_jaxs_own_gradient_with_fewer_kernels(fd_problem):
 def test_the_blocked_gradient_is_the_batch_gradient(fd_problem, monkeypatch):
     """Tune's training gradient in blocks of rows (tune.grad_blocks: each block's value_and_grad
     whole, the sums added) equals value_and_grad of the batch's mean loss, and the layout is
-    chosen only where it can be: a mean loss, rows that the devices and blocks divide."""
+    chosen only where it can be and pays: a mean loss, rows that the devices and blocks
+    divide, XLA's multi-output fusion."""
     pb = fd_problem
     v0, g0 = VALUE_AND_GRAD(pb.theta0, pb.train, pb.cfg, pb.spec.loss)
     v1, g1 = jax.jit(tune.blocked_value_and_grad, static_argnums=(2, 3, 4))(pb.theta0, pb.train, pb.cfg, pb.spec.loss, (1, 1))
@@ -122,6 +123,9 @@ def test_the_blocked_gradient_is_the_batch_gradient(fd_problem, monkeypatch):
         np.testing.assert_allclose(g1[k], g0[k], rtol=1e-11)
     monkeypatch.setattr(tune.batching, "rows_per_device", lambda: 256)
     nd, mean, cvar = len(jax.devices()), pb.spec.loss, pb.spec.loss.model_copy(update={"aggregate": "cvar"})
+    monkeypatch.setattr(tune.xla, "multi_output_fusion", lambda: False)
+    assert tune.grad_blocks(nd * 1024, mean) is None  # slower than one batch under XLA's default fusion
+    monkeypatch.setattr(tune.xla, "multi_output_fusion", lambda: True)
     assert tune.grad_blocks(nd * 1024, mean) == (nd, 256)
     assert tune.grad_blocks(nd * 1024, cvar) is None and tune.grad_blocks(nd * 256, mean) is None  # CVaR sorts; one block is the batch
     assert tune.grad_blocks(nd * 1000, mean) is None  # 256 does not divide a device's rows
