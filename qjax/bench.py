@@ -223,7 +223,7 @@ def machine(log=print) -> dict:
     """Where the numbers come from (printed, so that a log names its device)."""
     d = jax.devices()
     info = {"platform": d[0].platform, "device_kind": d[0].device_kind, "devices": [str(x) for x in d], "cpu_count": os.cpu_count(),
-            "processor": platform.processor() or platform.machine(), "bits_class": xla.bits_class() if d[0].platform == "cpu" else None}  # fmt: skip
+            "processor": platform.processor() or platform.machine(), "bits_class": xla.bits_class()}  # fmt: skip
     fusion = f"; XLA multi-output fusion {'on' if xla.multi_output_fusion() else 'off'} ({info['bits_class']})" if info["bits_class"] else ""
     log(f"device: {len(d)} x {d[0].device_kind} ({d[0].platform}), {os.cpu_count()} CPU cores, {info['processor']}{fusion}")
     return info

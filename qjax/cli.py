@@ -198,7 +198,7 @@ def _replay(args) -> int:
     # row itself is recomputed exactly by the sweep's own programs
     _note("recomputing the table row with the sweep's own programs (another compile)")
     rows = sweep.replay_row(sw, args.sample, controllers)
-    here = xla.bits_class() if man.get("platform") == "cpu" else man.get("isa")
+    here = xla.bits_class()
     same = man.get("isa") == here  # bits hold per class (qjax.xla)
     label = "bit for bit" if same else f"computed for {man.get('isa')}, this process compiles for {here}: the last bits may differ"
     for name in controllers:

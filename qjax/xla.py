@@ -98,9 +98,11 @@ def multi_output_fusion() -> bool:
     return any(re.search(r"= \(.*\) fusion\(", line) for line in hlo.splitlines())
 
 
-def bits_class() -> str:
-    """The class that results hold bit for bit in: :func:`isa_class`, with ``+mof`` where
-    :func:`multi_output_fusion` is on (``"avx2+mof"``)."""
+def bits_class() -> str | None:
+    """The class that CPU results hold bit for bit in: :func:`isa_class`, with ``+mof`` where
+    :func:`multi_output_fusion` is on (``"avx2+mof"``); None off CPU (a manifest's ``isa``)."""
+    if jax.default_backend() != "cpu":
+        return None
     return isa_class() + ("+mof" if multi_output_fusion() else "")
 
 

@@ -440,7 +440,7 @@ def _manifest(sweep, plan: _Plan, cfg, rule: dict, n_devices: int) -> dict:
         "discrete_axes": [p for p, (d, _) in sweep.axes.items() if isinstance(d, (sampling.Grid, sampling.Choice))],
         "heatmap_columns": sweep.heatmap_columns, "on_invalid": sweep.spec.on_invalid, "stopping_rule": rule,
         "versions": versions(), "devices": [str(d) for d in jax.devices()[:n_devices]], "platform": platform_,
-        "isa": xla.bits_class() if platform_ == "cpu" else None, "complete": False,
+        "isa": xla.bits_class(), "complete": False,
     }  # fmt: skip
 
 
