@@ -183,6 +183,33 @@ def test_float32_atan2_is_accurate():
     np.testing.assert_allclose(rotations.asin(jnp.asarray(s)), np.arcsin(s.astype(np.float64)), atol=3e-7)
 
 
+def test_float32_atan2_and_asin_have_the_exact_functions_derivatives():
+    """Their derivatives are arctan2's and arcsin's, not the polynomial's through its octant
+    selects (whose transpose made tune's value_and_grad 1.22x slower): checked against the
+    closed forms in every octant, zero (not NaN) at the origin, and with no select in the
+    derivative's program."""
+    rng = np.random.default_rng(3)
+    y, x = (rng.normal(size=(2, 4096)) * 10 ** rng.uniform(-2, 2, (2, 4096))).astype(np.float32)
+    dy, dx = jax.vmap(jax.grad(rotations.atan2, argnums=(0, 1)))(jnp.asarray(y), jnp.asarray(x))
+    y64, x64 = y.astype(float), x.astype(float)
+    r2 = x64 * x64 + y64 * y64
+    np.testing.assert_allclose(np.asarray(dy), x64 / r2, rtol=2e-6)
+    np.testing.assert_allclose(np.asarray(dx), -y64 / r2, rtol=2e-6)
+    zero = jnp.float32(0.0)
+    assert [float(g) for g in jax.grad(rotations.atan2, argnums=(0, 1))(zero, zero)] == [0.0, 0.0]
+    s = rng.uniform(-0.99, 0.99, 4096).astype(np.float32)
+    ds = jax.vmap(jax.grad(rotations.asin))(jnp.asarray(s))
+    np.testing.assert_allclose(np.asarray(ds), 1 / np.sqrt(1 - s.astype(float) ** 2), rtol=2e-6)
+    assert not _tangent_selects(rotations.atan2, jnp.float32(-0.3), jnp.float32(-2.0)) and not _tangent_selects(rotations.asin, jnp.float32(0.4))
+
+
+def _no_select_in_tangent(fn, args):
+    """The tangent's own equations (the jaxpr of the derivative, less the primal's) hold no
+    select: only the primal (the polynomial) may branch."""
+    closed = jax.make_jaxpr(jax.linearize(lambda *a: fn.__wrapped__(*a) if hasattr(fn, "__wrapped__") else fn(*a), *args)[1])(*args)
+    return not any("select" in e.primitive.name for e in closed.jaxpr.eqns)
+
+
 @pytest.mark.parametrize("dtype, tol", [(np.float32, 1.5 * 2.0**-24), (np.float64, 3 * 2.0**-53)])
 def test_sincos_of_exact_operations_is_accurate(dtype, tol):
     """sincos (Cody-Waite reduction and Taylor kernels) and sincos_turns (an exact reduction)
@@ -203,6 +230,34 @@ def test_sincos_of_exact_operations_is_accurate(dtype, tol):
     # quarter turns are exact: the "1 - cos" gust peaks at exactly its peak
     q = np.asarray(exact.sincos_turns(jnp.asarray(np.array([0, 0.25, 0.5, 0.75, 1.0], dtype))))
     np.testing.assert_array_equal(q, [[0, 1, 0, -1, 0], [1, 0, -1, 0, 1]])
+
+
+def _tangent_selects(fn, *args):
+    """The selects in the derivative's own program (``jax.linearize``'s linear map)."""
+    return [e for e in jax.make_jaxpr(jax.linearize(fn, *args)[1])(*args).jaxpr.eqns if e.primitive.name == "select_n"]
+
+
+@pytest.mark.parametrize("dtype", [np.float32, np.float64])
+def test_the_exact_functions_have_the_closed_forms_derivatives(dtype):
+    """sincos, sincos_turns, exp and log are differentiated as the functions they compute
+    (``sin' = cos``, ``exp' = exp``, ``log' = 1/x``), with no select in the derivative; the
+    polynomial's own derivative through its reduction and quadrant selects costs more in a
+    gradient (see qjax.sim.rotations.atan2)."""
+    rng = np.random.default_rng(5)
+    x = jnp.asarray(rng.uniform(-20, 20, 2048).astype(dtype))
+    tol = 4e-7 if dtype == np.float32 else 1e-14  # float64: the references at |2 pi u| ~ 125 are good to ~1e-14
+    for fn, d in ((exact.sincos, lambda x: (np.cos(x), -np.sin(x))), (exact.sincos_turns, lambda u: (2 * np.pi * np.cos(2 * np.pi * u),
+                                                                                                     -2 * np.pi * np.sin(2 * np.pi * u)))):  # fmt: skip
+        got = [np.asarray(jax.vmap(jax.grad(lambda v, i=i: fn(v)[i]))(x), float) for i in (0, 1)]
+        want = d(np.asarray(x, float))
+        scale = 2 * np.pi if fn is exact.sincos_turns else 1.0
+        assert max(float(np.max(np.abs(g - w))) for g, w in zip(got, want)) <= 8 * tol * scale
+        assert not _tangent_selects(lambda v: fn(v)[0], x[:4])
+    y = jnp.asarray(rng.uniform(-30, 30, 2048).astype(dtype))
+    np.testing.assert_allclose(np.asarray(jax.vmap(jax.grad(exact.exp))(y), float), np.exp(np.asarray(y, float)), rtol=8 * tol)
+    z = jnp.exp(y)
+    np.testing.assert_allclose(np.asarray(jax.vmap(jax.grad(exact.log))(z), float), 1 / np.asarray(z, float), rtol=8 * tol)
+    assert not _tangent_selects(exact.exp, y[:4]) and not _tangent_selects(exact.log, z[:4])
 
 
 def test_together_returns_both_arrays_bit_for_bit():

@@ -59,6 +59,7 @@ def _frexp_normal(x):
     return m, (b >> bits) - bias
 
 
+@jax.custom_jvp
 def log(x):
     """``log x`` for positive normal ``x`` (no zeros, subnormals or infinities): the exponent
     and the mantissa ``m`` from the bits, ``m`` in [sqrt(1/2), sqrt(2)), by the series
@@ -75,6 +76,7 @@ def log(x):
     return e.astype(x.dtype) * math.log(2.0) + 2 * t * series
 
 
+@jax.custom_jvp
 def exp(x):
     """``e^x``: ``x = n log 2 + r`` (``log 2`` in three parts), ``|r| <= log(2) / 2``, the Taylor
     polynomial of ``e^r`` (float32: to ``r^8``, float64: to ``r^15``; the first omitted terms
@@ -90,6 +92,23 @@ def exp(x):
         poly = poly * r + 1.0 / math.factorial(k)
     y = jnp.ldexp(poly, n.astype(jnp.int32))
     return jnp.where(x < lo, 0.0, jnp.where(x > hi, jnp.inf, y))
+
+
+# Each function's derivative is the exact function's, from its own value (``exp' = exp``,
+# ``sin' = cos``), not the polynomial's through its reduction and quadrant selects: cheaper in
+# a gradient (the transposed selects are what made float32 ``atan2``'s cost, see
+# qjax.sim.rotations) and as accurate.
+@log.defjvp
+def _log_jvp(primals, tangents):
+    (x,), (dx,) = primals, tangents
+    return log(x), dx / x
+
+
+@exp.defjvp
+def _exp_jvp(primals, tangents):
+    (x,), (dx,) = primals, tangents
+    y = exp(x)
+    return y, y * dx
 
 
 def _sincos_quadrant(n, r):
@@ -110,6 +129,7 @@ def _sincos_quadrant(n, r):
     return jnp.where(q >= 2, -s, s), jnp.where((q == 1) | (q == 2), -c, c)
 
 
+@jax.custom_jvp
 def sincos(x):
     """``(sin x, cos x)`` from one reduction ``x = n pi/2 + r`` (``pi/2`` in three parts; exact
     for ``|x|`` below about 6000 rad in float32), then :func:`_sincos_quadrant`.
@@ -122,6 +142,14 @@ def sincos(x):
     return _sincos_quadrant(n, ((x - n * p1) - n * p2) - n * p3)
 
 
+@sincos.defjvp
+def _sincos_jvp(primals, tangents):
+    (x,), (dx,) = primals, tangents
+    s, c = sincos(x)
+    return (s, c), (c * dx, -s * dx)
+
+
+@jax.custom_jvp
 def sincos_turns(u):
     """``(sin, cos)`` of ``2 pi u`` (``u`` in turns). The reduction is exact: ``4u`` and
     ``4u - round(4u)`` are exact in floating point (so quarter turns give exactly 0 and +-1,
@@ -129,6 +157,14 @@ def sincos_turns(u):
     t = 4 * u
     n = jnp.round(t)
     return _sincos_quadrant(n, (t - n) * (math.pi / 2))
+
+
+@sincos_turns.defjvp
+def _sincos_turns_jvp(primals, tangents):
+    (u,), (du,) = primals, tangents
+    s, c = sincos_turns(u)
+    w = du * (2 * math.pi)
+    return (s, c), (c * w, -s * w)
 
 
 def together(a, b):

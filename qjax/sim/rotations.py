@@ -51,9 +51,17 @@ def atan2(y, x):
     """``arctan2`` that XLA can vectorise. In float32 it is Cephes' ``atanf`` polynomial with
     octant reduction (error <= 3 ulp, tested); XLA's own float32 ``atan2`` and ``asin`` are
     scalar library calls on CPU (9 ns per element, measured), a fifth of a control step.
-    Other dtypes use ``jnp.arctan2``."""
+    Its derivative is arctan2's own, ``(x dy - y dx) / (x^2 + y^2)`` (zero at the origin),
+    not the polynomial's: differentiating the octant selects made tune's value_and_grad 1.22x
+    slower (see ``docs/performance.md``). Other dtypes use ``jnp.arctan2``."""
     if jnp.result_type(y, x) != jnp.float32:
         return jnp.arctan2(y, x)
+    return _atan2_f32(y, x)
+
+
+def atan2_polynomial(y, x):
+    """The float32 polynomial of :func:`atan2` with its own derivative (through the octant
+    selects); for comparisons."""
     ax, ay = jnp.abs(x), jnp.abs(y)
     hi, lo = jnp.maximum(ax, ay), jnp.minimum(ax, ay)
     t = lo / jnp.where(hi == 0, 1.0, hi)  # in [0, 1]
@@ -67,9 +75,39 @@ def atan2(y, x):
     return jnp.where(y < 0, -a, a)
 
 
+_atan2_f32 = jax.custom_jvp(atan2_polynomial)
+
+
+@_atan2_f32.defjvp
+def _atan2_f32_jvp(primals, tangents):
+    y, x = primals
+    dy, dx = tangents
+    r2 = x * x + y * y
+    inv = jnp.where(r2 > 0, 1.0 / jnp.where(r2 > 0, r2, 1.0), 0.0)
+    return _atan2_f32(y, x), (x * dy - y * dx) * inv
+
+
 def asin(x):
-    """``arcsin`` via :func:`atan2` (vectorisable in float32); ``x`` in [-1, 1]."""
+    """``arcsin`` via :func:`atan2` (vectorisable in float32); ``x`` in [-1, 1]. In float32 its
+    derivative is arcsin's own, ``dx / sqrt(1 - x^2)`` (infinite at +-1, like ``jnp.arcsin``'s)."""
+    if jnp.result_type(x) != jnp.float32:
+        return _asin(x)
+    return _asin_f32(x)
+
+
+def _asin(x):
     return atan2(x, jnp.sqrt(jnp.maximum(1.0 - x * x, 0.0)))
+
+
+@jax.custom_jvp
+def _asin_f32(x):
+    return _asin(x)
+
+
+@_asin_f32.defjvp
+def _asin_f32_jvp(primals, tangents):
+    (x,), (dx,) = primals, tangents
+    return _asin_f32(x), dx / jnp.sqrt(jnp.maximum(1.0 - x * x, 0.0))
 
 
 class V3(NamedTuple):
