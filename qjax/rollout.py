@@ -494,10 +494,35 @@ def _robustness(cfg: SimConfig, monitor) -> tuple:
     return tuple(out)
 
 
+@jax.custom_jvp
+def no_derivative_once_stopped(tree, stopped):
+    """``tree`` itself, whose derivative is zero where ``stopped`` (a rollout that diverged or
+    went non-finite), and passes where not.
+
+    A stopped rollout's metrics are frozen, so nothing a loss reads from it depends on its
+    state after the stop; but that state runs on to infinities, and the reverse pass through its
+    steps multiplies their zero cotangent by them: one such rollout made a whole batch's gradient
+    NaN. Applied to what enters each step (the carry, the params, the model), the derivative of
+    every later step of a stopped rollout is exactly zero, the value it has."""
+    return tree
+
+
+@no_derivative_once_stopped.defjvp
+def _no_derivative_once_stopped_jvp(primals, tangents):
+    tree, stopped = primals
+    cut = lambda d: d if isinstance(d, jax.custom_derivatives.SymbolicZero) else jnp.where(stopped, jnp.zeros_like(d), d)  # noqa: E731
+    is_zero = lambda d: isinstance(d, jax.custom_derivatives.SymbolicZero)  # noqa: E731
+    return tree, jax.tree.map(cut, tangents[0], is_leaf=is_zero)
+
+
+no_derivative_once_stopped.defjvp(_no_derivative_once_stopped_jvp, symbolic_zeros=True)
+
+
 def step(cfg: SimConfig, p: Params, md: Model, carry: Carry, gate=None):
     """One control period. Returns ``(next carry, trace sample of the current state)``. With a
     ``gate`` (see :func:`plant.held`) the attitude, the law's command and the rotor commands
     are each computed once."""
+    p, md, carry = no_derivative_once_stopped((p, md, carry), carry.metrics.diverged | carry.metrics.non_finite)
     ps, bd = carry.plant, md.body
     t = time_of(carry.k, cfg.dt, bd.mass.dtype)
     ref = reference.evaluate(cfg.reference, p.reference, t, cfg.yaw_mode)

@@ -76,6 +76,26 @@ def test_batch_gradient_is_mean_of_sample_gradients(fd_problem):
         np.testing.assert_allclose(g_batch[k], np.mean([s[k] for s in singles], axis=0), rtol=1e-10)
 
 
+def test_a_diverged_rollout_adds_nothing_to_the_gradient(fd_problem):
+    """A rollout that diverges scores the constant penalty, so its gradient is zero: the batch's
+    gradient is the other rows' (here 2 of 3, each averaged over the batch). Its state runs on to
+    NaN (no flag freezes it), and before qjax.rollout.no_derivative_once_stopped the reverse
+    pass through those steps made the whole batch's gradient NaN."""
+    from qjax.study import batch as batching
+
+    pb = fd_problem
+    force = np.array(pb.train.wind.force)
+    force[0] = [1e3, 0.0, 1e3]  # 1000 N: diverges within the 0.3 s
+    bad = batching.insert(pb.train, {"wind.force": jnp.asarray(force)})
+    res = jax.jit(jax.vmap(tune.rollout, in_axes=(0, None)), static_argnums=1)(tune.with_gains(bad, pb.theta0), pb.cfg)
+    assert list(np.asarray(res.metrics.diverged)) == [True, False, False] and not np.isfinite(float(res.final_position_error[0]))
+    value, grad = VALUE_AND_GRAD(pb.theta0, bad, pb.cfg, pb.spec.loss)
+    singles = [VALUE_AND_GRAD(pb.theta0, jax.tree.map(lambda x: x[i : i + 1], pb.train), pb.cfg, pb.spec.loss) for i in (1, 2)]
+    assert float(value) == pytest.approx((pb.spec.loss.diverged_penalty + sum(float(v) for v, _ in singles)) / 3, rel=1e-12)
+    for k in grad:
+        np.testing.assert_allclose(grad[k], sum(g[k] for _, g in singles) / 3, rtol=1e-10, atol=1e-14)
+
+
 def test_checkpointed_and_plain_gradients_agree(fd_problem):
     pb = fd_problem
     cfg_ck = dataclasses.replace(pb.cfg, checkpoint_every=64)
