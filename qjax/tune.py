@@ -13,7 +13,9 @@ loss on a validation batch drawn with another seed has not improved for ``patien
 evaluations, and the best validation gains are kept. Rotor and tilt clips are straight-through
 (:func:`qjax.rotations.clip_st`) by default, so a saturated step does not silently zero the
 gradient; ``[grad] clip = "exact"`` gives the rotor clip its true derivative instead (tune.json
-says which was used). A step with a non-finite loss or gradient (counted as skipped), or an
+says which was used). A rollout that diverges or goes non-finite scores ``loss.diverged_penalty``
+and adds nothing to the gradient (:func:`qjax.rollout.no_derivative_once_stopped`). A step
+with a non-finite loss or gradient (counted as skipped), or an
 evaluation whose validation batch has a bad rollout or a loss 1.5x the best, sends the
 optimiser back to the best validated gains with a fresh state and half the learning rate
 (``restarts``, marked on the loss curve): a descent that walks into the region where rollouts
