@@ -17,15 +17,13 @@ against the forward pass and how far the two gradients are apart.
 
 from __future__ import annotations
 
-import argparse
 import contextlib
 import dataclasses
 
 import jax
 import jax.numpy as jnp
 import numpy as np
-from held_adjoint import SWEEP, tune_loss, worst_loss
-from jax.flatten_util import ravel_pytree
+from held_adjoint import SWEEP, parser, report, tune_loss, worst_loss
 
 from qjax import xla
 from qjax.bench import SCENARIOS
@@ -72,11 +70,7 @@ def polynomial_derivatives():
 
 
 def main() -> None:
-    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    ap.add_argument("--loss", choices=("tune", "worst"), default="tune")
-    ap.add_argument("--n", type=int, default=4096)
-    ap.add_argument("--horizon", type=float, default=2.0)
-    ap.add_argument("--rounds", type=int, default=3)
+    ap = parser(__doc__)
     ap.add_argument("--scenario", choices=tuple(SCENARIOS), default="all-off")
     a = ap.parse_args()
     if a.scenario != "all-off":
@@ -89,16 +83,8 @@ def main() -> None:
     progs = {"forward": jit(loss), "exact": jit(jax.value_and_grad(loss))}
     with polynomial_derivatives():
         progs["polynomial"] = jit(jax.value_and_grad(loss))
-    out = {k: jax.block_until_ready(f(theta, batch)) for k, f in progs.items()}
-    g_new, g_old = (ravel_pytree(out[k][1])[0] for k in ("exact", "polynomial"))
-    print(f"{a.loss}'s loss ({a.scenario}), N = {a.n}, {a.horizon:g} s: the loss equal bit for bit: {float(out['forward']) == float(out['exact'][0])}; "
-          f"the gradients differ by {float(jnp.max(jnp.abs(g_new - g_old)) / jnp.max(jnp.abs(g_old))):.1e} of the largest component")  # fmt: skip
-    times = xla.interleaved_times({k: (lambda f=f: f(theta, batch)) for k, f in progs.items()}, a.rounds)
-    med = {k: float(np.median(v)) for k, v in times.items()}
-    for k, t in med.items():
-        print(f"  {k:>10}: {t:7.3f} s  {t / med['forward']:5.2f}x the forward pass  (rounds: {', '.join(f'{x:.3f}' for x in times[k])})")
+    med = report(progs, ("exact", "polynomial"), theta, batch, a.rounds, f"{a.loss}'s loss ({a.scenario}), N = {a.n}, {a.horizon:g} s")
     print(f"  exact over polynomial: {med['polynomial'] / med['exact']:.2f}x faster")
-
 
 if __name__ == "__main__":
     main()

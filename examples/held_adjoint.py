@@ -52,27 +52,40 @@ def worst_loss(n: int, horizon: float):
     return loss, u, jax.tree.map(jnp.asarray, host), cfg
 
 
-def main() -> None:
-    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+def parser(doc: str) -> argparse.ArgumentParser:
+    """The options of a loss comparison: ``--loss``, ``--n``, ``--horizon``, ``--rounds``."""
+    ap = argparse.ArgumentParser(description=doc.split("\n\n")[0])
     ap.add_argument("--loss", choices=("tune", "worst"), default="tune")
     ap.add_argument("--n", type=int, default=4096)
     ap.add_argument("--horizon", type=float, default=2.0)
     ap.add_argument("--rounds", type=int, default=3)
-    a = ap.parse_args()
+    return ap
+
+
+def main() -> None:
+    a = parser(__doc__).parse_args()
     loss, theta, batch, cfg = (tune_loss if a.loss == "tune" else worst_loss)(a.n, a.horizon)
     jit = lambda f, cfg: xla.jit(f, static_argnums=2).lower(theta, batch, cfg).compile()  # noqa: E731
     progs = {"forward": jit(loss, cfg), "held adjoint on": jit(jax.value_and_grad(loss), cfg),
              "held adjoint off": jit(jax.value_and_grad(loss), dataclasses.replace(cfg, held_adjoint=False))}  # fmt: skip
+    report(progs, ("held adjoint on", "held adjoint off"), theta, batch, a.rounds, f"{a.loss}'s loss, N = {a.n}, {a.horizon:g} s")
+
+
+def report(progs: dict, pair: tuple[str, str], theta, batch, rounds: int, title: str) -> dict:
+    """Run the compiled ``progs`` (a ``"forward"`` pass and value_and_grad programs) once, print
+    whether the loss of ``pair[0]`` is the forward pass's bit for bit and how far the gradients
+    of ``pair`` are apart, then time them all in rotated order; returns the medians."""
     out = {k: jax.block_until_ready(f(theta, batch)) for k, f in progs.items()}
-    g_on, g_off = (ravel_pytree(out[k][1])[0] for k in ("held adjoint on", "held adjoint off"))
-    print(f"{a.loss}'s loss, N = {a.n}, {a.horizon:g} s: the loss equal bit for bit: {float(out['forward']) == float(out['held adjoint on'][0])}; "
-          f"the gradients differ by {float(jnp.max(jnp.abs(g_on - g_off)) / jnp.max(jnp.abs(g_off))):.1e} of the largest component")  # fmt: skip
-    times = xla.interleaved_times({k: (lambda f=f: f(theta, batch)) for k, f in progs.items()}, a.rounds)
+    g_new, g_old = (ravel_pytree(out[k][1])[0] for k in pair)
+    print(f"{title}: the loss equal bit for bit: {float(out['forward']) == float(out[pair[0]][0])}; "
+          f"the gradients differ by {float(jnp.max(jnp.abs(g_new - g_old)) / jnp.max(jnp.abs(g_old))):.1e} of the largest component")  # fmt: skip
+    times = xla.interleaved_times({k: (lambda f=f: f(theta, batch)) for k, f in progs.items()}, rounds)
     med = {k: float(np.median(v)) for k, v in times.items()}
     for k, t in med.items():
         mb = progs[k].memory_analysis().temp_size_in_bytes / 2**20
-        print(f"  {k:>16}: {t:7.3f} s  {t / med['forward']:5.2f}x the forward pass, {mb:6.1f} MB of XLA temporaries")
-
+        print(f"  {k:>16}: {t:7.3f} s  {t / med['forward']:5.2f}x the forward pass, {mb:6.1f} MB of XLA temporaries "
+              f"(rounds: {', '.join(f'{x:.3f}' for x in times[k])})")
+    return med
 
 if __name__ == "__main__":
     main()
