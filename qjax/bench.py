@@ -361,8 +361,16 @@ def op_count(closed) -> dict:
     out = {"float": 0.0, "int": 0.0, "transcendental": 0.0}
 
     def walk(jaxpr, times: float) -> None:
+        same = {}  # a value's origin through stop_gradient and broadcasts: a select between a value and itself computes nothing
         for eqn in jaxpr.eqns:
             name = eqn.primitive.name
+            key = lambda v: same.get(v, v) if not hasattr(v, "val") else id(v)  # noqa: E731  (a literal is only itself)
+            if name == "stop_gradient":
+                same[eqn.outvars[0]] = key(eqn.invars[0])
+            elif name == "broadcast_in_dim":
+                same[eqn.outvars[0]] = ("broadcast", key(eqn.invars[0]), eqn.params["shape"], eqn.params["broadcast_dimensions"])
+            if name == "select_n" and len({key(v) for v in eqn.invars[1:]}) == 1:  # XLA folds it
+                continue
             inner = times * (eqn.params.get("length", 1) if name == "scan" else 1)
             subs = [v for v in eqn.params.values() if hasattr(v, "eqns") or hasattr(v, "jaxpr")]
             subs += [b for v in eqn.params.values() if isinstance(v, tuple) for b in v if hasattr(b, "jaxpr")]

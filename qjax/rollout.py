@@ -494,7 +494,6 @@ def _robustness(cfg: SimConfig, monitor) -> tuple:
     return tuple(out)
 
 
-@jax.custom_jvp
 def no_derivative_once_stopped(tree, stopped):
     """``tree`` itself, whose derivative is zero where ``stopped`` (a rollout that diverged or
     went non-finite), and passes where not.
@@ -503,19 +502,43 @@ def no_derivative_once_stopped(tree, stopped):
     state after the stop; but that state runs on to infinities, and the reverse pass through its
     steps multiplies their zero cotangent by them: one such rollout made a whole batch's gradient
     NaN. Applied to what enters each step (the carry, the params, the model), the derivative of
-    every later step of a stopped rollout is exactly zero, the value it has."""
-    return tree
+    every later step of a stopped rollout is exactly zero, the value it has.
+
+    A ``custom_jvp`` with symbolic zeros (a leaf that is not differentiated stays free of
+    tangents). Each floating leaf's value is ``select(stopped, x, x)``: XLA folds it, so the
+    compiled forward program is unchanged (``qjax.bench.op_count`` does not count it either),
+    and under ``vmap`` the value is batched like its derivative. With ``x`` itself, a plug-in
+    law's step saw a wrongly batched value (JAX 0.10.2). It costs value_and_grad about 1.1x
+    (docs/performance.md)."""
+    return _cut_once_stopped(tree, stopped)
 
 
-@no_derivative_once_stopped.defjvp
-def _no_derivative_once_stopped_jvp(primals, tangents):
+def _same_where(stopped, x):
+    if not jnp.issubdtype(jnp.result_type(x), jnp.floating):
+        return x
+    x = jnp.asarray(x)
+    return jax.lax.select(jnp.broadcast_to(stopped, x.shape), x, x)
+
+
+@jax.custom_jvp
+def _cut_once_stopped(tree, stopped):
+    return jax.tree.map(lambda x: _same_where(stopped, x), tree)
+
+
+def _cut_once_stopped_jvp(primals, tangents):
     tree, stopped = primals
-    cut = lambda d: d if isinstance(d, jax.custom_derivatives.SymbolicZero) else jnp.where(stopped, jnp.zeros_like(d), d)  # noqa: E731
-    is_zero = lambda d: isinstance(d, jax.custom_derivatives.SymbolicZero)  # noqa: E731
-    return tree, jax.tree.map(cut, tangents[0], is_leaf=is_zero)
+    zero = jax.custom_derivatives.SymbolicZero
+    out = _cut_once_stopped(tree, stopped)
+
+    def cut(y, d):
+        if isinstance(d, zero):
+            return jax.custom_derivatives.zero_from_primal(y, symbolic_zeros=True)
+        return jax.lax.select(jnp.broadcast_to(stopped, d.shape), jnp.zeros_like(d), d)
+
+    return out, jax.tree.map(cut, out, tangents[0], is_leaf=lambda d: isinstance(d, zero))
 
 
-no_derivative_once_stopped.defjvp(_no_derivative_once_stopped_jvp, symbolic_zeros=True)
+_cut_once_stopped.defjvp(_cut_once_stopped_jvp, symbolic_zeros=True)
 
 
 def step(cfg: SimConfig, p: Params, md: Model, carry: Carry, gate=None):
