@@ -513,15 +513,16 @@ def no_derivative_once_stopped(tree, stopped):
     return _cut_once_stopped(tree, stopped)
 
 
-def _select(stopped, on_stopped, x):
-    """``on_stopped`` where ``stopped`` (a rollout's flag, broadcast to ``x``'s shape), else ``x``."""
-    return jax.lax.select(jnp.broadcast_to(stopped, jnp.shape(x)), on_stopped, x)
+def _same_where(stopped, x):
+    if not jnp.issubdtype(jnp.result_type(x), jnp.floating):
+        return x
+    x = jnp.asarray(x)
+    return jax.lax.select(jnp.broadcast_to(stopped, x.shape), x, x)
 
 
 @jax.custom_jvp
 def _cut_once_stopped(tree, stopped):
-    floating = lambda x: jnp.issubdtype(jnp.result_type(x), jnp.floating)  # noqa: E731
-    return jax.tree.map(lambda x: _select(stopped, jnp.asarray(x), jnp.asarray(x)) if floating(x) else x, tree)
+    return jax.tree.map(lambda x: _same_where(stopped, x), tree)
 
 
 def _cut_once_stopped_jvp(primals, tangents):
@@ -532,7 +533,7 @@ def _cut_once_stopped_jvp(primals, tangents):
     def cut(y, d):
         if isinstance(d, zero):
             return jax.custom_derivatives.zero_from_primal(y, symbolic_zeros=True)
-        return _select(stopped, jnp.zeros_like(d), d)
+        return jax.lax.select(jnp.broadcast_to(stopped, d.shape), jnp.zeros_like(d), d)
 
     return out, jax.tree.map(cut, out, tangents[0], is_leaf=lambda d: isinstance(d, zero))
 
