@@ -30,7 +30,6 @@ from __future__ import annotations
 import collections
 import glob
 import linecache
-import os
 import re
 import tempfile
 import time
@@ -150,13 +149,22 @@ def part_of(frames: tuple[Frame, ...], anchor: str) -> str | None:
 
 
 def source_line(file: str, line: int) -> str:
-    """The text of ``file:line``. A program from the persistent compilation cache names the
-    files of the checkout that compiled it, which may be gone (a CI clone): then the file of
-    the same name in this qjax (the part charged stayed without its text)."""
-    text = linecache.getline(file, line)
-    if not text and "/qjax/" in file:
-        text = linecache.getline(os.path.join(os.path.dirname(os.path.abspath(__file__)), file.rsplit("/qjax/", 1)[1]), line)
-    return text.strip()
+    """The text of ``file:line`` ('' where there is none)."""
+    return linecache.getline(file, line).strip()
+
+
+def compile(lowered):  # noqa: A001  (the profiled counterpart of ``lowered.compile``)
+    """``lowered.compile()``, with the program's source metadata in the persistent compilation
+    cache's key. JAX leaves it out by default, so the same program traced from other lines (or
+    another checkout) comes back from the cache naming the lines that traced it first: a line
+    added above ``rollout.step``'s body charged the RK4 step's kernels to the lines above them."""
+    flag = "jax_compilation_cache_include_metadata_in_key"
+    was = getattr(jax.config, flag)
+    jax.config.update(flag, True)
+    try:
+        return lowered.compile()
+    finally:
+        jax.config.update(flag, was)
 
 
 def _kind_of(kernel: str) -> str:
@@ -185,10 +193,12 @@ def attribute(own: collections.Counter, runtime: int, hlo: str, anchor: str = "s
     return dict(sorted(rows.items(), key=lambda kv: -sum(kv[1].values())))
 
 
-def profile(compiled, args: tuple, calls: int = 3, anchor: str = "step") -> dict:
-    """:func:`attribute` of ``compiled(*args)``, which runs once to warm and once timed plainly
-    first: ``parts``, ``run_s`` (the plain call's wall time) and ``kernel_s`` (a profiled call's
-    kernel and runtime time, summed over the threads that ran them)."""
+def profile(lowered, args: tuple, calls: int = 3, anchor: str = "step") -> dict:
+    """:func:`attribute` of the ``lowered`` program (compiled by :func:`compile`) run on
+    ``args``, which runs once to warm and once timed plainly first: ``parts``, ``run_s`` (the
+    plain call's wall time) and ``kernel_s`` (a profiled call's kernel and runtime time, summed over the threads
+    that ran them)."""
+    compiled = compile(lowered)
     jax.block_until_ready(compiled(*args))
     t0 = time.perf_counter()
     jax.block_until_ready(compiled(*args))

@@ -621,8 +621,8 @@ def profile_grad(n: int = 4096, horizon: float = 0.25, controller: str = "adapti
     pb = problem(spec, dtype="float32")
     args, out = (pb.theta0, pb.train), {"n": n, "horizon_s": horizon, "controller": controller}
     for name, fn in (("forward", batch_loss), ("value_and_grad", jax.value_and_grad(batch_loss))):
-        compiled = xla.jit(fn, static_argnums=(2, 3)).lower(*args, pb.cfg, spec.loss).compile()
-        out[name] = res = profiling.profile(compiled, args, calls=1)
+        lowered = xla.jit(fn, static_argnums=(2, 3)).lower(*args, pb.cfg, spec.loss)
+        out[name] = res = profiling.profile(lowered, args, calls=1)
         log(f"{controller}, {name}, N={n} over {horizon:g} s: {res['run_s']:.3f} s a call; the profiled call's kernels, "
             f"summed over threads: {res['kernel_s']:.3f} s")
         for line in profiling.table(res):

@@ -143,7 +143,7 @@ def test_the_profile_charges_kernels_to_their_lines_through_nested_frames_and_di
     ring_line = _ring.__code__.co_firstlineno + 1
 
     loss = jax.jit(jax.value_and_grad(lambda v: jnp.sum(jax.checkpoint(_chunk)(v))))
-    res = profiling.profile(loss.lower(x).compile(), (x,), calls=2, anchor="_ring")
+    res = profiling.profile(loss.lower(x), (x,), calls=2, anchor="_ring")
     parts = res["parts"]
     assert abs(sum(sum(v.values()) for v in parts.values()) - 1.0) < 1e-9
     ring = [v for k, v in parts.items() if k.startswith(f"test_bench.py:{ring_line} ")]
@@ -154,13 +154,23 @@ def test_the_profile_charges_kernels_to_their_lines_through_nested_frames_and_di
             profiling.direction_of("jit(f)/jvp(f)/while/body/sin")} == set(profiling.DIRECTIONS)  # fmt: skip
 
 
-def test_a_cached_programs_frames_find_their_source_in_this_checkout():
-    """A program from the persistent cache names the files of the checkout that compiled it; a
-    CI clone since deleted left the profile's parts without their text, and its test failed."""
-    import inspect
-
-    from qjax import rollout
-
-    line = inspect.getsourcelines(rollout.step)[1]
-    assert profiling.source_line("/gone/clone/qjax/rollout.py", line) == "def step(cfg: SimConfig, p: Params, md: Model, carry: Carry, gate=None):"
-    assert profiling.source_line("/gone/elsewhere.py", 1) == ""
+def test_a_profiled_program_names_the_lines_that_traced_it_not_a_cached_copys():
+    """JAX's persistent cache leaves source metadata out of its key by default, so a program
+    traced from the same code at other lines came back from it with the first lines: with one
+    line added above ``rollout.step``'s body, the gradient's profile charged the RK4 step to a
+    docstring line and its test failed (a6ef829). A fallback that read a vanished checkout's
+    lines from this one's hid the same fault."""
+    src = "import jax.numpy as jnp\ndef f(x):\n    return jnp.sin(x) * 3.0 + jnp.cos(x) / 7.0\n"
+    x = jnp.linspace(0.0, 1.0, 97, dtype=jnp.float32)
+    least = jax.config.jax_persistent_cache_min_compile_time_secs
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)  # cache even this small program
+    try:
+        lines = []
+        for pad in (0, 5):
+            names: dict = {}
+            exec(compile("\n" * pad + src, "qjax_profiled_lines.py", "exec"), names)  # the same code, 5 lines lower
+            hlo = profiling.compile(jax.jit(names["f"]).lower(x)).as_text()
+            lines.append({f.line for _, frames in profiling.sources(hlo).values() for f in frames if f.function == "f"})
+    finally:
+        jax.config.update("jax_persistent_cache_min_compile_time_secs", least)
+    assert lines == [{3}, {8}]
