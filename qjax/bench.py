@@ -362,9 +362,9 @@ def op_count(closed) -> dict:
 
     def walk(jaxpr, times: float) -> None:
         same = {}  # a value's origin through stop_gradient and broadcasts: a select between a value and itself computes nothing
+        key = lambda v: same.get(v, v) if not hasattr(v, "val") else id(v)  # noqa: E731  (a literal is only itself)
         for eqn in jaxpr.eqns:
             name = eqn.primitive.name
-            key = lambda v: same.get(v, v) if not hasattr(v, "val") else id(v)  # noqa: E731  (a literal is only itself)
             if name == "stop_gradient":
                 same[eqn.outvars[0]] = key(eqn.invars[0])
             elif name == "broadcast_in_dim":

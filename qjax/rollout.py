@@ -513,11 +513,16 @@ def no_derivative_once_stopped(tree, stopped):
     return _cut_once_stopped(tree, stopped)
 
 
+def _where_stopped(stopped, on_stopped, x):
+    """``on_stopped`` where ``stopped`` (a rollout's flag, broadcast to ``x``'s shape), else ``x``."""
+    return jax.lax.select(jnp.broadcast_to(stopped, jnp.shape(x)), on_stopped, x)
+
+
 def _same_where(stopped, x):
     if not jnp.issubdtype(jnp.result_type(x), jnp.floating):
         return x
     x = jnp.asarray(x)
-    return jax.lax.select(jnp.broadcast_to(stopped, x.shape), x, x)
+    return _where_stopped(stopped, x, x)
 
 
 @jax.custom_jvp
@@ -533,7 +538,7 @@ def _cut_once_stopped_jvp(primals, tangents):
     def cut(y, d):
         if isinstance(d, zero):
             return jax.custom_derivatives.zero_from_primal(y, symbolic_zeros=True)
-        return jax.lax.select(jnp.broadcast_to(stopped, d.shape), jnp.zeros_like(d), d)
+        return _where_stopped(stopped, jnp.zeros_like(d), d)
 
     return out, jax.tree.map(cut, out, tangents[0], is_leaf=lambda d: isinstance(d, zero))
 

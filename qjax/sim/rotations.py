@@ -52,8 +52,8 @@ def atan2(y, x):
     octant reduction (error <= 3 ulp, tested); XLA's own float32 ``atan2`` and ``asin`` are
     scalar library calls on CPU (9 ns per element, measured), a fifth of a control step.
     Its derivative is arctan2's own, ``(x dy - y dx) / (x^2 + y^2)`` (zero at the origin),
-    not the polynomial's: differentiating the octant selects made tune's value_and_grad 1.22x
-    slower (see ``docs/performance.md``). Other dtypes use ``jnp.arctan2``."""
+    not the polynomial's: differentiating the octant selects made tune's value_and_grad
+    1.07-1.12x slower (``examples/exact_derivatives.py``). Other dtypes use ``jnp.arctan2``."""
     if jnp.result_type(y, x) != jnp.float32:
         return jnp.arctan2(y, x)
     return _atan2_f32(y, x)
