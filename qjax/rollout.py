@@ -504,12 +504,13 @@ def no_derivative_once_stopped(tree, stopped):
     NaN. Applied to what enters each step (the carry, the params, the model), the derivative of
     every later step of a stopped rollout is exactly zero, the value it has.
 
-    A ``custom_jvp`` with symbolic zeros (a leaf that is not differentiated stays free of
-    tangents). Each floating leaf's value is ``select(stopped, x, x)``: XLA folds it, so the
-    compiled forward program is unchanged (``qjax.bench.op_count`` does not count it either),
-    and under ``vmap`` the value is batched like its derivative. With ``x`` itself, a plug-in
-    law's step saw a wrongly batched value (JAX 0.10.2). It costs value_and_grad about 1.1x
-    (docs/performance.md)."""
+    A ``custom_jvp`` with symbolic zeros. A differentiated floating leaf's value is
+    ``select(stopped, x, x)``: XLA folds it, so the compiled forward program is unchanged
+    (``qjax.bench.op_count`` does not count it either), and under ``vmap`` the value is batched
+    like its derivative (with ``x`` itself, a plug-in law's carry was wrongly batched, JAX
+    0.10.2). A leaf that is not differentiated is itself, free of tangents: as a select it was
+    a new value each step, which the reverse pass stored per step (58 of tune's loss's
+    parameters and model constants). It costs value_and_grad about 1.04x (docs/performance.md)."""
     return _cut_once_stopped(tree, stopped)
 
 
@@ -533,14 +534,15 @@ def _cut_once_stopped(tree, stopped):
 def _cut_once_stopped_jvp(primals, tangents):
     tree, stopped = primals
     zero = jax.custom_derivatives.SymbolicZero
-    out = _cut_once_stopped(tree, stopped)
 
-    def cut(y, d):
+    def cut(x, d):
         if isinstance(d, zero):
-            return jax.custom_derivatives.zero_from_primal(y, symbolic_zeros=True)
-        return _where_stopped(stopped, jnp.zeros_like(d), d)
+            return x, jax.custom_derivatives.zero_from_primal(x, symbolic_zeros=True)
+        return _same_where(stopped, x), _where_stopped(stopped, jnp.zeros_like(d), d)
 
-    return out, jax.tree.map(cut, out, tangents[0], is_leaf=lambda d: isinstance(d, zero))
+    xs, tree_def = jax.tree.flatten(tree)
+    out, out_dot = zip(*map(cut, xs, tree_def.flatten_up_to(tangents[0]))) if xs else ((), ())
+    return tree_def.unflatten(out), tree_def.unflatten(out_dot)
 
 
 _cut_once_stopped.defjvp(_cut_once_stopped_jvp, symbolic_zeros=True)

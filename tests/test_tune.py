@@ -96,6 +96,38 @@ def test_a_diverged_rollout_adds_nothing_to_the_gradient(fd_problem):
         np.testing.assert_allclose(grad[k], sum(g[k] for _, g in singles) / 3, rtol=1e-10, atol=1e-14)
 
 
+def test_the_stopped_rollouts_gate_stacks_only_what_is_differentiated():
+    """Under the gate, a leaf with no derivative is the leaf itself, so the reverse pass reads
+    it as the loop's constant. Until 2026-12-22 every floating leaf came out as
+    ``select(stopped, x, x)``, a new value each step, which the reverse pass stacked per step:
+    58 buffers in tune's loss, value_and_grad 1.09x slower. Here, against the loop without the
+    gate, it adds only the flag and the differentiated constant ``g``, not ``mass``'s three."""
+    import contextlib
+    import io
+
+    import jax.ad_checkpoint
+
+    from qjax import rollout as rolling
+
+    def stacked(gate):
+        mass = (jnp.float32(1.5), jnp.float32(2.0), jnp.float32(0.5))
+
+        def f(g):
+            def body(x, _):
+                x, m, k = gate((x, mass, g), x > 10.0)
+                return jnp.sin(x) * m[0] * m[1] * m[2] * k, None
+
+            return jax.lax.scan(body, jnp.float32(1.0), length=7)[0]
+
+        out = io.StringIO()
+        with contextlib.redirect_stdout(out):
+            jax.ad_checkpoint.print_saved_residuals(f, jnp.float32(0.5))
+        return sorted(line.split(" ")[0] for line in out.getvalue().splitlines() if "[7]" in line)
+
+    gated, plain = stacked(rolling.no_derivative_once_stopped), stacked(lambda tree, _: tree)
+    assert gated == sorted(plain + ["bool[7]", "f32[7]"]), (gated, plain)
+
+
 def test_checkpointed_and_plain_gradients_agree(fd_problem):
     pb = fd_problem
     cfg_ck = dataclasses.replace(pb.cfg, checkpoint_every=64)
