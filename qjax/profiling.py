@@ -155,14 +155,18 @@ def source_line(file: str, line: int) -> str:
 
 def compile(lowered):  # noqa: A001  (the profiled counterpart of ``lowered.compile``)
     """``lowered.compile()``, with the program's source metadata in the persistent compilation
-    cache's key. JAX leaves it out by default, so the same program traced from other lines (or
-    another checkout) comes back from the cache naming the lines that traced it first: a line
-    added above ``rollout.step``'s body charged the RK4 step's kernels to the lines above them."""
+    cache's key, and apart from the programs this process compiled. JAX leaves the metadata out
+    of the key by default, so the same program traced from other lines (or another checkout)
+    comes back from the cache naming the lines that traced it first: a line added above
+    ``rollout.step``'s body charged the RK4 step's kernels to the lines above them. A plain
+    compile of the same program earlier in the process keeps that stale one in memory, so this
+    compile also passes an option (XLA's default fast-math setting, which changes no code) that
+    keys it apart."""
     flag = "jax_compilation_cache_include_metadata_in_key"
     was = getattr(jax.config, flag)
     jax.config.update(flag, True)
     try:
-        return lowered.compile()
+        return lowered.compile(compiler_options={"xla_cpu_enable_fast_math": False})
     finally:
         jax.config.update(flag, was)
 

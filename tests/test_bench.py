@@ -158,8 +158,10 @@ def test_a_profiled_program_names_the_lines_that_traced_it_not_a_cached_copys():
     """JAX's persistent cache leaves source metadata out of its key by default, so a program
     traced from the same code at other lines came back from it with the first lines: with one
     line added above ``rollout.step``'s body, the gradient's profile charged the RK4 step to a
-    docstring line and its test failed (a6ef829). A fallback that read a vanished checkout's
-    lines from this one's hid the same fault."""
+    docstring line and its test failed (a6ef829). Keying the cache by the metadata was not
+    enough: an earlier test's plain compile of the same program left the stale one in this
+    process's own cache, and CI failed the same way (cb331af). A fallback that read a vanished
+    checkout's lines from this one's hid the same fault."""
     src = "import jax.numpy as jnp\ndef f(x):\n    return jnp.sin(x) * 3.0 + jnp.cos(x) / 7.0\n"
     x = jnp.linspace(0.0, 1.0, 97, dtype=jnp.float32)
     least = jax.config.jax_persistent_cache_min_compile_time_secs
@@ -169,6 +171,7 @@ def test_a_profiled_program_names_the_lines_that_traced_it_not_a_cached_copys():
         for pad in (0, 5):
             names: dict = {}
             exec(compile("\n" * pad + src, "qjax_profiled_lines.py", "exec"), names)  # the same code, 5 lines lower
+            jax.jit(names["f"]).lower(x).compile()  # a plain compile first: the cached program, kept in memory too
             hlo = profiling.compile(jax.jit(names["f"]).lower(x)).as_text()
             lines.append({f.line for _, frames in profiling.sources(hlo).values() for f in frames if f.function == "f"})
     finally:
