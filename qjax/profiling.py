@@ -200,8 +200,8 @@ def attribute(own: collections.Counter, runtime: int, hlo: str, anchor: str = "s
 def profile(lowered, args: tuple, calls: int = 3, anchor: str = "step") -> dict:
     """:func:`attribute` of the ``lowered`` program (compiled by :func:`compile`) run on
     ``args``, which runs once to warm and once timed plainly first: ``parts``, ``run_s`` (the
-    plain call's wall time) and ``kernel_s`` (a profiled call's kernel and runtime time, summed over the threads
-    that ran them)."""
+    plain call's wall time) and ``kernel_s`` (a profiled call's kernel and runtime time, summed
+    over the threads that ran them)."""
     compiled = compile(lowered)
     jax.block_until_ready(compiled(*args))
     t0 = time.perf_counter()

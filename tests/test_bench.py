@@ -16,7 +16,6 @@ def test_the_math_count_multiplies_loop_bodies_by_their_length():
     assert n == {"float": 4 * 2 * 3, "int": 0, "transcendental": 4 * 3}
 
 
-
 def test_the_math_count_leaves_out_a_select_of_a_value_with_itself():
     """rollout.no_derivative_once_stopped selects each value with itself (XLA folds it): not
     math. A select between two values is one operation per element."""
@@ -25,6 +24,7 @@ def test_the_math_count_leaves_out_a_select_of_a_value_with_itself():
     gated = jax.make_jaxpr(jax.vmap(lambda x, s: no_derivative_once_stopped((x, 2.0 * x), s)))(jnp.ones((4, 3)), jnp.ones(4, bool))
     assert bench.op_count(gated)["float"] == 4 * 3  # the 2 x alone
     assert bench.op_count(jax.make_jaxpr(lambda a, b, c: jnp.where(c, a, b))(jnp.ones(3), jnp.ones(3), jnp.ones(3, bool)))["float"] == 3
+
 
 def test_the_compiled_count_runs_a_loop_body_its_trip_count_times():
     """XLA's own cost analysis counts a while body once; traffic_of counts it per trip."""
