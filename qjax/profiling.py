@@ -18,7 +18,9 @@ itself. Three rows are not source lines:
 * ``XLA runtime``: the thunk executor's own time between kernels;
 * ``elsewhere``: kernels whose frames do not pass through the anchor, split by what they do:
   loop buffers written (``dynamic-update-slice``: a reverse pass storing a step's residuals)
-  and read (``dynamic-slice``), copies, and the rest (the rollout's set-up, the loss).
+  and read (``dynamic-slice``), copies that give a buffer its initial value
+  (:func:`filled_copies`: on CPU, the zeros that a loop's stacked residuals start from) and
+  copies of values (mostly loop-carried ones), and the rest (the rollout's set-up, the loss).
 
 Tracing has a cost per kernel: a profiled call runs slower than a plain one (:func:`profile`
 returns both times), and the most of it lands on the smallest kernels and the runtime, so the
@@ -171,8 +173,32 @@ def compile(lowered):  # noqa: A001  (the profiled counterpart of ``lowered.comp
         jax.config.update(flag, was)
 
 
-def _kind_of(kernel: str) -> str:
-    for marker, kind in (("dynamic-update-slice", "loop buffers written"), ("dynamic-slice", "loop buffers read"), ("copy", "copies")):
+_INSTRUCTION = re.compile(r"^\s*(ROOT )?%([\w.\-]+) = \w+\[[^\]]*\](?:\{[^}]*\})? ([a-z][\w\-]*)\(%?([\w.\-]*)(?:[^\n]*?calls=%([\w.\-]+))?")
+
+
+def filled_copies(hlo: str) -> set[str]:
+    """The ``copy`` instructions of an optimised HLO module that give a buffer its initial value:
+    their operand is a constant or a broadcast, itself or as the root of a fusion. On CPU the
+    stacked outputs of a loop (a reverse pass's residuals) start as such a copy of zeros. The
+    other copies move a value, mostly one carried by a loop that XLA could not update in place."""
+    ops, roots, computation = {}, {}, None
+    for line in hlo.split("\n"):
+        if line and not line[0].isspace() and line.rstrip().endswith("{"):
+            computation = line.removeprefix("ENTRY ").lstrip("%").split(" ", 1)[0]
+        m = _INSTRUCTION.match(line)
+        if m:
+            root, name, opcode, operand, calls = m.groups()
+            ops[name] = (opcode, operand, calls)
+            if root:
+                roots[computation] = opcode
+    filled = lambda op: op[0] in ("constant", "broadcast") or (op[0] == "fusion" and roots.get(op[2]) == "broadcast")  # noqa: E731
+    return {name for name, op in ops.items() if op[0] == "copy" and op[1] in ops and filled(ops[op[1]])}
+
+
+def _kind_of(kernel: str, filled: set[str]) -> str:
+    if kernel in filled:
+        return "buffers' initial values"
+    for marker, kind in (("dynamic-update-slice", "loop buffers written"), ("dynamic-slice", "loop buffers read"), ("copy", "copies of values")):
         if marker in kernel:
             return kind
     return "other"
@@ -181,7 +207,7 @@ def _kind_of(kernel: str) -> str:
 def attribute(own: collections.Counter, runtime: int, hlo: str, anchor: str = "step") -> dict:
     """``{part: {direction: share}}`` of the total time, parts as in the module docstring,
     largest first (the runtime's own time is not split by direction: it is listed as forward)."""
-    src = sources(hlo)
+    src, filled = sources(hlo), filled_copies(hlo)
     acc: dict = collections.defaultdict(lambda: dict.fromkeys(DIRECTIONS, 0.0))
     acc[RUNTIME]["forward"] += runtime
     for name, ns in own.items():
@@ -190,7 +216,7 @@ def attribute(own: collections.Counter, runtime: int, hlo: str, anchor: str = "s
         if re.match(r"(while|cond|conditional)[.\d]*$", name):
             part = CONTROL
         else:
-            part = part_of(frames, anchor) or f"{ELSEWHERE}: {_kind_of(name)}"
+            part = part_of(frames, anchor) or f"{ELSEWHERE}: {_kind_of(name, filled)}"
         acc[part][direction] += ns
     total = sum(sum(v.values()) for v in acc.values()) or 1.0
     rows = {k: {d: v[d] / total for d in v} for k, v in acc.items()}

@@ -1,5 +1,8 @@
 """What `qjax bench` counts: the math's operations, XLA's kernels and traffic, cache-sized calls."""
 
+import collections
+import re
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -152,6 +155,31 @@ def test_the_profile_charges_kernels_to_their_lines_through_nested_frames_and_di
             profiling.direction_of("jit(f)/transpose(jvp(f))/cond/branch_1_fun/jvp()/sin"),
             profiling.direction_of("jit(f)/transpose(jvp(f))/cond/branch_1_fun/transpose(jvp())/mul"),
             profiling.direction_of("jit(f)/jvp(f)/while/body/sin")} == set(profiling.DIRECTIONS)  # fmt: skip
+
+
+def test_the_profile_tells_a_buffers_initial_zeros_from_copies_of_values():
+    """The zeros that a loop's stacked outputs start from (a reverse pass's residuals on CPU)
+    were charged as "copies" beside the loop-carried values that XLA copies each iteration; the
+    gradient's profile called all 12.4 % of them zeros, where about half were values."""
+
+    def swap_and_stack(x):
+        def body(c, _):
+            a, b = c
+            return (b, a * 1.5), (a, b * 2.0)  # a swap (copies of values) and two stacked outputs
+
+        (a, b), ys = jax.lax.scan(body, (x, x + 1.0), length=8)
+        return a + b, ys
+
+    hlo = jax.jit(swap_and_stack).lower(jnp.ones(1024, jnp.float32)).compile().as_text()
+    copies = dict(re.findall(r"^\s*(?:ROOT )?%(copy[\w.]*) = (\w+\[[\d,]*\])", hlo, re.M))
+    filled = profiling.filled_copies(hlo)
+    assert {copies[c] for c in filled if c in copies} >= {"f32[8,1024]"}, (copies, filled)  # the stacked outputs' zeros
+    moved = [c for c, shape in copies.items() if shape == "f32[1024]" and c not in filled]
+    assert len(moved) >= 2, (copies, filled)  # the swapped pair
+    zeros = next(c for c in filled if copies.get(c) == "f32[8,1024]")
+    parts = profiling.attribute(collections.Counter({zeros: 3, moved[0]: 1}), 0, hlo, anchor="no_such_function")
+    assert parts[f"{profiling.ELSEWHERE}: buffers' initial values"]["forward"] == 0.75
+    assert parts[f"{profiling.ELSEWHERE}: copies of values"]["forward"] == 0.25
 
 
 def test_a_profiled_program_names_the_lines_that_traced_it_not_a_cached_copys():
