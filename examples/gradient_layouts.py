@@ -2,6 +2,7 @@
 chunks checkpointed or every step's residuals kept; one interleaved run.
 
     python3 examples/gradient_layouts.py --n 4096 --horizon 1 --blocks 512 256
+    python3 examples/gradient_layouts.py --n 4096 --horizon 2 --blocks --chunks 5 100 --all-residuals
 
 The forward pass of tune's loss (the adaptive law's log-gains, the main sweep's draws, float32,
 one device) against its ``jax.value_and_grad`` laid out three ways:
@@ -12,7 +13,11 @@ one device) against its ``jax.value_and_grad`` laid out three ways:
   block's residuals and its carries stay nearer the caches;
 * ``blocks B, all residuals``: each block's own value_and_grad with no checkpoints (every
   step's residuals kept, so no forward work is done twice), the gradients summed: the loss's
-  mean is a sum over rows. Memory grows with the horizon: about 0.5 KB per row and step.
+  mean is a sum over rows. Memory grows with the horizon: about 0.5 KB per row and step;
+* ``checkpointed every K`` (``--chunks``): one batch, the checkpoint placed every K steps
+  instead of 25 (memory: the carries, one per chunk, and one chunk's residuals);
+* ``all residuals`` (``--all-residuals``): one batch with no checkpoints, as XLA estimates it
+  at about 23 GB over tune's 10 s (so for short horizons only).
 
 With ``--devices`` the process runs one device per core, as the command line does (with
 ``--fusion`` also XLA's multi-output fusion, opt in: see ``qjax.xla``), and compares one batch with the layout ``qjax tune`` trains with where it
@@ -53,11 +58,15 @@ def in_blocks(batch, b: int):
     return jax.tree.map(lambda a: a.reshape((a.shape[0] // b, b) + a.shape[1:]), batch)
 
 
-def layouts(pb, blocks, devices: bool = False):
+def layouts(pb, blocks, devices: bool = False, chunks=(), all_residuals: bool = False):
     """name -> the function of ``(theta, batch)`` each layout compiles."""
     cfg, loss, n = pb.cfg, pb.spec.loss, pb.spec.n_train
     plain = dataclasses.replace(cfg, checkpoint_every=0)
-    out = {"forward": lambda th, bt: batch_loss(th, bt, cfg, loss), "checkpointed": jax.value_and_grad(lambda th, bt: batch_loss(th, bt, cfg, loss))}
+    one_batch = lambda c: jax.value_and_grad(lambda th, bt: batch_loss(th, bt, c, loss))  # noqa: E731
+    out = {"forward": lambda th, bt: batch_loss(th, bt, cfg, loss), "checkpointed": one_batch(cfg)}
+    out |= {f"checkpointed every {k}": one_batch(dataclasses.replace(cfg, checkpoint_every=k)) for k in chunks}
+    if all_residuals:
+        out["all residuals"] = one_batch(plain)
     if devices:
         nd = len(jax.devices())
         for b in blocks:
@@ -81,6 +90,8 @@ def main() -> None:
     ap.add_argument("--n", type=int, default=4096)
     ap.add_argument("--horizon", type=float, default=1.0)
     ap.add_argument("--blocks", type=int, nargs="*", default=[512, 256])
+    ap.add_argument("--chunks", type=int, nargs="*", default=[], help="also one batch checkpointed every K steps")
+    ap.add_argument("--all-residuals", action="store_true", help="also one batch with no checkpoints (memory grows with the horizon)")
     ap.add_argument("--rounds", type=int, default=3)
     ap.add_argument("--devices", action="store_true", help="one device per core")
     ap.add_argument("--fusion", action="store_true", help="XLA's multi-output fusion (with --devices)")
@@ -95,7 +106,7 @@ def main() -> None:
     if pb.spec.loss.aggregate != "mean" or any(a.n % (b * len(jax.devices())) for b in a.blocks):
         raise SystemExit("the block layouts need the mean loss and blocks that divide --n")
     args = (pb.theta0, pb.train)
-    progs = {name: xla.jit(f).lower(*args).compile() for name, f in layouts(pb, a.blocks, a.devices).items()}
+    progs = {name: xla.jit(f).lower(*args).compile() for name, f in layouts(pb, a.blocks, a.devices, a.chunks, a.all_residuals).items()}
     outs = {name: p(*args) for name, p in progs.items()}
     ref = ravel_pytree(outs["checkpointed"][1])[0]
     times = xla.interleaved_times({name: (lambda p=p: p(*args)) for name, p in progs.items()}, a.rounds)
