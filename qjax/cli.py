@@ -351,7 +351,8 @@ def _bench(args) -> int:
     if args.grad:
         from qjax import tune
 
-        report["grad"] = tune.bench_grad(n=64 if args.quick else 256, horizon=2.0 if args.quick else 20.0)
+        n, horizon, _ = tune.GRAD_GOAL
+        report["grad"] = tune.bench_grad(n=64, horizon=2.0) if args.quick else tune.bench_grad(n=n, horizon=horizon, rounds=3)
     if args.json:
         bench.write_json(report, args.json)
         print(f"wrote {args.json}")
@@ -580,7 +581,9 @@ def _parser_bench(sub) -> None:
     b.add_argument("--sizes", type=int, nargs="+", help="batch sizes (default: 1 4096)")
     b.add_argument("--horizon", type=float, help="seconds simulated per case (default: 2; --full: 10)")
     b.add_argument("--devices", type=int, default=0, help="CPU devices (default: all cores)")
-    b.add_argument("--grad", action="store_true", help="also time value_and_grad vs forward (N = 256, 20 s)")
+    b.add_argument("--grad", action="store_true",
+                   help="also time tune's value_and_grad against its forward pass in the goal's case, N = 4096 over 10 s, median of 3 "
+                        "rounds (about 4 minutes; --quick: N = 64 over 2 s, one round)")  # fmt: skip
     b.add_argument("--controllers", nargs="+", metavar="NAME",
                    help="instead: throughput of these controllers at N = 4096 float32, each against adaptive, in one run")
     b.add_argument("--blocks", type=int, nargs="+", metavar="ROWS",

@@ -573,6 +573,7 @@ def bound_margins(spec: TuneSpec, holdout: dict) -> dict:
 
 
 VJP_STEPS = 200  # steps that time one step's vjp: 25 understated it (a fixed cost per call), see step_vjp_ratio
+GRAD_GOAL = (4096, 10.0, 3.0)  # the gradient's speed goal: value_and_grad of tune's loss, N rows over T s, at most R x the forward pass
 
 
 def bench_grad(n: int = 256, horizon: float = 20.0, checkpoint_every: int = 25, rounds: int = 1, vjp_steps: int = VJP_STEPS,
@@ -601,12 +602,18 @@ def bench_grad(n: int = 256, horizon: float = 20.0, checkpoint_every: int = 25, 
     # value_and_grad = the checkpointed forward + per chunk its recomputed forward, which keeps
     # each step's residuals + per step its transpose: the scheme cannot cost less than 1 + that ratio
     out["grad_over_forward_bound"] = 1.0 + out["step_vjp_over_step"]
-    layout = "one batch" if out["blocks"] is None else f"blocks of {out['blocks'][1]} rows on each of {out['blocks'][0]} devices"
+    n_dev = len(jax.tree.leaves(pb.train)[0].sharding.device_set)
+    out["devices"] = n_dev
+    layout = (f"blocks of {out['blocks'][1]} rows on each of {out['blocks'][0]} devices" if out["blocks"] is not None
+              else "one batch" if n_dev == 1 else f"one batch split over {n_dev} devices")  # fmt: skip
     log(f"grad N={n}, {horizon:g} s: forward {out['forward_s']:.2f} s, value_and_grad {out['value_and_grad_s']:.2f} s in {layout} "
-        f"({out['grad_over_forward']:.2f}x); XLA temporaries: forward {out['forward_temp_mb']:.2f} MB, value_and_grad "
+        f"({out['grad_over_forward']:.2f}x); XLA temporaries{' per device' if n_dev > 1 else ''}: forward {out['forward_temp_mb']:.2f} MB, value_and_grad "
         f"{out['value_and_grad_temp_mb']:.1f} MB checkpointed every {checkpoint_every} steps, "
         f"{out['value_and_grad_unchecked_temp_mb']:.0f} MB without; one step's vjp (its forward, keeping the residuals, and its transpose into the carry and the gains) costs "
         f"{out['step_vjp_over_step']:.2f}x the step, so this scheme's floor is {out['grad_over_forward_bound']:.2f}x (both measured, so within the machine's noise)")  # fmt: skip
+    if (n, horizon) == GRAD_GOAL[:2]:
+        out["goal_met"] = out["grad_over_forward"] <= GRAD_GOAL[2]
+        log(f"the goal for this case, at most {GRAD_GOAL[2]:g}x: {'met' if out['goal_met'] else 'not met'}")
     return out
 
 

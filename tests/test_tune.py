@@ -275,15 +275,30 @@ def test_any_controller_tunes_its_own_gains_and_they_round_trip(tmp_path, contro
     assert loss == pytest.approx(summary["final"]["val"], rel=1e-5)
 
 
-def test_bench_grad_builds_its_problem_without_a_gains_list():
+def test_bench_grad_builds_its_problem_without_a_gains_list(monkeypatch):
     """Regression: ``qjax bench --grad`` built a TuneSpec with no gains list, which the registry
     round had made an error (``'NoneType' object is not iterable``) in every run."""
     from qjax import tune
 
     # the profile test's problem (N = 256 over 0.05 s, chunks of 25): its two programs then come from the compilation cache
-    out = tune.bench_grad(n=256, horizon=0.05, checkpoint_every=25, vjp_steps=10, log=lambda *_: None)
+    lines = []
+    monkeypatch.setattr(tune, "GRAD_GOAL", (256, 0.05, 1e6))  # the goal's case, made this one: the verdict is printed
+    out = tune.bench_grad(n=256, horizon=0.05, checkpoint_every=25, vjp_steps=10, log=lines.append)
     assert out["grad_over_forward"] > 0 and out["value_and_grad_temp_mb"] is not None
     assert math.isfinite(out["step_vjp_over_step"]) and out["grad_over_forward_bound"] == 1 + out["step_vjp_over_step"]
+    assert out["goal_met"] is True and lines[-1] == "the goal for this case, at most 1e+06x: met"
+
+
+def test_qjax_bench_grad_measures_the_goals_case(monkeypatch):
+    """Regression: ``qjax bench --grad`` timed N = 256 over 20 s, one round, so the gradient's
+    goal (N = 4096 over 10 s) could be checked only from Python."""
+    from qjax import cli
+
+    calls = []
+    monkeypatch.setattr(bench, "run", lambda **kw: {})
+    monkeypatch.setattr(tune, "bench_grad", lambda **kw: calls.append(kw) or {})
+    assert cli.main(["bench", "--grad", "--devices", "1"]) == 0
+    assert calls == [{"n": 4096, "horizon": 10.0, "rounds": 3}] and tune.GRAD_GOAL == (4096, 10.0, 3.0)
 
 
 def test_the_timed_step_vjp_pulls_the_gains_cotangent_back_as_value_and_grad_does():
