@@ -351,8 +351,8 @@ def _bench(args) -> int:
     if args.grad:
         from qjax import tune
 
-        n, horizon, _ = tune.GRAD_GOAL
-        report["grad"] = tune.bench_grad(n=64, horizon=2.0) if args.quick else tune.bench_grad(n=n, horizon=horizon, rounds=3)
+        goal = tune.GRAD_GOAL
+        report["grad"] = tune.bench_grad(n=64, horizon=2.0) if args.quick else tune.bench_grad(n=goal.n, horizon=goal.horizon, rounds=3)
     if args.json:
         bench.write_json(report, args.json)
         print(f"wrote {args.json}")

@@ -33,7 +33,7 @@ import json
 import math
 import time
 from pathlib import Path
-from typing import Annotated, Literal
+from typing import Annotated, Literal, NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -573,7 +573,18 @@ def bound_margins(spec: TuneSpec, holdout: dict) -> dict:
 
 
 VJP_STEPS = 200  # steps that time one step's vjp: 25 understated it (a fixed cost per call), see step_vjp_ratio
-GRAD_GOAL = (4096, 10.0, 3.0)  # the gradient's speed goal: value_and_grad of tune's loss, N rows over T s, at most R x the forward pass
+
+
+class GradGoal(NamedTuple):
+    """The gradient's speed goal: value_and_grad of tune's loss for ``n`` rows over ``horizon``
+    seconds at most ``at_most`` times its forward pass (``qjax bench --grad`` times this case)."""
+
+    n: int
+    horizon: float
+    at_most: float
+
+
+GRAD_GOAL = GradGoal(n=4096, horizon=10.0, at_most=3.0)
 
 
 def bench_grad(n: int = 256, horizon: float = 20.0, checkpoint_every: int = 25, rounds: int = 1, vjp_steps: int = VJP_STEPS,
@@ -611,9 +622,9 @@ def bench_grad(n: int = 256, horizon: float = 20.0, checkpoint_every: int = 25, 
         f"{out['value_and_grad_temp_mb']:.1f} MB checkpointed every {checkpoint_every} steps, "
         f"{out['value_and_grad_unchecked_temp_mb']:.0f} MB without; one step's vjp (its forward, keeping the residuals, and its transpose into the carry and the gains) costs "
         f"{out['step_vjp_over_step']:.2f}x the step, so this scheme's floor is {out['grad_over_forward_bound']:.2f}x (both measured, so within the machine's noise)")  # fmt: skip
-    if (n, horizon) == GRAD_GOAL[:2]:
-        out["goal_met"] = out["grad_over_forward"] <= GRAD_GOAL[2]
-        log(f"the goal for this case, at most {GRAD_GOAL[2]:g}x: {'met' if out['goal_met'] else 'not met'}")
+    if (n, horizon) == (GRAD_GOAL.n, GRAD_GOAL.horizon):
+        out["goal_met"] = out["grad_over_forward"] <= GRAD_GOAL.at_most
+        log(f"the goal for this case, at most {GRAD_GOAL.at_most:g}x: {'met' if out['goal_met'] else 'not met'}")
     return out
 
 

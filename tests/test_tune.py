@@ -282,7 +282,7 @@ def test_bench_grad_builds_its_problem_without_a_gains_list(monkeypatch):
 
     # the profile test's problem (N = 256 over 0.05 s, chunks of 25): its two programs then come from the compilation cache
     lines = []
-    monkeypatch.setattr(tune, "GRAD_GOAL", (256, 0.05, 1e6))  # the goal's case, made this one: the verdict is printed
+    monkeypatch.setattr(tune, "GRAD_GOAL", tune.GradGoal(n=256, horizon=0.05, at_most=1e6))  # the goal's case, made this one: the verdict is printed
     out = tune.bench_grad(n=256, horizon=0.05, checkpoint_every=25, vjp_steps=10, log=lines.append)
     assert out["grad_over_forward"] > 0 and out["value_and_grad_temp_mb"] is not None
     assert math.isfinite(out["step_vjp_over_step"]) and out["grad_over_forward_bound"] == 1 + out["step_vjp_over_step"]
@@ -298,7 +298,7 @@ def test_qjax_bench_grad_measures_the_goals_case(monkeypatch):
     monkeypatch.setattr(bench, "run", lambda **kw: {})
     monkeypatch.setattr(tune, "bench_grad", lambda **kw: calls.append(kw) or {})
     assert cli.main(["bench", "--grad", "--devices", "1"]) == 0
-    assert calls == [{"n": 4096, "horizon": 10.0, "rounds": 3}] and tune.GRAD_GOAL == (4096, 10.0, 3.0)
+    assert calls == [{"n": 4096, "horizon": 10.0, "rounds": 3}] and tune.GRAD_GOAL == tune.GradGoal(n=4096, horizon=10.0, at_most=3.0)
 
 
 def test_the_timed_step_vjp_pulls_the_gains_cotangent_back_as_value_and_grad_does():
