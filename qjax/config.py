@@ -36,6 +36,7 @@ from qjax.schema import (  # noqa: F401  (re-exported: the value types of config
     StrictInt,
     Vec2,
     Vec3,
+    Word32,
     field_bounds,
 )
 from qjax.sim.params import (
@@ -390,8 +391,8 @@ class SimSpec(_Section):
     trace_every: Annotated[int, Field(strict=True, ge=0)] = 10  # steps between trace samples
     diverge_position: Positive = 100.0  # m
     controllers: tuple[ControllerName, ...] = ("adaptive", "non_adaptive")
-    seed: Annotated[int, Field(strict=True, ge=0, lt=2**32)] = 0  # key of the rollout's noise (qjax run)
-    noise_sample: Annotated[int, Field(strict=True, ge=0, lt=2**32)] = 0  # its sample index (a sweep's draw, for replays)
+    seed: Word32 = 0  # key of the rollout's noise (qjax run)
+    noise_sample: Word32 = 0  # its sample index (a sweep's draw, for replays)
     final_window: NonNegative = 0.0  # s, window of the final-window metrics (0: none)
 
     @model_validator(mode="after")

@@ -32,6 +32,9 @@ Vec3 = tuple[Finite, Finite, Finite]
 PosVec3 = tuple[Positive, Positive, Positive]
 NonNegVec3 = tuple[NonNegative, NonNegative, NonNegative]
 StrictInt = Annotated[int, Field(strict=True)]
+# a seed, and a draw's sample index: the two uint32 words of a rollout's noise key (a sweep's
+# seed of 2**32 passed its check, then overflowed that word while the batch was built)
+Word32 = Annotated[int, Field(strict=True, ge=0, lt=2**32)]
 
 
 class Section(BaseModel):

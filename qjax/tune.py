@@ -42,7 +42,7 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_valida
 
 from qjax import config, controllers, xla
 from qjax import rollout as rolling
-from qjax.config import NonNegative, Positive, format_validation_error
+from qjax.config import NonNegative, Positive, Word32, format_validation_error
 from qjax.controllers import family_of
 from qjax.errors import ConfigError
 from qjax.rollout import SimConfig, rollout
@@ -98,8 +98,8 @@ class TuneSpec(BaseModel):
     horizon: Positive = 10.0  # s, training horizon
     n_train: Rows = 64
     n_val: Rows = 128
-    seed_train: Annotated[int, Field(strict=True, ge=0)] = 100
-    seed_val: Annotated[int, Field(strict=True, ge=0)] = 200
+    seed_train: Word32 = 100
+    seed_val: Word32 = 200
     steps: Count = 60
     learning_rate: Positive = 0.05
     clip_norm: Positive = 1.0
@@ -113,7 +113,7 @@ class TuneSpec(BaseModel):
     grad: GradSpec = GradSpec()
     loss: LossSpec = LossSpec()
     holdout_n: Annotated[int, Field(strict=True, ge=0)] = 512  # before/after comparison draws
-    holdout_seed: Annotated[int, Field(strict=True, ge=0)] = 300
+    holdout_seed: Word32 = 300
     holdout_horizon: Positive | None = None  # s, default: the sweep's
 
     @model_validator(mode="after")

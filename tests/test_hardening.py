@@ -330,6 +330,24 @@ def test_cli_numbers_out_of_range(done, tmp_path, capsys):
     assert not (tmp_path / "tune").exists()
 
 
+def test_a_seed_past_32_bits_is_refused_everywhere_it_is_given(tmp_path, capsys):
+    # a sweep's seed is the first uint32 word of every rollout's noise key: 2**32 passed the
+    # sweep's check and overflowed that word while the batch was built (a traceback)
+    out = tmp_path / "o"
+    sweep_path, big = os.path.abspath("sweeps/wind_com.toml"), str(2**32)
+    err = one_line_exit_2(capsys, ["sweep", sweep_path, "--out", str(out), "--seed", big])
+    assert err.endswith(f"wind_com.toml (overridden: seed = {big}): seed: Input should be less than {big} (got {big})")
+    sweep_file(tmp_path, SWEEP.replace("n = 6", f"n = 6\nseed = {big}"), name="big.toml")
+    assert "big.toml: seed: Input should be less than 4294967296" in one_line_exit_2(capsys, ["sweep", str(tmp_path / "big.toml"), "--out", str(out)])
+    tune = tmp_path / "t.toml"
+    for key in ("seed_train", "seed_val", "holdout_seed"):  # each replaces the sweep's seed for its batch
+        tune.write_text(f'sweep = "{sweep_path}"\n{key} = {big}\n')
+        assert f"t.toml: {key}: Input should be less than {big}" in one_line_exit_2(capsys, ["tune", str(tune), "--out", str(out)])
+    argv = ["reliability", sweep_path, "--out", str(out), "--metric", "final_position_error", "--threshold", "0.1", "--seed", big]
+    assert "--seed: must be a whole number in [0, 4294967295], got 4294967296" in one_line_exit_2(capsys, argv)
+    assert not out.exists()
+
+
 # ----------------------------------------------------------------------------- drawn values
 
 

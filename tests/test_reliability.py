@@ -160,7 +160,7 @@ def test_form_keeps_both_design_points_of_a_two_sided_failure():
     (["--requirement", "nope"], "--requirement: 'nope' is not a [[requirement]] of the sweep"),
     (["--requirement", "x_within", "--metric", "ise"], "--requirement / --metric: give exactly one"),
     (["--requirement", "x_within", "--noise-sample", "5000"], "--noise-sample: must be a sample of the sweep in [0, 1023]"),
-    (["--requirement", "x_within", "--seed", "-1"], "--seed: must be a whole number >= 0, got -1"),  # was numpy's traceback, and an empty --out
+    (["--requirement", "x_within", "--seed", "-1"], "--seed: must be a whole number in [0, 4294967295], got -1"),  # was numpy's traceback, and an empty --out
     (["--requirement", "x_within", "--level-size", "1"], "--level-size: must be a whole number in [100, 1000000], got 1"),
     (["--requirement", "x_within", "--starts", "65"], "--starts: must be a whole number in [1, 64], got 65"),
     # every rollout fails a threshold <= 0 (FORM compiled, then ran until it was stopped), and in

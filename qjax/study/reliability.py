@@ -328,11 +328,11 @@ def run(sweep_path: str, out_dir: str, metric: str, threshold: float | None = No
     methods = check_args(methods, target_cov, budget, threshold, metric)
     if kernel not in ("mma", "acs"):
         raise ConfigError(f"--kernel: must be mma (modified Metropolis) or acs (adaptive conditional sampling), got {kernel!r}")
-    for key, value, low, high in (("--starts", starts, 1, 64), ("--level-size", level_size, 100, 1_000_000)):
+    # a seed is one 32-bit word, as a sweep's is (OpenTURNS' generator overflowed past 64 bits)
+    ranges = (("--starts", starts, 1, 64), ("--level-size", level_size, 100, 1_000_000), ("--seed", 0 if seed is None else seed, 0, 2**32 - 1))
+    for key, value, low, high in ranges:
         if not isinstance(value, int) or not low <= value <= high:
             raise ConfigError(f"{key}: must be a whole number in [{low}, {high}], got {value}")
-    if seed is not None and (not isinstance(seed, int) or seed < 0):  # numpy's generators take no negative seed
-        raise ConfigError(f"--seed: must be a whole number >= 0, got {seed}")
     sw = sampling.load(sweep_path)
     with storage.nothing_left_on_refusal(out_dir):
         out = storage.check_writable(out_dir)

@@ -46,7 +46,7 @@ import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
 
 from qjax import config
-from qjax.config import Positive, format_validation_error
+from qjax.config import Positive, Word32, format_validation_error
 from qjax.controllers import registry, spec_of
 from qjax.controllers.interface import NEEDS
 from qjax.errors import ConfigError
@@ -89,7 +89,7 @@ class SweepSpec(BaseModel):
     base: str = "../configs/paper.toml"  # run config, relative to the sweep file
     set: dict[str, object] = {}  # overrides of the base config, KEY = VALUE
     n: Annotated[int, Field(strict=True, gt=0)]  # draws (per grid cell when there are grid axes)
-    seed: Annotated[int, Field(strict=True, ge=0)] = 0
+    seed: Word32 = 0  # the rollouts' noise key is (seed, sample index)
     horizon: Positive | None = None  # s, overrides sim.horizon
     settle_tol: Positive | None = None  # m, overrides sim.settle_tol
     final_window: Positive | None = None  # s, overrides sim.final_window (window metrics)
@@ -399,11 +399,13 @@ def load(path: str | Path, overrides: dict | None = None, files: list | tuple = 
     path = Path(path)
     text = config.read_text(path)
     raw = config.parse_toml(text, path)
-    raw.update({k: v for k, v in (overrides or {}).items() if v is not None})
+    given = {k: v for k, v in (overrides or {}).items() if v is not None}
+    raw.update(given)
     try:
         spec = SweepSpec.model_validate(raw)
-    except ValidationError as e:
-        raise ConfigError(format_validation_error(e, str(path))) from None
+    except ValidationError as e:  # an override (the command line's --n, --seed, ...) is named as one
+        label = f"{path} (overridden: {', '.join(f'{k} = {v!r}' for k, v in given.items())})" if given else str(path)
+        raise ConfigError(format_validation_error(e, label)) from None
     base = resolve(spec.base, path)
     if not base.is_file():
         raise ConfigError(f"{path}: base: {base}: file not found (a relative base is taken from the sweep file's folder)")
