@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import re
 import sys
 import time
 from pathlib import Path
@@ -598,8 +599,25 @@ def _parser_bench(sub) -> None:
                    help="instead: throughput of these scenarios at N = 4096 float32, each against all-off, in one run")  # fmt: skip
 
 
+class Parser(argparse.ArgumentParser):
+    """argparse's parser, refusing in one line like every other bad input: argparse printed its
+    usage first (three to eight lines), and took ``-1e-3`` or ``-inf`` for an option, so
+    ``--range -1e-3 1`` was refused as 'expected 2 arguments'. The subcommands' parsers are
+    of this class too (``add_subparsers`` makes its parsers of its parent's class)."""
+
+    def __init__(self, *args, **kwargs):
+        super().__init__(*args, **kwargs)
+        # argparse's test of a value that starts with '-' (it has no public setting): a number
+        # in any float notation, inf and nan included
+        self._negative_number_matcher = re.compile(r"^-(\d+\.?\d*|\.\d+)([eE][-+]?\d+)?$|^-(inf|nan)$", re.IGNORECASE)
+
+    def error(self, message):
+        verb = self.prog.removeprefix("qjax").strip()
+        self.exit(2, f"qjax: error: {verb + ': ' if verb else ''}{message} (see {self.prog} --help)\n")
+
+
 def build_parser() -> argparse.ArgumentParser:
-    ap = argparse.ArgumentParser(prog="qjax", description="Robustness studies of adaptive quadrotor controllers in JAX.")
+    ap = Parser(prog="qjax", description="Robustness studies of adaptive quadrotor controllers in JAX.")
     ap.add_argument("--version", action="version", version=f"qjax {qjax.__version__}")
     sub = ap.add_subparsers(dest="command", required=True)
     verbs = (_parser_run, _parser_sweep, _parser_replay, _parser_tune, _parser_report, _parser_plan, _parser_worst, _parser_stress, _parser_reliability,
@@ -635,7 +653,10 @@ def use_xla_options() -> None:
 
 
 def main(argv: list[str] | None = None) -> int:
-    args = build_parser().parse_args(argv)
+    try:
+        args = build_parser().parse_args(argv)
+    except SystemExit as done:  # --help and --version (0), a refusal (2, one line: see Parser)
+        return done.code
     args.argv = argv
     if argv is None:  # the command line itself (a test or a notebook calling main() keeps its own JAX settings)
         use_compilation_cache()

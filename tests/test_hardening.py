@@ -348,6 +348,18 @@ def test_a_seed_past_32_bits_is_refused_everywhere_it_is_given(tmp_path, capsys)
     assert not out.exists()
 
 
+def test_the_command_lines_own_refusals_are_one_line_and_a_negative_number_is_a_value(tmp_path, capsys):
+    # argparse printed its usage before the error, and took -1e-3 for an option
+    assert one_line_exit_2(capsys, ["plan"]) == "qjax: error: plan: the following arguments are required: --half-width (see qjax plan --help)"
+    assert one_line_exit_2(capsys, ["nope"]).startswith("qjax: error: argument command: invalid choice: 'nope'")
+    assert "argument --sizes: invalid int value: 'x'" in one_line_exit_2(capsys, ["bench", "--sizes", "x"])
+    for value, shown in (("-1e-3", "-0.001"), ("-.5E+1", "-5.0"), ("-inf", "-inf")):
+        assert one_line_exit_2(capsys, ["plan", "--half-width", "0.05", "--p", value]) == f"qjax: error: --p: must be in [0, 1], got {shown}"
+    argv = ["stress", os.path.abspath("sweeps/wind_com.toml"), "--axis", "wind.force", "--range", "-1e-3", "1", "--out", str(tmp_path / "s")]
+    assert "--range: -0.001 to 1 reaches past what wind.force may be" in one_line_exit_2(capsys, argv)
+    assert main(["--version"]) == 0 and not (tmp_path / "s").exists()
+
+
 # ----------------------------------------------------------------------------- drawn values
 
 
