@@ -778,17 +778,21 @@ def _leaf_keys(tree: dict, prefix: str = "") -> list[str]:
 
 
 def check_range(tree, dtype: str, source: str, key: str = "") -> None:
-    """Refuse a finite number that ``dtype`` cannot hold (in float32, 1e39 would be simulated
-    as inf): a value that is accepted must be the value simulated, up to its rounding."""
-    top = float(np.finfo(dtype).max)
+    """Refuse a finite number that ``dtype`` cannot hold: in float32, 1e39 would be simulated as
+    inf, and 1e-300 as 0 (a positive mass of 0 kg). A value that is accepted must be the value
+    simulated, up to its rounding, so a nonzero one under the smallest normal number (where
+    the rounding is no longer relative: 1e-45 is 1.4e-45) is refused too."""
+    info = np.finfo(dtype)
+    top, tiny = float(info.max), float(info.tiny)
     if isinstance(tree, dict):
         for k, v in tree.items():
             check_range(v, dtype, source, f"{key}.{k}" if key else str(k))
     elif isinstance(tree, (list, tuple)):
         for v in tree:
             check_range(v, dtype, source, key)
-    elif isinstance(tree, float) and math.isfinite(tree) and abs(tree) > top:
-        raise ConfigError(f"{source}: " * bool(source) + f"{key}: {tree:g} is beyond {dtype}'s range (|x| <= {top:.4g}); use sim.dtype = \"float64\"")
+    elif isinstance(tree, float) and math.isfinite(tree) and not (tree == 0 or tiny <= abs(tree) <= top):
+        wider = '; use sim.dtype = "float64"' if dtype == "float32" and abs(tree) >= np.finfo("float64").tiny else ""
+        raise ConfigError(f"{source}: " * bool(source) + f"{key}: {tree:g} is beyond {dtype}'s range (0 or {tiny:.4g} <= |x| <= {top:.4g}){wider}")
 
 
 def merge(raw: dict, other: dict) -> dict:

@@ -310,7 +310,7 @@ def test_corrupt_folders_are_one_line_for_report_replay_and_resume(done, tmp_pat
 def test_cli_numbers_out_of_range(done, tmp_path, capsys):
     # accepted, 1e39 was simulated in float32 as inf (status non_finite); float64 holds it
     err = one_line_exit_2(capsys, ["run", "configs/paper.toml", "--set", "wind.force=[1e39, 0.0, 0.0]", "--out", str(tmp_path / "r")])
-    assert err.endswith('configs/paper.toml --set wind.force=[1e39, 0.0, 0.0]: wind.force: 1e+39 is beyond float32\'s range (|x| <= 3.403e+38); '
+    assert err.endswith('configs/paper.toml --set wind.force=[1e39, 0.0, 0.0]: wind.force: 1e+39 is beyond float32\'s range (0 or 1.175e-38 <= |x| <= 3.403e+38); '
                         'use sim.dtype = "float64"')  # fmt: skip
     assert not (tmp_path / "r").exists()
     config.load("configs/paper.toml", ["sim.dtype='float64'", "wind.force=[1e39, 0.0, 0.0]"])
@@ -379,6 +379,18 @@ def test_drawn_values_obey_the_config_constraints(tmp_path):
     assert bad.any() and (rej.status[bad] == "rejected").all() and rej.final_position_error_m[bad].isna().all()
     conv = report.convergence(rej)
     assert (conv.n + conv.n_rejected == 64).all() and (conv.n_rejected == bad.sum() // 2).all()
+
+
+def test_a_number_float32_rounds_to_zero_is_refused_as_one_it_rounds_to_inf(tmp_path, capsys):
+    # accepted, a mass or gain of 1e-300 (> 0, as the schema asks) was simulated in float32 as 0
+    err = one_line_exit_2(capsys, ["run", "configs/paper.toml", "--set", "gains.k_pxy=1e-300", "--out", str(tmp_path / "r")])
+    assert err.endswith("gains.k_pxy: 1e-300 is beyond float32's range (0 or 1.175e-38 <= |x| <= 3.403e+38); use sim.dtype = \"float64\"")
+    assert not (tmp_path / "r").exists()
+    assert config.load("configs/paper.toml", ["sim.dtype='float64'", "gains.k_pxy=1e-300"]).gains.k_pxy == 1e-300
+    body = SWEEP.replace('[axes."vehicle.com"]\ndist = "disk"\nradius = 0.05\n', '[axes."gains.k_pxy"]\ndist = "uniform"\nlow = 1e-300\nhigh = 2e-300\n')
+    err = one_line_exit_2(capsys, ["sweep", str(sweep_file(tmp_path, body)), "--out", str(tmp_path / "s")])
+    assert "controller.gains.k_pxy must be 0 or at least 1.18e-38 in magnitude in float32" in err
+    assert not (tmp_path / "s").exists()
 
 
 def test_draws_are_a_function_of_the_sample_index_not_of_the_chunk(tmp_path):

@@ -166,7 +166,7 @@ def test_form_keeps_both_design_points_of_a_two_sided_failure():
     # every rollout fails a threshold <= 0 (FORM compiled, then ran until it was stopped), and in
     # float32 1e39 was inf: nothing failed, and subset simulation ran to its budget
     (["--metric", "final_position_error", "--threshold", "-1"], "--threshold: must be > 0 (final_position_error is >= 0, so a threshold of -1 fails"),
-    (["--metric", "ise", "--threshold", "1e39"], "--threshold: 1e+39 is beyond float32's range (|x| <= 3.403e+38)"),
+    (["--metric", "ise", "--threshold", "1e39"], "--threshold: 1e+39 is beyond float32's range (0 or 1.175e-38 <= |x| <= 3.403e+38)"),
     (["--requirement", "x_within", "--method", "form,is,form"], "--method: form listed twice (each method runs once)"),
 ])  # fmt: skip
 def test_bad_reliability_input_is_one_line_and_leaves_nothing(tmp_path, capsys, args, needle):

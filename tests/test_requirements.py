@@ -157,7 +157,7 @@ def test_smooth_robustness_gradient_matches_central_differences():
         ("G[0,0.2](pos_err < 1) U", "requirement.r.formula: column 24: U needs an interval: f U[a,b] g"),
         ("G[0,1e308](pos_err < 1)", "requirement.r.formula: column 1: 1e+308 s reaches past the horizon"),  # was an OverflowError
         ("G[0,0.2](pos_err < 1e400)", "requirement.r.formula: column 20: 1e400 is not a finite number"),  # was accepted as inf
-        ("G[0,0.2](pos_err < 1e39)", "requirement.r.formula: 1e+39 is beyond float32's range (|x| <= 3.403e+38)"),
+        ("G[0,0.2](pos_err < 1e39)", "requirement.r.formula: 1e+39 is beyond float32's range (0 or 1.175e-38 <= |x| <= 3.403e+38)"),
         ("(" * 64 + "pos_err < 1" + ")" * 64, "requirement.r.formula: column 65: nested deeper than 64 operators"),  # was a RecursionError
         ("!" * 1900 + "(pos_err < 1)", "requirement.r.formula: column 65: nested deeper than 64 operators"),
     ],

@@ -654,7 +654,7 @@ def test_worst_stress_and_tune_refusals_leave_no_folder(tmp_path, capsys):
         err = one_line_exit_2(capsys, ["stress", path, "--axis", "wind.gust.peak", "--range", "0", "8", key, value, "--out", str(tmp_path / "s")])
         assert err.endswith(f"{key}: must be a whole number in {allowed}, got {value}"), err  # it named all three
     err = one_line_exit_2(capsys, ["stress", path, "--axis", "wind.gust.peak", "--range", "0", "1e39", "--out", str(tmp_path / "s")])
-    assert err.endswith("--range: 1e+39 is beyond float32's range (|x| <= 3.403e+38); use sim.dtype = \"float64\"")  # ran as inf
+    assert err.endswith("--range: 1e+39 is beyond float32's range (0 or 1.175e-38 <= |x| <= 3.403e+38); use sim.dtype = \"float64\"")  # ran as inf
     assert not (tmp_path / "w").exists() and not (tmp_path / "s").exists()
 
 

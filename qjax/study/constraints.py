@@ -169,6 +169,8 @@ def invalid(sweep, values: dict[str, np.ndarray], n: int) -> tuple[np.ndarray, l
         flat = arr.reshape(n, -1)
         with np.errstate(over="ignore"):
             flag(~np.all(np.isfinite(flat.astype(dtype)), axis=1), f"{path} must be finite in {dtype} (|value| <= {np.finfo(dtype).max:.3g})")
+        tiny = np.finfo(dtype).tiny  # below it, float32 rounds 1e-300 to 0 (a positive gain simulated as 0)
+        flag(np.any((flat != 0) & (np.abs(flat) < tiny), axis=1), f"{path} must be 0 or at least {tiny:.3g} in magnitude in {dtype}")
         b = bounds_of(path)
         if b:
             flag(~_meets(b, flat), f"{path} must {_rule(b)}")
