@@ -263,6 +263,11 @@ def test_heatmap_axes_are_checked_when_the_sweep_is_loaded(tmp_path):
         (b'n = 2\n[axes."vehicle.mass"]\ndist = "normal"\nmean = 0.1\nstd = 1.0\n', "vehicle.mass must be > 0"),
         (b'n = 2\n[axes."vehicle.com"]\ndist = "ball"\nradius = 0.3\n', "the inertia about the centre of mass may not be positive definite"),
         (b'n = 2\n[axes."gains.k_pxy"]\ndist = "uniform"\nlow = -1.0\nhigh = 1.0\n', "controller.gains.k_pxy must be > 0"),
+        # each of these four was a traceback, a machine out of memory, or a draw outside its distribution
+        (b'n = 2\n[axes."wind.force"]\ndist = "uniform"\nlow = [-1e308, 0.0, 0.0]\nhigh = [1e308, 0.0, 0.0]\n', "high - low must be a finite float64"),
+        (b'n = 1\n[axes."gains.k_pxy"]\ndist = "grid"\nlinspace = [1.0, 2.0, 1000000000]\n', "linspace.2: Input should be less than or equal to 1000000"),
+        (b'n = 2\n[axes."gains.k_pxy"]\ndist = "normal"\nmean = 1.0\nstd = 0.0\nlow = 2.0\nhigh = 3.0\n',
+         "std: 0 puts every draw at the mean, 1.0, outside the truncation [2.0, 3.0]"),
     ],
 )
 def test_bad_sweep_inputs_are_one_line_and_write_nothing(tmp_path, capsys, raw, needle):
@@ -272,6 +277,13 @@ def test_bad_sweep_inputs_are_one_line_and_write_nothing(tmp_path, capsys, raw, 
     err = one_line_exit_2(capsys, ["sweep", str(path), "--out", str(out)])
     assert needle in err and str(path) in err
     assert not out.exists()
+
+
+def test_choice_weights_whose_sum_overflows_are_still_probabilities(tmp_path):
+    # 1e308 twice summed to inf, every probability was 0, and numpy's choice raised
+    body = 'n = 400\n[axes."vehicle.mass"]\ndist = "choice"\nvalues = [1.0, 2.0]\nweights = [1e308, 3e307]\n'
+    m = sampling.draw(sampling.load(sweep_file(tmp_path, body)))[0]["vehicle.mass"]
+    assert set(np.unique(m)) == {1.0, 2.0} and (m == 2.0).mean() == pytest.approx(3 / 13, abs=0.07)
 
 
 def test_a_utf8_bom_is_accepted(tmp_path):

@@ -41,8 +41,12 @@ class Uniform(_Dist):
 
     @model_validator(mode="after")
     def _order(self):
-        if np.any(np.asarray(self.low, float) > np.asarray(self.high, float)):
+        low, high = np.asarray(self.low, float), np.asarray(self.high, float)
+        if np.any(low > high):
             raise ValueError("high: must be >= low")
+        with np.errstate(over="ignore"):
+            if not np.all(np.isfinite(high - low)):  # numpy draws low + (high - low) u: [-1e308, 1e308] was its OverflowError
+                raise ValueError(f"high: high - low must be a finite float64 (at most {np.finfo(float).max:.4g}), got {low.tolist()} to {high.tolist()}")
         return self
 
 
@@ -64,6 +68,12 @@ class Normal(_Dist):
                 raise ValueError("high: low and high must have the same shape") from None
             if crossed:
                 raise ValueError("high: the truncation needs low < high")
+        point = np.asarray(self.std, float) == 0  # every draw is the mean: it was drawn outside a truncation that excludes it
+        mean = np.asarray(self.mean, float)
+        outside = (self.low is not None and np.any(point & (mean < np.asarray(self.low, float)))) or (
+            self.high is not None and np.any(point & (mean > np.asarray(self.high, float))))
+        if outside:
+            raise ValueError(f"std: 0 puts every draw at the mean, {mean.tolist()}, outside the truncation [{self.low}, {self.high}]")
         return self
 
 
@@ -95,7 +105,8 @@ class Relative(_Dist):
 class Grid(_Dist):
     dist: Literal["grid", "list"]
     values: list[Value] | None = None
-    linspace: tuple[Finite, Finite, Annotated[int, Field(strict=True, ge=1)]] | None = None
+    # at most a million points (num = 1e9 was an 8 GB linspace, and the machine ran out of memory)
+    linspace: tuple[Finite, Finite, Annotated[int, Field(strict=True, ge=1, le=1_000_000)]] | None = None
 
     @model_validator(mode="after")
     def _one(self):
@@ -173,6 +184,17 @@ def _scalar(rng, d, size):
     return _normal(rng, d.mean, d.std, d.low, d.high, size)
 
 
+def _probabilities(weights) -> np.ndarray:
+    """Weights over their sum; scaled by the largest first where the sum overflows (1e308 twice
+    made every probability 0, and numpy's choice refused them)."""
+    w = np.asarray(weights, float)
+    total = np.sum(w)
+    if not np.isfinite(total):
+        w = w / w.max()
+        total = np.sum(w)
+    return w / total
+
+
 def draw_values(rng, dist, shape: tuple[int, ...], base, total: int) -> np.ndarray:
     """``total`` draws of one random axis from one stream."""
     size = (total,) + shape
@@ -205,7 +227,7 @@ def draw_values(rng, dist, shape: tuple[int, ...], base, total: int) -> np.ndarr
         return out
     if isinstance(dist, Choice):
         vals = np.stack([np.broadcast_to(np.asarray(v, float), shape) for v in dist.values])
-        w = None if dist.weights is None else np.asarray(dist.weights, float) / np.sum(dist.weights)
+        w = None if dist.weights is None else _probabilities(dist.weights)
         return vals[rng.choice(len(vals), size=total, p=w)]
     raise TypeError(f"not a random axis: {dist!r}")
 
