@@ -489,16 +489,32 @@ def loss_curve(result: dict, path: Path) -> None:
     plt.close(fig)
 
 
+def holdout_overrides(spec: TuneSpec) -> dict:
+    """The held-out comparison's overrides of the tune file's sweep."""
+    over = {"controllers": [spec.controller], "n": spec.holdout_n, "seed": spec.holdout_seed, "keep_traces": 8}
+    return over if spec.holdout_horizon is None else {**over, "horizon": spec.holdout_horizon}
+
+
+def check_holdout(spec: TuneSpec, out: Path, source: str) -> None:
+    """The held-out comparison's sweep and the room for its two folders, checked before the
+    tuning: it runs after it (4294967296 draws were refused only then, minutes later)."""
+    if spec.holdout_n == 0:
+        return
+    try:
+        hold = sampling.load(spec.sweep, holdout_overrides(spec))
+    except ConfigError as e:
+        raise ConfigError(f"{source}: holdout_n, holdout_seed or holdout_horizon: {e}") from None
+    needed, what = sweep.space_needed(hold, 1)
+    storage.check_space(out, 2 * needed, f"the held-out comparison, tuned and initial gains on {what}")
+
+
 def compare(pb: Problem, gains_after: dict, out: Path) -> dict:
     """Held-out before/after sweep (same draws), written as a sweep folder with its report."""
     import pandas as pd
 
     from qjax.study import report
 
-    spec = pb.spec
-    over = {"controllers": [spec.controller], "n": spec.holdout_n, "seed": spec.holdout_seed, "keep_traces": 8}
-    if spec.holdout_horizon is not None:
-        over["horizon"] = spec.holdout_horizon
+    spec, over = pb.spec, holdout_overrides(pb.spec)
     import shutil
 
     if out.exists():
@@ -543,6 +559,7 @@ def run(path: str | Path, out_dir: str | Path, log=print) -> dict:
         out = storage.check_writable(out_dir)
         pb = problem(spec, source=str(path))  # draws only: the numbers are checked against the sweep's dtype before anything compiles
         config.check_range(spec.model_dump(exclude={"sweep", "gains"}), pb.sweep.run.sim.dtype, str(path))
+        check_holdout(spec, out, str(path))
         result = optimize(pb, log=log)
     write_gains_toml(result["gains_after"], out / "tuned_gains.toml", family_of(spec.controller))
     loss_curve(result, out / "loss_curve.png")

@@ -218,7 +218,7 @@ def test_an_out_that_cannot_be_written_fails_before_computing(tmp_path, capsys):
 
 def test_a_sweep_that_cannot_fit_on_disk_is_refused_before_it_runs(tmp_path, capsys):
     path = sweep_file(tmp_path)
-    err = one_line_exit_2(capsys, ["sweep", str(path), "--out", str(tmp_path / "big"), "--n", "1000000000000"])
+    err = one_line_exit_2(capsys, ["sweep", str(path), "--out", str(tmp_path / "big"), "--n", "4294967296"])
     assert "needs about" in err and "free" in err
     assert not (tmp_path / "big" / "chunks").exists()
 
@@ -370,6 +370,21 @@ def test_the_command_lines_own_refusals_are_one_line_and_a_negative_number_is_a_
     argv = ["stress", os.path.abspath("sweeps/wind_com.toml"), "--axis", "wind.force", "--range", "-1e-3", "1", "--out", str(tmp_path / "s")]
     assert "--range: -0.001 to 1 reaches past what wind.force may be" in one_line_exit_2(capsys, argv)
     assert main(["--version"]) == 0 and not (tmp_path / "s").exists()
+
+
+def test_tunes_held_out_comparison_is_checked_before_the_tuning(tmp_path, capsys, monkeypatch):
+    # it runs after the tuning: 4294967296 draws were refused only then, minutes later
+    from qjax.study import storage as st
+
+    monkeypatch.setattr(st, "free_bytes", lambda folder: 10 * 2**20)  # 10 MB free
+    tune_file, out = tmp_path / "t.toml", tmp_path / "tune"
+    tune_file.write_text(f'sweep = "{os.path.abspath("sweeps/wind_com.toml")}"\nholdout_n = 100000\n')
+    err = one_line_exit_2(capsys, ["tune", str(tune_file), "--out", str(out)])
+    assert "the held-out comparison, tuned and initial gains on 100000 draws x 1 controllers needs about" in err
+    tune_file.write_text(f'sweep = "{os.path.abspath("sweeps/wind_com.toml")}"\nholdout_n = {2**32 + 1}\n')
+    err = one_line_exit_2(capsys, ["tune", str(tune_file), "--out", str(out)])
+    assert err.endswith("n: 4294967297 draws (n = 4294967297, 1 grid cells); at most 2**32 = 4294967296, the range of the sample index in the rollouts' noise keys")
+    assert not out.exists()
 
 
 # ----------------------------------------------------------------------------- drawn values

@@ -418,7 +418,7 @@ def test_num_processes_zero_names_itself(tmp_path, capsys):
 @pytest.mark.parametrize("body, words", [
     ("sensitivity_draws = 100000\n" + SWEEP, "sensitivity_draws: Input should be less than or equal to 4096"),  # one gradient batch: unbounded
     ('on_invalid = "resample"\n' + SWEEP + '[axes."vehicle.mass"]\ndist = "uniform"\nlow = -2.0\nhigh = -1.0\n', "still invalid after"),
-    (SWEEP.replace("n = 6", "n = 1000000000000"), "needs about"),
+    (SWEEP.replace("n = 6", "n = 4294967296"), "needs about"),
 ])  # fmt: skip
 def test_a_refusal_leaves_no_folder_behind(tmp_path, capsys, body, words):
     out = tmp_path / "never"

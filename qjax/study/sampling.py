@@ -200,6 +200,9 @@ class Sweep:
             if spec.n & (spec.n - 1):
                 raise ConfigError(f"{source}: n: sampling = \"saltelli\" needs a power of two, got {spec.n}")
             self.n_samples = design.saltelli_rows(spec.n, len(self.axes))
+        if self.n_samples > 2**32:  # a draw's index is the second uint32 word of its noise key: past it, keys would repeat
+            raise ConfigError(f"{source}: n: {self.n_samples} draws (n = {spec.n}, {self.n_cells} grid cells); at most 2**32 = {2**32}, "
+                              "the range of the sample index in the rollouts' noise keys")  # fmt: skip
         self.heatmap_columns = self._heatmap_columns()
         _check_effect(self)
         n_steps = run.sim_config().n_steps

@@ -444,9 +444,14 @@ def _manifest(sweep, plan: _Plan, cfg, rule: dict, n_devices: int) -> dict:
     }  # fmt: skip
 
 
+def space_needed(sw: sampling.Sweep, n_controllers: int) -> tuple[int, str]:
+    """About the bytes a sweep folder of ``sw`` takes (its chunks and the merged table), and
+    what for, as :func:`storage.check_space` takes them."""
+    return sw.n_samples * n_controllers * _bytes_per_row(sw) * 2, f"{sw.n_samples} draws x {n_controllers} controllers"
+
+
 def _space_needed(folder: _Folder) -> tuple[int, str]:
-    sw, c = folder.sweep, len(folder.controllers)
-    return sw.n_samples * c * _bytes_per_row(sw) * 2, f"{sw.n_samples} draws x {c} controllers"
+    return space_needed(folder.sweep, len(folder.controllers))
 
 
 def _open_shard(folder: _Folder, plan: _Plan, manifest: dict, shard, n_devices: int) -> tuple[_Plan, dict]:
