@@ -151,6 +151,25 @@ def test_form_keeps_both_design_points_of_a_two_sided_failure():
     assert sorted(round(p["u"][0], 9) for p in f["design_points"]) == [-3.0, 3.0]
 
 
+def test_form_on_a_flat_limit_state_stays_finite_and_gives_up():
+    """Regression: a failure that never happens (``qjax reliability --threshold 1e30``) has a
+    flat limit state; HL-RF's step was ~1e300 long, no step passed the line search, the
+    shortest was taken anyway, the iterates ran off to inf and NaN (rollouts evaluated there),
+    and the figure's axes raised (a traceback after every rollout had run)."""
+    value = lambda u: np.full(len(u), 1e30)  # noqa: E731
+    ls = rare.LimitState(value, 3, lambda u: (value(u), np.zeros_like(u)), record=10_000)
+    f = rare.form(ls, np.array([[0.5, 0.0, 0.0], [0.0, -1.0, 0.2]]))
+    assert f["design_points"] == [] and f["converged"] == 0 and math.isnan(f["p"])
+    u, _ = ls.seen()
+    assert np.all(np.isfinite(u)) and f["iterations"] == [0, 0] and f["rollouts"] == 2  # given up at the first gradient
+    # where a step is finite but no halving of it lowers the merit, the start stays where it is and
+    # is given up: it took the shortest step anyway, 60 times over (151 rollouts, out to |u| = 5e5)
+    value = lambda u: 1.0 + 1e-3 * u[:, 0] ** 2  # noqa: E731  (no failure; its HL-RF steps overshoot)
+    ls = rare.LimitState(value, 1, lambda u: (value(u), 2e-3 * u))
+    f = rare.form(ls, np.array([[1e-3]]), halvings=2)
+    assert f["design_points"] == [] and f["iterations"] == [0] and f["rollouts"] == 3  # the gradient, then two halvings
+
+
 @pytest.mark.parametrize("args, needle", [
     (["--requirement", "x_within", "--method", "form,magic"], "--method: unknown magic; allowed: form, sorm, is, subset, nais, mc"),
     (["--requirement", "x_within", "--target-cov", "0"], "--target-cov: must be in (0, 1), got 0.0"),

@@ -102,8 +102,11 @@ def _merit(u, g, c):
 
 
 def _hlrf_direction(u, g, dg):
+    """HL-RF's step to the linearised limit state's nearest point; not finite where the limit
+    state is flat (no gradient to follow)."""
     n2 = np.maximum(np.sum(dg * dg, 1), 1e-300)
-    return ((np.sum(dg * u, 1) - g) / n2)[:, None] * dg - u
+    with np.errstate(over="ignore", invalid="ignore"):
+        return ((np.sum(dg * u, 1) - g) / n2)[:, None] * dg - u
 
 
 def _converged(u, g, dg, g0, tol):
@@ -113,7 +116,9 @@ def _converged(u, g, dg, g0, tol):
 
 
 def _line_search(ls, u, d, g, dg, c, halvings: int):
-    """The longest step ``2^-j`` along ``d`` whose merit is below the current one, per row."""
+    """The longest step ``2^-j`` along ``d`` whose merit is below the current one, per row; a row
+    that no step improves stays where it is (it took the last, shortest step: where the limit
+    state is flat, its HL-RF step is ~1e300 long, and its iterates ran off to inf and NaN)."""
     m0 = _merit(u, g, c)
     lam = np.ones(len(u))
     todo = np.ones(len(u), bool)
@@ -125,7 +130,7 @@ def _line_search(ls, u, d, g, dg, c, halvings: int):
         lam[idx[~ok]] *= 0.5
         if not todo.any():
             break
-    return u + lam[:, None] * d
+    return u + np.where(todo, 0.0, lam)[:, None] * d
 
 
 def form(ls: LimitState, starts: np.ndarray, iterations: int = 60, tol: float = 1e-4, halvings: int = 8) -> dict:
@@ -134,18 +139,28 @@ def form(ls: LimitState, starts: np.ndarray, iterations: int = 60, tol: float = 
     u = np.array(starts, float)
     g, dg = ls.value_and_grad(u)
     g0 = np.where(np.isfinite(g), g, 1.0)
-    done = np.zeros(len(u), bool)
+    done, stalled = np.zeros(len(u), bool), np.zeros(len(u), bool)
     steps = np.zeros(len(u), int)
     for _ in range(iterations):
         done |= np.isfinite(g) & _converged(u, g, dg, g0, tol)
-        live = ~done & np.isfinite(g) & np.all(np.isfinite(dg), 1)
-        if not live.any():
+        live = np.flatnonzero(~done & ~stalled & np.isfinite(g) & np.all(np.isfinite(dg), 1))
+        if not live.size:
             break
         d = _hlrf_direction(u[live], g[live], dg[live])
+        flat = ~np.all(np.isfinite(d), axis=1)
+        stalled[live[flat]] = True  # a flat limit state (a failure that never happens): no step to take
+        live, d = live[~flat], d[~flat]
+        if not live.size:
+            break
         c = 2 * np.linalg.norm(u[live], axis=1) / np.maximum(np.linalg.norm(dg[live], axis=1), 1e-300) + 10.0
-        u[live] = _line_search(ls, u[live], d, g[live], dg[live], c, halvings)
-        g[live], dg[live] = ls.value_and_grad(u[live])
-        steps[live] += 1
+        new = _line_search(ls, u[live], d, g[live], dg[live], c, halvings)
+        moved = np.any(new != u[live], axis=1)
+        stalled[live[~moved]] = True  # no step lowers its merit: that start is given up, not re-evaluated
+        live = live[moved]
+        if live.size:
+            u[live] = new[moved]
+            g[live], dg[live] = ls.value_and_grad(u[live])
+            steps[live] += 1
     points = distinct(u, g, dg, done)
     p = float(sum(ndtr(-pt["beta"]) for pt in points)) if points else math.nan
     return {"method": "form", "p": p, "ci": None, "cov": None, "design_points": points, "starts": len(u), "converged": int(done.sum()),

@@ -281,6 +281,8 @@ def figure(result: dict, seen: tuple, path: Path) -> str | None:
     form = result["estimates"].get("form", {})
     points = form.get("design_points") or []
     u, g = seen
+    keep = np.all(np.isfinite(u), axis=1)  # a point at inf (once FORM's, on a flat limit state) has no place on the axes
+    u, g = u[keep], g[keep]
     if not len(u):
         return None
     import matplotlib
