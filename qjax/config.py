@@ -562,8 +562,43 @@ def swept_bounds(path: str) -> dict:
 # ----------------------------------------------------------------------------- errors
 
 
+def _member(part) -> str | None:
+    """The kind of union member an error's location part names (pydantic puts the member's type
+    in the path: ``constrained-float``, ``tuple[constrained-float, ...]``), else None."""
+    if not isinstance(part, str):
+        return None
+    if part in ("tuple", "list") or part.startswith(("tuple[", "list[")):
+        return "sequence"
+    if part in ("float", "int") or part.startswith("constrained-"):
+        return "scalar"
+    return None
+
+
 def _fmt_loc(loc) -> str:
-    return ".".join(str(p) for p in loc if not (isinstance(p, str) and ("[" in p or p in ("tuple", "float", "int"))))
+    return ".".join(str(p) for p in loc if _member(p) is None)
+
+
+def _members(tag: str) -> int:
+    """The number of items of a ``tuple[...]`` member's type (its top-level commas, plus one)."""
+    depth, count = 0, 1
+    for ch in tag:
+        depth += ch == "["
+        depth -= ch == "]"
+        count += ch == "," and depth == 1
+    return count
+
+
+def _telling(errors: list) -> dict:
+    """The error of a union (a gain that is one number or three) that says what is wrong: for a
+    list, the sequence member's ('k_p_att.1: must be > 0'), not the scalar's ('a valid number')."""
+    first = errors[0]
+    scalar = any(_member(p) == "scalar" for p in first["loc"])
+    if scalar and isinstance(first.get("input"), (list, tuple)):
+        field = _fmt_loc(first["loc"])
+        for e in errors[1:]:
+            if any(_member(p) == "sequence" for p in e["loc"]) and _fmt_loc(e["loc"]).startswith(field):
+                return e
+    return first
 
 
 def _short_repr(value) -> str:
@@ -577,9 +612,13 @@ def _short_repr(value) -> str:
 def format_validation_error(err: ValidationError, source: str = "") -> str:
     """One line naming the first failing key (and how many more failed)."""
     errors = err.errors()
-    e = errors[0]
+    e = _telling(errors)
     loc = _fmt_loc(e["loc"])
     msg = e["msg"].removeprefix("Value error, ")
+    tags = [p for p in e["loc"] if _member(p) == "sequence"]
+    if e["type"] == "missing" and tags and isinstance(e["loc"][-1], int):  # a tuple given too few values
+        loc, msg = _fmt_loc(e["loc"][:-1]), f"needs {_members(tags[-1])} values"
+        e = {**e, "type": "too_short"}
     got = "" if e["type"] in ("missing", "value_error") else f" (got {_short_repr(e['input'])})"
     more = f" [+{len(errors) - 1} more]" if len(errors) > 1 else ""
     prefix = f"{source}: " if source else ""

@@ -22,6 +22,11 @@ from qjax.config import ConfigError
         ("sim.controllers=['adaptive', 'lqr']", "sim.controllers"),
         ("simulation.dt=0.01", "simulation: Extra inputs are not permitted"),
         ("sim.substeps=1.5", "sim.substeps"),
+        # a gain of one number or three: the error of the form given, without pydantic's member
+        # names (it was 'gains.k_p_att.constrained-float: Input should be a valid number')
+        ("gains.k_p_att=[1.0, -2.0, 3.0]", "gains.k_p_att.1: Input should be greater than 0 (got -2.0)"),
+        ("pid.k_p=[1.0, 2.0]", "pid.k_p: needs 3 values (got [1.0, 2.0])"),
+        ("gains.k_p_att='x'", "gains.k_p_att: Input should be a valid number (got 'x')"),
     ],
 )
 def test_bad_values_name_the_key(override, needle):
