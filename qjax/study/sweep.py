@@ -450,10 +450,6 @@ def space_needed(sw: sampling.Sweep, n_controllers: int) -> tuple[int, str]:
     return sw.n_samples * n_controllers * _bytes_per_row(sw) * 2, f"{sw.n_samples} draws x {n_controllers} controllers"
 
 
-def _space_needed(folder: _Folder) -> tuple[int, str]:
-    return space_needed(folder.sweep, len(folder.controllers))
-
-
 def _open_shard(folder: _Folder, plan: _Plan, manifest: dict, shard, n_devices: int) -> tuple[_Plan, dict]:
     """The first shard fixes the chunking and writes the manifest; the others adopt it."""
     out, sweep = folder.out, folder.sweep
@@ -466,7 +462,7 @@ def _open_shard(folder: _Folder, plan: _Plan, manifest: dict, shard, n_devices: 
                 raise ConfigError(f"{out}: --shard: the folder holds a different sweep (digest {old.get('digest')} != {sweep.digest})")
             return _plan(sweep, old["chunk_draws"], n_devices), old
         manifest["chunk_draws"], manifest["n_chunks"] = plan.draws, plan.n_chunks
-        storage.check_space(out, *_space_needed(folder))
+        storage.check_space(out, *space_needed(folder.sweep, len(folder.controllers)))
         folder.chunks.mkdir(parents=True, exist_ok=True)
         storage.write_json(manifest, prev)
     return plan, manifest
@@ -520,7 +516,7 @@ def _open(folder: _Folder, plan: _Plan, manifest: dict, resume: bool, rule: dict
         draws = _draws_from_chunks(folder)
         plan = plan if draws is None else _plan(sweep, draws, n_devices)
     manifest["chunk_draws"], manifest["n_chunks"] = plan.draws, plan.n_chunks
-    storage.check_space(out, *_space_needed(folder))
+    storage.check_space(out, *space_needed(folder.sweep, len(folder.controllers)))
     folder.chunks.mkdir(parents=True, exist_ok=True)
     storage.write_json(manifest, prev)
     return plan, manifest, None
