@@ -14,7 +14,7 @@ import math
 import tomllib
 import typing
 from pathlib import Path
-from typing import Annotated, Any, Literal
+from typing import Annotated, Any, Iterator, Literal
 
 import jax
 import jax.numpy as jnp
@@ -469,6 +469,9 @@ class RunSpec(_Section):
                              f'{"on" if self.vehicle.aero else "off"}) needs "{"physical" if key == "sim.plant" else "exact"}"')
         return self
 
+    # the event times, in s, that an event needs inside the horizon (True: inf, never, is allowed)
+    EVENT_TIMES: typing.ClassVar[dict] = {"payload.time": False, "wind.gust.onset": False, "actuator.fault_time": True, "wind.step_time": True}
+
     @model_validator(mode="after")
     def _events(self):
         h = self.sim.horizon
@@ -488,6 +491,8 @@ class RunSpec(_Section):
             raise ValueError(f"wind.gust.onset: must lie inside the horizon [0, {h:g}] s, got {self.wind.gust.onset:g}")
         if self.actuator.fault and self.actuator.fault_time > h:
             raise ValueError(f"actuator.fault_time: must lie inside the horizon [0, {h:g}] s, got {self.actuator.fault_time:g}")
+        if any(self.wind.step_velocity) and math.isfinite(self.wind.step_time) and self.wind.step_time > h:
+            raise ValueError(f"wind.step_time: must lie inside the horizon [0, {h:g}] s, got {self.wind.step_time:g}")
         return self
 
     def features(self) -> dict:
@@ -746,7 +751,7 @@ def validate(raw: dict, source: str = "config", origins: dict | None = None, alo
     except ConfigError as e:
         raise ConfigError(f"{_origin(str(e).split(': ', 1)[0], origins or {}, source)}: {e}") from None
     if alone:
-        check_inert(spec, source)
+        check_inert(spec, source, origins=origins)
         check_laws(spec, source)
     return spec
 
@@ -768,15 +773,32 @@ def partner_off(partner: str) -> str:
     return f"{partner} is {OFF[partner]:g}" + " for every rotor" * (partner == "actuator.effectiveness") + f": set {partner}"
 
 
-def check_inert(spec: RunSpec, source: str, swept=frozenset()) -> None:
-    """Refuse a setting that its partner leaves without effect (a study would read it as
-    simulated): a rotor's lost effectiveness without a fault time, a wind step without its time,
-    and the reverse. ``swept``: the params paths a sweep draws (a drawn partner gives the setting
-    its effect; a drawn setting is the sweep's to check)."""
+# a swept path under one of these prefixes turns the air model on (study.sampling.FEATURE_OF)
+AIR_PATHS = ("wind.air_velocity", "wind.drag_", "wind.step_", "wind.turbulence.", "wind.gust.")
+AIR_OFF = 'the air model is off (wind.model = "force", or "auto" with no air_velocity, turbulence, gust or wind step): set wind.model = "air"'
+
+
+def _inert(spec: RunSpec, swept) -> Iterator[tuple[str, str]]:
+    """``(key, why)`` for each setting of ``spec`` that its switches leave without effect."""
     value = lambda key: functools.reduce(getattr, key.split("."), spec)  # noqa: E731
     for key, partner in PARTNER.items():
         if key not in swept and partner not in swept and acts(key, value(key)) and not acts(partner, value(partner)):
-            raise ConfigError(f"{source}: {key}: has no effect: {partner_off(partner)}")
+            yield key, partner_off(partner)
+    if "payload.mass" not in swept and (spec.payload.mass > 0) != (spec.payload.mode != "none"):
+        yield (("payload.mass", 'payload.mode is "none": set payload.mode = "attach" or "release"') if spec.payload.mass > 0
+               else ("payload.mode", "payload.mass is 0: set payload.mass > 0"))  # fmt: skip
+    if any(spec.wind.drag_quadratic) and not spec.wind.air and not any(p.startswith(AIR_PATHS) for p in swept):
+        yield "wind.drag_quadratic", AIR_OFF
+
+
+def check_inert(spec: RunSpec, source: str, swept=frozenset(), origins: dict | None = None) -> None:
+    """Refuse a setting that its partner leaves without effect (a study would read it as
+    simulated): a rotor's lost effectiveness without a fault time, a wind step without its time,
+    a payload's mass without its mode, quadratic drag without the air model, and the reverse.
+    ``swept``: the params paths a sweep draws (a drawn partner gives the setting its effect; a
+    drawn setting is the sweep's to check). ``origins``: as for :func:`validate`."""
+    for key, why in _inert(spec, swept):
+        raise ConfigError(f"{_origin(key, origins or {}, source)}: {key}: has no effect: {why}")
 
 
 _LAWS_CHECKED: set = set()  # (family, id of its LawSpec) of the plug-in laws this process has traced

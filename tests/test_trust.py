@@ -17,7 +17,7 @@ import pytest
 from qjax import config
 from qjax.config import ConfigError
 from qjax.study import report, sampling, storage, stress, sweep, worst
-from tests.test_hardening import SWEEP, one_line_exit_2, sweep_file
+from tests.test_hardening import BASE, SWEEP, one_line_exit_2, sweep_file
 
 
 def _load(tmp_path, body, name="s.toml"):
@@ -717,3 +717,49 @@ def test_drawn_values_obey_the_bounds_the_spec_states(tmp_path):
         _load(tmp_path, head + '[axes."pid.k_p"]\ndist = "uniform"\nlow = -1.0\nhigh = 2.0\n')
     with pytest.raises(ConfigError, match=r"wind.gust.onset must be >= 0"):
         _load(tmp_path, head + '[set]\n"wind.gust.peak" = 2.0\n"wind.gust.onset" = 0.1\n[axes."wind.gust.onset"]\ndist = "uniform"\nlow = -1.0\nhigh = 0.1\n')
+
+
+@pytest.mark.parametrize(
+    "sets, words",
+    [  # each was accepted and simulated as if it were not there
+        (["payload.mass=0.3"], 'payload.mass: has no effect: payload.mode is "none"'),
+        (["payload.mode='attach'", "payload.time=0.1"], "payload.mode: has no effect: payload.mass is 0"),
+        (["wind.drag_quadratic=[0.5, 0.5, 0.5]"], "wind.drag_quadratic: has no effect: the air model is off"),
+        (["wind.model='force'", "wind.drag_quadratic=[0.5, 0.5, 0.5]"], "wind.drag_quadratic: has no effect: the air model is off"),
+        # every other event past the horizon was refused; a wind step after it ran as no step
+        (["wind.step_velocity=[1.0, 0.0, 0.0]", "wind.step_time=5.0"], "wind.step_time: must lie inside the horizon [0, 0.2] s, got 5"),
+    ],
+)
+def test_a_setting_the_config_leaves_without_effect_is_refused_naming_its_origin(tmp_path, capsys, sets, words):
+    with pytest.raises(ConfigError) as e:
+        config.load(BASE, ["sim.horizon=0.2", *sets])
+    assert words in str(e.value) and "\n" not in str(e.value)
+    named = next(s for s in sets if s.split("=")[0] == words.split(":")[0])  # the --set that gave the key, not the base config
+    argv = ["run", BASE, "--horizon", "0.2", *[a for s in sets for a in ("--set", s)], "--out", str(tmp_path / "o")]
+    assert one_line_exit_2(capsys, argv).startswith(f"qjax: error: {BASE} --set {named}: {words}")
+    assert not (tmp_path / "o").exists()
+    config.load(BASE, ["sim.horizon=0.2", "wind.model='air'", "wind.drag_quadratic=[0.5, 0.5, 0.5]"])  # with its partner: fine
+
+
+def test_a_swept_event_time_past_the_horizon_is_refused_or_rejected(tmp_path, capsys):
+    """A sweep drew a gust onset (fault, payload, wind step time) past the horizon without a word,
+    and its rows recorded an event the flight never had; the base config's own event was refused."""
+    head = SWEEP.replace('[axes."wind.force"]', '[set]\n"wind.gust.peak" = 2.0\n"wind.gust.onset" = 0.1\n[axes."wind.force"]')
+    onset = '[axes."wind.gust.onset"]\ndist = "uniform"\nlow = 0.0\nhigh = 0.4\n'
+    with pytest.raises(ConfigError, match=r'axes.wind.gust.onset: the distribution reaches 0.4 s, but the event must lie inside the horizon \[0, 0.2\] s; narrow it'):
+        _load(tmp_path, head + onset)
+    sw = _load(tmp_path, head.replace("n = 6", 'n = 6\non_invalid = "reject"') + onset)
+    values = {"wind.gust.onset": np.array([0.0, 0.2, 0.2001, np.inf]), "wind.force": np.zeros((4, 3)), "vehicle.com": np.zeros((4, 3))}
+    from qjax.study import constraints
+
+    bad, why = constraints.invalid(sw, values, 4)
+    assert bad.tolist() == [False, False, True, True] and why[2] == "wind.gust.onset must lie inside the horizon [0, 0.2] s"
+    fault = '[set]\n"actuator.effectiveness" = [0.5, 1.0, 1.0, 1.0]\n[axes."actuator.fault_time"]\ndist = "grid"\nvalues = [0.1, 0.2]\n'
+    assert _load(tmp_path, SWEEP + fault).features()["rotor_fault"]  # inside the horizon: runs
+    assert not constraints.past_horizon(_load(tmp_path, SWEEP + fault), "actuator.fault_time", np.array([0.1, np.inf])).any()  # inf: never
+    err = one_line_exit_2(capsys, ["sweep", str(sweep_file(tmp_path, SWEEP + fault)), "--horizon", "0.15", "--out", str(tmp_path / "o")])
+    assert "axes.actuator.fault_time: the distribution reaches 0.2 s, but the event must lie inside the horizon [0, 0.15] s" in err
+    assert not (tmp_path / "o").exists()
+    grid = sampling.load(sweep_file(tmp_path, SWEEP.replace("horizon = 0.2", "horizon = 0.3") + fault))
+    with pytest.raises(ConfigError, match=r"^--range: 0 to 0.5 reaches past what actuator.fault_time may be: the event must lie inside the horizon \[0, 0.3\] s$"):
+        stress.stress(grid, "actuator.fault_time", 0.0, 0.5)

@@ -118,6 +118,19 @@ def support(dist, shape: tuple[int, ...], base) -> tuple[np.ndarray, np.ndarray]
     return lo, hi
 
 
+def _latest(lo, hi, never: bool) -> float:
+    """The latest time a distribution of an event time can draw (its support's top, inf where
+    unbounded); 0 where every draw is inf and ``never`` allows that (no event)."""
+    return 0.0 if never and np.all(np.isinf(lo) & np.isinf(hi) & (lo > 0)) else float(np.max(hi))
+
+
+def past_horizon(sweep, path: str, values) -> np.ndarray:
+    """Where drawn event times of ``path`` lie past the horizon (or are inf where an event must happen)."""
+    never = config.RunSpec.EVENT_TIMES[path]
+    v = np.asarray(values, float)
+    return (np.isfinite(v) & (v > sweep.run.sim.horizon)) | (np.isinf(v) & (not never))
+
+
 def check_supports(sweep) -> None:
     """Refuse a sweep whose distributions can draw a value that a config would refuse."""
     hint = 'narrow it, or set on_invalid = "resample" or "reject"'
@@ -130,6 +143,9 @@ def check_supports(sweep) -> None:
         if b and _violates(b, lo, hi):
             reach = f"{np.min(lo):.3g}" if not ({"lt", "le"} & set(b)) else f"[{np.min(lo):.3g}, {np.max(hi):.3g}]"
             raise ConfigError(f"{where}: the distribution reaches {reach}, but {path} must {_rule(b)}; {hint}")
+        h, latest = sweep.run.sim.horizon, _latest(lo, hi, config.RunSpec.EVENT_TIMES.get(path, True))
+        if path in config.RunSpec.EVENT_TIMES and latest > h:
+            raise ConfigError(f"{where}: the distribution reaches {latest:.3g} s, but the event must lie inside the horizon [0, {h:g}] s; {hint}")
     if not any(p in bounds for p in BODY):
         return
     base = {p: np.asarray(get_path(sweep.base_params, p), float) for p in BODY}
@@ -174,6 +190,8 @@ def invalid(sweep, values: dict[str, np.ndarray], n: int) -> tuple[np.ndarray, l
         b = bounds_of(path)
         if b:
             flag(~_meets(b, flat), f"{path} must {_rule(b)}")
+        if path in config.RunSpec.EVENT_TIMES:
+            flag(np.any(past_horizon(sweep, path, flat), axis=1), f"{path} must lie inside the horizon [0, {sweep.run.sim.horizon:g}] s")
     if any(p in values for p in BODY):
         get = lambda p: values[p] if p in values else np.broadcast_to(np.asarray(get_path(sweep.base_params, p), float), (n,) + np.shape(get_path(sweep.base_params, p)))  # noqa: E731
         m, i_o, r = get("vehicle.mass"), get("vehicle.inertia"), get("vehicle.com")

@@ -290,10 +290,12 @@ def _entry(u, k, m, fit, lo: float, hi: float, thresholds) -> dict:
 
 
 def _check_levels(sw: sampling.Sweep, path: str, lo: float, hi: float) -> None:
-    """Refuse a range of levels the axis cannot take: a scalar's bounds (a mass > 0), or a
-    negative norm of a vector axis (the level is its norm)."""
+    """Refuse a range of levels the axis cannot take: a scalar's bounds (a mass > 0), an event
+    time past the horizon, or a negative norm of a vector axis (the level is its norm)."""
     shape = sw.axes[path][1]
     why = constraints.range_breaks(path, lo, hi) if not shape else ("the level of a vector axis is its norm, >= 0" if lo < 0 else None)
+    if why is None and path in config.RunSpec.EVENT_TIMES and hi > sw.run.sim.horizon:  # a level after it has no event
+        why = f"the event must lie inside the horizon [0, {sw.run.sim.horizon:g}] s"
     if why is not None:
         raise ConfigError(f"--range: {lo:g} to {hi:g} reaches past what {path} may be: {why}")
 
