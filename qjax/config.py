@@ -337,6 +337,15 @@ class ControllerSpec(_Section):
     scale_gains: Annotated[bool, Field(strict=True)] = False
 
 
+# the fields of [reference] each kind reads (yaw_deg and yaw_mode: every kind)
+REFERENCE_READS = {
+    "step": ("position",), "min_jerk": ("position", "start_position", "start_yaw_deg", "duration"),
+    "circle": ("centre", "radius", "period"), "helix": ("centre", "radius", "period", "climb_rate"),
+    "figure8": ("centre", "radius", "period"), "lissajous": ("centre", "radius", "period", "shape"),
+    "waypoints": ("waypoints", "segment_time"),
+}  # fmt: skip
+
+
 class ReferenceSpec(_Section):
     """See :mod:`qjax.sim.reference` for each kind."""
 

@@ -292,15 +292,6 @@ class Sweep:
         return self.run.sim_config(trace_every=trace_every, **self.features())
 
 
-# the reference fields each kind reads (yaw and yaw_mode: every kind)
-REFERENCE_READS = {
-    "step": ("position",), "min_jerk": ("position", "start_position", "start_yaw", "duration"),
-    "circle": ("centre", "radius", "period"), "helix": ("centre", "radius", "period", "climb_rate"),
-    "figure8": ("centre", "radius", "period"), "lissajous": ("centre", "radius", "period", "shape"),
-    "waypoints": ("waypoints", "segment_time"),
-}  # fmt: skip
-
-
 def _inert_reason(sw: "Sweep", path: str) -> str | None:
     """Why a swept ``path`` cannot change any rollout under the base config's switches (None if it can)."""
     base = lambda p: np.asarray(get_path(sw.base_params, p), float)  # noqa: E731
@@ -323,8 +314,9 @@ def _inert_reason(sw: "Sweep", path: str) -> str | None:
         return f"none of the sweep's controllers ({', '.join(sw.spec.controllers)}) reads it (it is part of the vehicle estimate a law declares it needs)"
     if path.startswith("reference."):
         field, kind = path.removeprefix("reference."), sw.run.reference.kind
-        if field not in ("yaw",) + REFERENCE_READS[kind]:
-            return f'reference.kind = "{kind}" does not read it (it reads {", ".join(REFERENCE_READS[kind])} and yaw)'
+        reads = tuple(f.removesuffix("_deg") for f in config.REFERENCE_READS[kind])  # the params' names (yaw in radians)
+        if field not in ("yaw",) + reads:
+            return f'reference.kind = "{kind}" does not read it (it reads {", ".join(reads)} and yaw)'
     return None
 
 
