@@ -798,6 +798,39 @@ def _inert(spec: RunSpec, swept) -> Iterator[tuple[str, str]]:
                else ("payload.mode", "payload.mass is 0: set payload.mass > 0"))  # fmt: skip
     if any(spec.wind.drag_quadratic) and not spec.wind.air and not any(p.startswith(AIR_PATHS) for p in swept):
         yield "wind.drag_quadratic", AIR_OFF
+    value = dict(_flat(spec.model_dump()))
+    for keys, why in _switched_off(spec, swept):  # a value other than the default: the config means it
+        yield from ((k, why) for k in keys if k not in swept and value[k] != _defaults()[k])
+
+
+def _switched_off(spec: RunSpec, swept) -> Iterator[tuple[tuple[str, ...], str]]:
+    """``(keys, why)``: settings of a scenario (or reference kind) that ``spec`` leaves off and
+    that no swept path turns on."""
+    w, tb = spec.wind, spec.wind.turbulence
+    if not tb.on and not any(p.startswith("wind.turbulence.") for p in swept):
+        keys = ("altitude", "length", "speed_floor") + (("intensity",) if tb.intensity > 0 else ("level", "sigma"))
+        why = 'wind.turbulence is off (level = "none", no sigma): set wind.turbulence.level or sigma' if tb.intensity > 0 else "wind.turbulence.intensity is 0: set it > 0"
+        yield tuple(f"wind.turbulence.{k}" for k in keys), why
+    if w.gust.peak == 0 and "wind.gust.peak" not in swept:
+        yield ("wind.gust.onset", "wind.gust.length", "wind.gust.direction"), "wind.gust.peak is 0 (no gust): set wind.gust.peak"
+    if (spec.payload.mode == "none" or spec.payload.mass == 0) and "payload.mass" not in swept:
+        yield ("payload.position", "payload.time", "payload.velocity"), 'there is no payload (payload.mode = "none" or payload.mass = 0)'
+    if not w.air and any(w.drag_linear) and not any(p.startswith(AIR_PATHS) for p in swept):
+        yield ("wind.drag_linear",), AIR_OFF
+    kind = spec.reference.kind
+    unread = [f for f in ReferenceSpec.model_fields if f not in ("kind", "yaw_deg", "yaw_mode") + REFERENCE_READS[kind]]
+    yield tuple(f"reference.{f}" for f in unread), f'reference.kind = "{kind}" does not read it (it reads {", ".join(REFERENCE_READS[kind])} and yaw_deg)'
+
+
+@functools.cache
+def _defaults() -> dict:
+    return dict(_flat(RunSpec().model_dump()))
+
+
+def _flat(tree: dict, prefix: str = ""):
+    """``(dotted key, value)`` of every leaf of a nested dict."""
+    for k, v in tree.items():
+        yield from _flat(v, f"{prefix}{k}.") if isinstance(v, dict) else [(f"{prefix}{k}", v)]
 
 
 def check_inert(spec: RunSpec, source: str, swept=frozenset(), origins: dict | None = None) -> None:

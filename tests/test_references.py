@@ -17,9 +17,15 @@ SETS = ["sim.dtype='float64'", "reference.centre=[0.5, -0.2, 1.0]", "reference.r
         "reference.climb_rate=0.2", "reference.waypoints=[[0,0,0],[1,0,1],[1,2,1],[0,1,2]]", "reference.segment_time=2.0"]  # fmt: skip
 
 
+def every_kind():
+    """The reference params of every kind at once (a run config of one kind refuses the others'
+    fields as having no effect: ``alone=False`` builds params, not a study)."""
+    return config.to_params(config.load(PAPER, SETS, alone=False)).reference
+
+
 @pytest.mark.parametrize("kind", ["min_jerk", "circle", "helix", "figure8", "lissajous", "waypoints"])
 def test_velocity_acceleration_and_jerk_are_the_time_derivatives(kind):
-    p = config.to_params(config.load(PAPER, SETS)).reference
+    p = every_kind()
     f = lambda t, i: reference.evaluate(kind, p, t)[i].array()  # noqa: E731
     for t in (0.3, 1.7, 3.1, 4.9):
         t = jnp.asarray(t)
@@ -29,7 +35,7 @@ def test_velocity_acceleration_and_jerk_are_the_time_derivatives(kind):
 
 
 def test_shapes_and_the_tangent_yaw():
-    p = config.to_params(config.load(PAPER, SETS)).reference
+    p = every_kind()
     ts = jnp.linspace(0.0, 4.0, 401)
     pts = np.stack([reference.evaluate("circle", p, t).position.array() for t in ts[:5]])
     assert np.allclose(np.hypot(pts[:, 0] - 0.5, pts[:, 1] + 0.2), 1.3) and np.allclose(pts[:, 2], 1.0)
@@ -56,7 +62,7 @@ def test_the_laws_desired_frames_reproduce_the_acceleration_and_the_yaw(kind):
     from qjax.controllers.common import lee_frame, yaw_frame
     from qjax.sim.rotations import V3, attitude
 
-    p = config.to_params(config.load(PAPER, SETS)).reference
+    p = every_kind()
     m = 1.5
     for t in (0.5, 2.5):
         r = reference.evaluate(kind, p, jnp.asarray(t), yaw_mode="tangent")

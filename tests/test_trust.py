@@ -726,6 +726,13 @@ def test_drawn_values_obey_the_bounds_the_spec_states(tmp_path):
         (["payload.mode='attach'", "payload.time=0.1"], "payload.mode: has no effect: payload.mass is 0"),
         (["wind.drag_quadratic=[0.5, 0.5, 0.5]"], "wind.drag_quadratic: has no effect: the air model is off"),
         (["wind.model='force'", "wind.drag_quadratic=[0.5, 0.5, 0.5]"], "wind.drag_quadratic: has no effect: the air model is off"),
+        # a scenario's settings while it is off, a reference field its kind does not read
+        (["wind.gust.onset=0.1"], "wind.gust.onset: has no effect: wind.gust.peak is 0 (no gust): set wind.gust.peak"),
+        (["wind.turbulence.altitude=50.0"], 'wind.turbulence.altitude: has no effect: wind.turbulence is off (level = "none", no sigma)'),
+        (["wind.turbulence.level='light'", "wind.turbulence.intensity=0.0"], "wind.turbulence.level: has no effect: wind.turbulence.intensity is 0"),
+        (["payload.time=0.1"], 'payload.time: has no effect: there is no payload (payload.mode = "none" or payload.mass = 0)'),
+        (["wind.drag_linear=[0.5, 0.5, 0.5]"], "wind.drag_linear: has no effect: the air model is off"),
+        (["reference.kind='circle'", "reference.position=[2.0, 0.0, 1.0]"], 'reference.position: has no effect: reference.kind = "circle" does not read it'),
         # every other event past the horizon was refused; a wind step after it ran as no step
         (["wind.step_velocity=[1.0, 0.0, 0.0]", "wind.step_time=5.0"], "wind.step_time: must lie inside the horizon [0, 0.2] s, got 5"),
     ],
@@ -739,6 +746,14 @@ def test_a_setting_the_config_leaves_without_effect_is_refused_naming_its_origin
     assert one_line_exit_2(capsys, argv).startswith(f"qjax: error: {BASE} --set {named}: {words}")
     assert not (tmp_path / "o").exists()
     config.load(BASE, ["sim.horizon=0.2", "wind.model='air'", "wind.drag_quadratic=[0.5, 0.5, 0.5]"])  # with its partner: fine
+    config.load(BASE, ["sim.horizon=0.2", "wind.drag_linear=[0.0, 0.0, 0.0]", "reference.kind='circle'", "reference.radius=2.0"])  # no drag: true
+
+
+def test_a_sweep_that_draws_a_scenarios_switch_gives_its_settings_their_effect(tmp_path):
+    gust = '[set]\n"wind.gust.onset" = 0.1\n[axes."wind.gust.peak"]\ndist = "uniform"\nlow = 0.0\nhigh = 2.0\n'
+    assert _load(tmp_path, SWEEP + gust).features()["gust"]
+    with pytest.raises(ConfigError, match=r"wind.gust.onset: has no effect: wind.gust.peak is 0"):
+        _load(tmp_path, SWEEP + gust.split("[axes")[0])
 
 
 def test_a_swept_event_time_past_the_horizon_is_refused_or_rejected(tmp_path, capsys):
