@@ -798,9 +798,9 @@ def _inert(spec: RunSpec, swept) -> Iterator[tuple[str, str]]:
                else ("payload.mode", "payload.mass is 0: set payload.mass > 0"))  # fmt: skip
     if any(spec.wind.drag_quadratic) and not spec.wind.air and not any(p.startswith(AIR_PATHS) for p in swept):
         yield "wind.drag_quadratic", AIR_OFF
-    value = dict(_flat(spec.model_dump()))
+    given = dict(_flat(spec.model_dump()))
     for keys, why in _switched_off(spec, swept):  # a value other than the default: the config means it
-        yield from ((k, why) for k in keys if k not in swept and value[k] != _defaults()[k])
+        yield from ((k, why) for k in keys if k not in swept and given[k] != _defaults()[k])
 
 
 def _switched_off(spec: RunSpec, swept) -> Iterator[tuple[tuple[str, ...], str]]:
@@ -836,8 +836,9 @@ def _flat(tree: dict, prefix: str = ""):
 def check_inert(spec: RunSpec, source: str, swept=frozenset(), origins: dict | None = None) -> None:
     """Refuse a setting that its partner leaves without effect (a study would read it as
     simulated): a rotor's lost effectiveness without a fault time, a wind step without its time,
-    a payload's mass without its mode, quadratic drag without the air model, and the reverse.
-    ``swept``: the params paths a sweep draws (a drawn partner gives the setting its effect; a
+    a payload's mass without its mode, quadratic drag without the air model, and the reverse;
+    a setting other than its default of a scenario that is off, or of a reference field that
+    its kind does not read. ``swept``: the params paths a sweep draws (a drawn partner gives the setting its effect; a
     drawn setting is the sweep's to check). ``origins``: as for :func:`validate`."""
     for key, why in _inert(spec, swept):
         raise ConfigError(f"{_origin(key, origins or {}, source)}: {key}: has no effect: {why}")

@@ -143,8 +143,8 @@ def check_supports(sweep) -> None:
         if b and _violates(b, lo, hi):
             reach = f"{np.min(lo):.3g}" if not ({"lt", "le"} & set(b)) else f"[{np.min(lo):.3g}, {np.max(hi):.3g}]"
             raise ConfigError(f"{where}: the distribution reaches {reach}, but {path} must {_rule(b)}; {hint}")
-        h, latest = sweep.run.sim.horizon, _latest(lo, hi, config.RunSpec.EVENT_TIMES.get(path, True))
-        if path in config.RunSpec.EVENT_TIMES and latest > h:
+        latest, h = _latest(lo, hi, config.RunSpec.EVENT_TIMES[path]) if path in config.RunSpec.EVENT_TIMES else 0.0, sweep.run.sim.horizon
+        if latest > h:
             raise ConfigError(f"{where}: the distribution reaches {latest:.3g} s, but the event must lie inside the horizon [0, {h:g}] s; {hint}")
     if not any(p in bounds for p in BODY):
         return
