@@ -803,6 +803,11 @@ def _inert(spec: RunSpec, swept) -> Iterator[tuple[str, str]]:
         yield from ((k, why) for k in keys if k not in swept and given[k] != _defaults()[k])
 
 
+# the [controller] key of each part of the vehicle estimate a law declares it needs (LawSpec.needs)
+ESTIMATE_KEYS = {"mass": "controller.mass_estimate", "force": "controller.gamma_xy0", "com": "controller.com0",
+                 "inertia": "controller.inertia_estimate", "max_tilt": "controller.max_tilt_deg"}  # fmt: skip
+
+
 def _switched_off(spec: RunSpec, swept) -> Iterator[tuple[tuple[str, ...], str]]:
     """``(keys, why)``: settings of a scenario (or reference kind) that ``spec`` leaves off and
     that no swept path turns on."""
@@ -817,6 +822,10 @@ def _switched_off(spec: RunSpec, swept) -> Iterator[tuple[tuple[str, ...], str]]
         yield ("payload.position", "payload.time", "payload.velocity"), 'there is no payload (payload.mode = "none" or payload.mass = 0)'
     if not w.air and any(w.drag_linear) and not any(p.startswith(AIR_PATHS) for p in swept):
         yield ("wind.drag_linear",), AIR_OFF
+    needed = {need for name in spec.sim.controllers for need in controllers.spec_of(name).needs}
+    for need, key in ESTIMATE_KEYS.items():
+        if need not in needed:
+            yield (key,), f"none of the controllers ({', '.join(spec.sim.controllers)}) reads it (it is part of the vehicle estimate a law declares it needs)"
     kind = spec.reference.kind
     unread = [f for f in ReferenceSpec.model_fields if f not in ("kind", "yaw_deg", "yaw_mode") + REFERENCE_READS[kind]]
     yield tuple(f"reference.{f}" for f in unread), f'reference.kind = "{kind}" does not read it (it reads {", ".join(REFERENCE_READS[kind])} and yaw_deg)'

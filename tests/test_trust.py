@@ -733,6 +733,8 @@ def test_drawn_values_obey_the_bounds_the_spec_states(tmp_path):
         (["payload.time=0.1"], 'payload.time: has no effect: there is no payload (payload.mode = "none" or payload.mass = 0)'),
         (["wind.drag_linear=[0.5, 0.5, 0.5]"], "wind.drag_linear: has no effect: the air model is off"),
         (["reference.kind='circle'", "reference.position=[2.0, 0.0, 1.0]"], 'reference.position: has no effect: reference.kind = "circle" does not read it'),
+        (["sim.controllers=['geometric', 'pid']", "controller.com0=[0.01, 0.0]"], "controller.com0: has no effect: none of the controllers (geometric, pid) reads it"),
+        (["controller.inertia_estimate=[0.03, 0.03, 0.03]"], "controller.inertia_estimate: has no effect: none of the controllers (adaptive, non_adaptive) reads it"),
         # every other event past the horizon was refused; a wind step after it ran as no step
         (["wind.step_velocity=[1.0, 0.0, 0.0]", "wind.step_time=5.0"], "wind.step_time: must lie inside the horizon [0, 0.2] s, got 5"),
     ],
