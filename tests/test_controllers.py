@@ -160,3 +160,27 @@ def test_static_dispatch_keeps_rows_in_order_and_families_apart():
     cfg = dataclasses.replace(spec.sim_config(), controller="lqr")
     with pytest.raises(ValueError, match="sim.controller: unknown family 'lqr'"):
         rollout_mixed(config.stack([config.to_params(spec)]), cfg, ["lqr"])
+
+
+def _metrics(name, sets):
+    spec = config.load(PAPER, ["sim.horizon=3.0", "sim.trace_every=0", "sim.dtype='float64'", f"sim.controllers=['{name}']", *sets], alone=False)
+    res, _ = _run(spec, [name])
+    return np.concatenate([np.ravel(np.asarray(x, float)) for x in jax.tree.leaves(res.metrics)])
+
+
+def test_a_variants_idle_gains_change_nothing_and_act_in_the_variant_that_uses_them():
+    """``Variant.idle`` (a sweep refuses an axis idle in every listed controller): each built-in
+    variant's idle gains, scaled up, leave its flight the same bit for bit, and change the
+    flight of a variant of the same law that uses them (so a wrong declaration fails here)."""
+    checked = 0
+    for name in NAMES:
+        law = controllers.spec_of(name)
+        users = [v for v in law.variants if v != name and not law.variants[v].idle]
+        for path in law.idle_paths(name):
+            table, gain = path.removeprefix("controller.").split(".")
+            default = np.max(np.asarray(law.tables[table].model_fields[gain].default, float))
+            sets = [f"{table}.{gain}={0.01 if gain == 'i_max' else 3.0 * default}"]  # i_max: small, so that the clamp acts
+            assert np.array_equal(_metrics(name, sets), _metrics(name, []), equal_nan=True), (name, path)
+            assert users and not np.array_equal(_metrics(users[0], sets), _metrics(users[0], [])), (users, path)
+            checked += 1
+    assert checked == 4  # non_adaptive: k_gamma_xy, k_rc; geometric: k_i, i_max

@@ -780,3 +780,15 @@ def test_a_swept_event_time_past_the_horizon_is_refused_or_rejected(tmp_path, ca
     grid = sampling.load(sweep_file(tmp_path, SWEEP.replace("horizon = 0.2", "horizon = 0.3") + fault))
     with pytest.raises(ConfigError, match=r"^--range: 0 to 0.5 reaches past what actuator.fault_time may be: the event must lie inside the horizon \[0, 0.3\] s$"):
         stress.stress(grid, "actuator.fault_time", 0.0, 0.5)
+
+
+def test_a_gain_that_the_listed_variants_leave_idle_is_refused_as_an_axis(tmp_path):
+    """The geometric law without its integral drew ``geometric.i_max`` into 4 identical rows: the
+    check asked whether a listed law reads the gain, not whether its variant's switches use it."""
+    head = "n = 2\nhorizon = 0.2\nkeep_traces = 0\n"
+    axis = '[axes."geometric.i_max"]\ndist = "uniform"\nlow = 1.0\nhigh = 10.0\n'
+    _refuses(tmp_path, head, [
+        ('controllers = ["geometric"]\n' + axis, r"axes.controller.geometric.i_max: has no effect on any rollout: the switches of geometric leave it idle"),
+        ('controllers = ["non_adaptive"]\n[axes."gains.k_rc"]\ndist = "uniform"\nlow = 1.0\nhigh = 10.0\n', r"axes.controller.gains.k_rc: .*the switches of non_adaptive"),
+    ])  # fmt: skip
+    _load(tmp_path, head + 'controllers = ["geometric", "geometric_integral"]\n' + axis)  # the integral variant uses it

@@ -132,6 +132,6 @@ _OFF = ("k_gamma_xy", "k_rc")  # the gains of what non_adaptive switches off
 LAW = LawSpec(
     "adaptive", law, initial_state, control, estimates, tables={"gains": GainsTable}, params_classes={"gains": Gains},
     variants={"adaptive": Variant((1.0, 1.0, 1.0)),
-              "non_adaptive": Variant((1.0, 0.0, 0.0), tuple(g for g in GainsTable.model_fields if g not in _OFF))},
+              "non_adaptive": Variant((1.0, 0.0, 0.0), tuple(g for g in GainsTable.model_fields if g not in _OFF), idle=_OFF)},
     needs=("mass", "force", "com", "max_tilt"), doc="the paper's reduced adaptive law (11)-(15); non_adaptive: gamma_z only",
 )  # fmt: skip

@@ -155,6 +155,6 @@ class GeometricTable(GainTable):
 _POSE = ("k_x", "k_v", "k_r", "k_w")
 LAW = LawSpec(
     "geometric", law, initial_state, control, estimates, tables={"geometric": GeometricTable}, params_classes={"geometric": GeometricGains},
-    variants={"geometric": Variant((0.0, 0.0, 0.0), _POSE), "geometric_integral": Variant((1.0, 1.0, 0.0), ("k_x", "k_v", "k_i", "k_r", "k_w"))},
+    variants={"geometric": Variant((0.0, 0.0, 0.0), _POSE, idle=("k_i", "i_max")), "geometric_integral": Variant((1.0, 1.0, 0.0), ("k_x", "k_v", "k_i", "k_r", "k_w"))},
     needs=("mass", "force", "inertia"), doc="Lee et al. (2010) SE(3) tracking; geometric_integral: with an integral of the position error",
 )  # fmt: skip

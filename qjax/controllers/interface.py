@@ -48,11 +48,14 @@ NEEDS = {"mass": "controller.gamma_z0", "force": "controller.gamma_xy0", "com": 
 @dataclasses.dataclass(frozen=True)
 class Variant:
     """One controller name of a law: its switches ``(adapt_z, adapt_xy, adapt_com)`` (data, so
-    the variants of a law share one compile) and the gains ``qjax tune`` changes by default
-    (None: every tunable gain of the law's tables)."""
+    the variants of a law share one compile), the gains ``qjax tune`` changes by default
+    (None: every tunable gain of the law's tables) and the gains of its tables that its
+    switches leave without effect (``idle``: a sweep that draws one for this variant alone is
+    refused, as for a gain no listed law reads)."""
 
     switches: tuple[float, float, float] = (0.0, 0.0, 0.0)
     tunable: tuple[str, ...] | None = None
+    idle: tuple[str, ...] = ()
 
 
 @dataclasses.dataclass(frozen=True)
@@ -85,10 +88,18 @@ class LawSpec:
         for name, t in self.tables.items():
             if not (isinstance(t, type) and issubclass(t, GainTable)):
                 raise ValueError(f"LawSpec {self.family}: tables.{name}: must be a qjax.schema.GainTable subclass")
+        gains = {g for t in self.tables.values() for g in t.model_fields}
+        for name, v in self.variants.items():
+            if set(v.idle) - gains:
+                raise ValueError(f"LawSpec {self.family}: variants.{name}.idle: {sorted(set(v.idle) - gains)[0]!r} is no gain of its tables")
 
     def table_path(self, table: str) -> str:
         """The params path of one of the law's tables."""
         return f"controller.{table}" if table in self.params_classes else f"controller.plugins.{table}"
+
+    def idle_paths(self, name: str) -> tuple[str, ...]:
+        """The params paths of the gains that variant ``name``'s switches leave without effect."""
+        return tuple(f"{self.table_path(t)}.{g}" for t, cls in self.tables.items() for g in self.variants[name].idle if g in cls.model_fields)
 
     def read_prefixes(self) -> tuple[str, ...]:
         """Every params prefix of a gain the law reads (its own tables and ``reads``)."""

@@ -309,6 +309,9 @@ def _inert_reason(sw: "Sweep", path: str) -> str | None:
     laws = [spec_of(c) for c in sw.spec.controllers]
     if path.startswith(gain_tables()) and not any(path.startswith(law.read_prefixes()) for law in laws):
         return f"none of the sweep's controllers ({', '.join(sw.spec.controllers)}) reads it"
+    readers = [c for c, law in zip(sw.spec.controllers, laws) if path.startswith(law.read_prefixes())]
+    if readers and all(path in spec_of(c).idle_paths(c) for c in readers):
+        return f"the switches of {', '.join(readers)} leave it idle (a variant of the same law may use it)"
     needed = {NEEDS[n] for law in laws for n in law.needs}
     if path in NEEDS.values() and path not in needed:
         return f"none of the sweep's controllers ({', '.join(sw.spec.controllers)}) reads it (it is part of the vehicle estimate a law declares it needs)"
