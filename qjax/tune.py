@@ -78,6 +78,16 @@ class LossSpec(BaseModel):
     requirement_margin: Annotated[float, Field(strict=True, allow_inf_nan=False)] = 0.0
     requirement_weight: NonNegative = 1.0
 
+    @model_validator(mode="after")
+    def _partners(self):  # a setting its partner leaves without effect (accepted, it would not be what was tuned)
+        off = {"alpha": (self.aggregate == "mean", 'aggregate is "mean": set aggregate = "cvar"'),
+               "requirement_margin": (self.requirement is None, "no requirement is named: set loss.requirement"),
+               "requirement_weight": (self.requirement is None, "no requirement is named: set loss.requirement")}  # fmt: skip
+        for key, (inert, why) in off.items():
+            if inert and getattr(self, key) != type(self).model_fields[key].default:
+                raise ValueError(f"{key}: has no effect: {why}")
+        return self
+
 
 RESTART_RISE = 1.5  # a validation loss this many times the best sends the optimiser back to the best gains
 
@@ -122,6 +132,9 @@ class TuneSpec(BaseModel):
             raise ValueError(f"tilt_margin_deg: must be below tilt_bound_deg ({self.tilt_bound_deg:g}), got {self.tilt_margin_deg:g}")
         if self.eval_every > self.steps:  # no validation ran, so no step's gains could be kept
             raise ValueError(f"eval_every: must be at most steps ({self.steps}), got {self.eval_every}")
+        for key in ("holdout_seed", "holdout_horizon"):
+            if self.holdout_n == 0 and getattr(self, key) != type(self).model_fields[key].default:
+                raise ValueError(f"{key}: has no effect: holdout_n is 0 (no held-out comparison): set holdout_n")
         return self
 
 

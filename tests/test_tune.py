@@ -218,6 +218,10 @@ def test_tuning_lowers_validation_loss_and_gains_round_trip(tmp_path):
         # every validation rollout was "within the margin" of the bound: no step's gains could be kept
         ("tilt_bound_deg = 40.0\ntilt_margin_deg = 45.0\n", "tilt_margin_deg: must be below tilt_bound_deg (40), got 45"),
         ("steps = 60\neval_every = 1000\n", "eval_every: must be at most steps (60), got 1000"),  # no validation ever ran
+        # accepted, and not what was tuned: a setting its partner leaves without effect
+        ("[loss]\nalpha = 0.8\n", 'loss.alpha: has no effect: aggregate is "mean": set aggregate = "cvar"'),
+        ("[loss]\nrequirement_weight = 5.0\n", "loss.requirement_weight: has no effect: no requirement is named: set loss.requirement"),
+        ("holdout_n = 0\nholdout_horizon = 5.0\n", "holdout_horizon: has no effect: holdout_n is 0 (no held-out comparison): set holdout_n"),
     ],
 )
 def test_bad_tune_config_names_the_key(tmp_path, body, needle):
