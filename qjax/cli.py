@@ -615,6 +615,15 @@ class Parser(argparse.ArgumentParser):
         verb = self.prog.removeprefix("qjax").strip()
         self.exit(2, f"qjax: error: {verb + ': ' if verb else ''}{message} (see {self.prog} --help)\n")
 
+    def parse_args(self, args=None, namespace=None):
+        """As argparse's, but an argument the verb does not know is refused by the verb's parser
+        (argparse's top-level parser refused it without naming the verb)."""
+        ns, extras = self.parse_known_args(args, namespace)
+        if extras:
+            verbs = getattr(self, "verbs", {})
+            verbs.get(getattr(ns, "command", None), self).error(f"unrecognized arguments: {' '.join(extras)}")
+        return ns
+
 
 def build_parser() -> argparse.ArgumentParser:
     ap = Parser(prog="qjax", description="Robustness studies of adaptive quadrotor controllers in JAX.")
@@ -624,6 +633,7 @@ def build_parser() -> argparse.ArgumentParser:
              _parser_controllers, _parser_bench)  # fmt: skip
     for add in verbs:
         add(sub)
+    ap.verbs = sub.choices  # verb -> its parser
     return ap
 
 

@@ -365,6 +365,9 @@ def test_the_command_lines_own_refusals_are_one_line_and_a_negative_number_is_a_
     assert one_line_exit_2(capsys, ["plan"]) == "qjax: error: plan: the following arguments are required: --half-width (see qjax plan --help)"
     assert one_line_exit_2(capsys, ["nope"]).startswith("qjax: error: argument command: invalid choice: 'nope'")
     assert "argument --sizes: invalid int value: 'x'" in one_line_exit_2(capsys, ["bench", "--sizes", "x"])
+    # an option another verb has was refused by the top-level parser, without naming the verb
+    argv = ["reliability", "sweeps/wind_com.toml", "--metric", "ise", "--threshold", "1", "--horizon", "1", "--out", str(tmp_path / "r")]
+    assert one_line_exit_2(capsys, argv) == "qjax: error: reliability: unrecognized arguments: --horizon 1 (see qjax reliability --help)"
     for value, shown in (("-1e-3", "-0.001"), ("-.5E+1", "-5.0"), ("-inf", "-inf")):
         assert one_line_exit_2(capsys, ["plan", "--half-width", "0.05", "--p", value]) == f"qjax: error: --p: must be in [0, 1], got {shown}"
     argv = ["stress", os.path.abspath("sweeps/wind_com.toml"), "--axis", "wind.force", "--range", "-1e-3", "1", "--out", str(tmp_path / "s")]
