@@ -187,6 +187,11 @@ def test_form_on_a_flat_limit_state_stays_finite_and_gives_up():
     (["--metric", "final_position_error", "--threshold", "-1"], "--threshold: must be > 0 (final_position_error is >= 0, so a threshold of -1 fails"),
     (["--metric", "ise", "--threshold", "1e39"], "--threshold: 1e+39 is beyond float32's range (0 or 1.175e-38 <= |x| <= 3.403e+38)"),
     (["--requirement", "x_within", "--method", "form,is,form"], "--method: form listed twice (each method runs once)"),
+    # accepted and used by none of the methods asked for
+    (["--requirement", "x_within", "--method", "mc", "--kernel", "acs"], "--kernel: has no effect: it is used by subset alone, and --method is mc"),
+    (["--requirement", "x_within", "--method", "form,sorm", "--budget", "5000"], "--budget: has no effect: it is used by is, subset, nais or mc, and --method is form,sorm"),
+    (["--requirement", "x_within", "--method", "subset", "--starts", "8"], "--starts: has no effect: it is used by form, sorm or is, and --method is subset"),
+    (["--requirement", "x_within", "--threshold", "0.3"], "--threshold: has no effect with --requirement"),
 ])  # fmt: skip
 def test_bad_reliability_input_is_one_line_and_leaves_nothing(tmp_path, capsys, args, needle):
     out = tmp_path / "out"

@@ -80,6 +80,23 @@ def check_args(methods, target_cov, budget, threshold, metric) -> tuple[str, ...
     return methods
 
 
+# the options each estimator uses, and their defaults (the command line's too)
+USED_BY = {"--starts": (("form", "sorm", "is"), 4), "--level-size": (("subset",), 1000), "--kernel": (("subset",), "mma"),
+           "--target-cov": (("is", "subset", "nais", "mc"), 0.1), "--budget": (("is", "subset", "nais", "mc"), 100_000)}  # fmt: skip
+
+
+def check_used(methods, given: dict, metric: str, threshold) -> None:
+    """Refuse an option given other than its default that none of ``methods`` uses (``given``:
+    option -> value), and a threshold beside a requirement (its robustness is the limit state)."""
+    for key, value in given.items():
+        users, default = USED_BY[key]
+        if value != default and not set(users) & set(methods):
+            raise ConfigError(f"{key}: has no effect: it is used by {', '.join(users[:-1])} or {users[-1]}, and --method is {','.join(methods)}"
+                              if len(users) > 1 else f"{key}: has no effect: it is used by {users[0]} alone, and --method is {','.join(methods)}")
+    if metric.startswith(objectives.REQUIREMENT) and threshold is not None:
+        raise ConfigError("--threshold: has no effect with --requirement (failure: its robustness <= 0); it goes with --metric")
+
+
 def problem(sw: sampling.Sweep, metric: str, threshold: float | None, controller: str | None = None, noise_sample: int = 0,
             checkpoint_every: int = 25) -> Problem:  # fmt: skip
     objectives.check_metric(metric, [r.name for r in sw.run.requirement])
@@ -328,6 +345,7 @@ def run(sweep_path: str, out_dir: str, metric: str, threshold: float | None = No
     from qjax.study import storage
 
     methods = check_args(methods, target_cov, budget, threshold, metric)
+    check_used(methods, {"--starts": starts, "--level-size": level_size, "--kernel": kernel, "--target-cov": target_cov, "--budget": budget}, metric, threshold)
     if kernel not in ("mma", "acs"):
         raise ConfigError(f"--kernel: must be mma (modified Metropolis) or acs (adaptive conditional sampling), got {kernel!r}")
     # a seed is one 32-bit word, as a sweep's is (OpenTURNS' generator overflowed past 64 bits)
