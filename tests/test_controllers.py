@@ -176,7 +176,7 @@ def test_a_variants_idle_gains_change_nothing_and_act_in_the_variant_that_uses_t
     for name in NAMES:
         law = controllers.spec_of(name)
         users = [v for v in law.variants if v != name and not law.variants[v].idle]
-        for path in law.idle_paths(name):
+        for path in law.idle_paths(law.variants[name]):
             table, gain = path.removeprefix("controller.").split(".")
             default = np.max(np.asarray(law.tables[table].model_fields[gain].default, float))
             sets = [f"{table}.{gain}={0.01 if gain == 'i_max' else 3.0 * default}"]  # i_max: small, so that the clamp acts

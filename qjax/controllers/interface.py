@@ -97,9 +97,9 @@ class LawSpec:
         """The params path of one of the law's tables."""
         return f"controller.{table}" if table in self.params_classes else f"controller.plugins.{table}"
 
-    def idle_paths(self, name: str) -> tuple[str, ...]:
-        """The params paths of the gains that variant ``name``'s switches leave without effect."""
-        return tuple(f"{self.table_path(t)}.{g}" for t, cls in self.tables.items() for g in self.variants[name].idle if g in cls.model_fields)
+    def idle_paths(self, v: Variant) -> tuple[str, ...]:
+        """The params paths of the gains that variant ``v``'s switches leave without effect."""
+        return tuple(f"{self.table_path(t)}.{g}" for t, cls in self.tables.items() for g in v.idle if g in cls.model_fields)
 
     def read_prefixes(self) -> tuple[str, ...]:
         """Every params prefix of a gain the law reads (its own tables and ``reads``)."""

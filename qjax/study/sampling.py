@@ -310,7 +310,7 @@ def _inert_reason(sw: "Sweep", path: str) -> str | None:
     if path.startswith(gain_tables()) and not any(path.startswith(law.read_prefixes()) for law in laws):
         return f"none of the sweep's controllers ({', '.join(sw.spec.controllers)}) reads it"
     readers = [c for c, law in zip(sw.spec.controllers, laws) if path.startswith(law.read_prefixes())]
-    if readers and all(path in spec_of(c).idle_paths(c) for c in readers):
+    if readers and all(path in law.idle_paths(v) for law, v in map(registry().lookup, readers)):  # a controller name (or reference) -> its law and variant
         return f"the switches of {', '.join(readers)} leave it idle (a variant of the same law may use it)"
     needed = {NEEDS[n] for law in laws for n in law.needs}
     if path in NEEDS.values() and path not in needed:
