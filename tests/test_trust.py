@@ -763,7 +763,7 @@ def test_a_swept_event_time_past_the_horizon_is_refused_or_rejected(tmp_path, ca
     and its rows recorded an event the flight never had; the base config's own event was refused."""
     head = SWEEP.replace('[axes."wind.force"]', '[set]\n"wind.gust.peak" = 2.0\n"wind.gust.onset" = 0.1\n[axes."wind.force"]')
     onset = '[axes."wind.gust.onset"]\ndist = "uniform"\nlow = 0.0\nhigh = 0.4\n'
-    with pytest.raises(ConfigError, match=r'axes.wind.gust.onset: the distribution reaches 0.4 s, but the event must lie inside the horizon \[0, 0.2\] s; narrow it'):
+    with pytest.raises(ConfigError, match=r'axes.wind.gust.onset: the distribution reaches 0.4 s, but wind.gust.onset must lie inside the horizon \[0, 0.2\] s; narrow it'):
         _load(tmp_path, head + onset)
     sw = _load(tmp_path, head.replace("n = 6", 'n = 6\non_invalid = "reject"') + onset)
     values = {"wind.gust.onset": np.array([0.0, 0.2, 0.2001, np.inf]), "wind.force": np.zeros((4, 3)), "vehicle.com": np.zeros((4, 3))}
@@ -775,10 +775,10 @@ def test_a_swept_event_time_past_the_horizon_is_refused_or_rejected(tmp_path, ca
     assert _load(tmp_path, SWEEP + fault).features()["rotor_fault"]  # inside the horizon: runs
     assert not constraints.past_horizon(_load(tmp_path, SWEEP + fault), "actuator.fault_time", np.array([0.1, np.inf])).any()  # inf: never
     err = one_line_exit_2(capsys, ["sweep", str(sweep_file(tmp_path, SWEEP + fault)), "--horizon", "0.15", "--out", str(tmp_path / "o")])
-    assert "axes.actuator.fault_time: the distribution reaches 0.2 s, but the event must lie inside the horizon [0, 0.15] s" in err
+    assert "axes.actuator.fault_time: the distribution reaches 0.2 s, but actuator.fault_time must lie inside the horizon [0, 0.15] s" in err
     assert not (tmp_path / "o").exists()
     grid = sampling.load(sweep_file(tmp_path, SWEEP.replace("horizon = 0.2", "horizon = 0.3") + fault))
-    with pytest.raises(ConfigError, match=r"^--range: 0 to 0.5 reaches past what actuator.fault_time may be: the event must lie inside the horizon \[0, 0.3\] s$"):
+    with pytest.raises(ConfigError, match=r"^--range: 0 to 0.5 reaches past what actuator.fault_time may be: actuator.fault_time must lie inside the horizon \[0, 0.3\] s$"):
         stress.stress(grid, "actuator.fault_time", 0.0, 0.5)
 
 

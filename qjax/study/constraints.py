@@ -124,6 +124,11 @@ def _latest(lo, hi, never: bool) -> float:
     return 0.0 if never and np.all(np.isinf(lo) & np.isinf(hi) & (lo > 0)) else float(np.max(hi))
 
 
+def horizon_rule(sweep, path: str) -> str:
+    """What an event time of ``path`` must be, in words."""
+    return f"{path} must lie inside the horizon [0, {sweep.run.sim.horizon:g}] s"
+
+
 def past_horizon(sweep, path: str, values) -> np.ndarray:
     """Where drawn event times of ``path`` lie past the horizon (or are inf where an event must happen)."""
     never = config.RunSpec.EVENT_TIMES[path]
@@ -143,9 +148,8 @@ def check_supports(sweep) -> None:
         if b and _violates(b, lo, hi):
             reach = f"{np.min(lo):.3g}" if not ({"lt", "le"} & set(b)) else f"[{np.min(lo):.3g}, {np.max(hi):.3g}]"
             raise ConfigError(f"{where}: the distribution reaches {reach}, but {path} must {_rule(b)}; {hint}")
-        latest, h = _latest(lo, hi, config.RunSpec.EVENT_TIMES[path]) if path in config.RunSpec.EVENT_TIMES else 0.0, sweep.run.sim.horizon
-        if latest > h:
-            raise ConfigError(f"{where}: the distribution reaches {latest:.3g} s, but the event must lie inside the horizon [0, {h:g}] s; {hint}")
+        if path in config.RunSpec.EVENT_TIMES and (latest := _latest(lo, hi, config.RunSpec.EVENT_TIMES[path])) > sweep.run.sim.horizon:
+            raise ConfigError(f"{where}: the distribution reaches {latest:.3g} s, but {horizon_rule(sweep, path)}; {hint}")
     if not any(p in bounds for p in BODY):
         return
     base = {p: np.asarray(get_path(sweep.base_params, p), float) for p in BODY}
@@ -191,7 +195,7 @@ def invalid(sweep, values: dict[str, np.ndarray], n: int) -> tuple[np.ndarray, l
         if b:
             flag(~_meets(b, flat), f"{path} must {_rule(b)}")
         if path in config.RunSpec.EVENT_TIMES:
-            flag(np.any(past_horizon(sweep, path, flat), axis=1), f"{path} must lie inside the horizon [0, {sweep.run.sim.horizon:g}] s")
+            flag(np.any(past_horizon(sweep, path, flat), axis=1), horizon_rule(sweep, path))
     if any(p in values for p in BODY):
         get = lambda p: values[p] if p in values else np.broadcast_to(np.asarray(get_path(sweep.base_params, p), float), (n,) + np.shape(get_path(sweep.base_params, p)))  # noqa: E731
         m, i_o, r = get("vehicle.mass"), get("vehicle.inertia"), get("vehicle.com")

@@ -294,8 +294,8 @@ def _check_levels(sw: sampling.Sweep, path: str, lo: float, hi: float) -> None:
     time past the horizon, or a negative norm of a vector axis (the level is its norm)."""
     shape = sw.axes[path][1]
     why = constraints.range_breaks(path, lo, hi) if not shape else ("the level of a vector axis is its norm, >= 0" if lo < 0 else None)
-    if why is None and path in config.RunSpec.EVENT_TIMES and hi > sw.run.sim.horizon:  # a level after it has no event
-        why = f"the event must lie inside the horizon [0, {sw.run.sim.horizon:g}] s"
+    if why is None and path in config.RunSpec.EVENT_TIMES and constraints.past_horizon(sw, path, [lo, hi]).any():  # a level after it has no event
+        why = constraints.horizon_rule(sw, path)
     if why is not None:
         raise ConfigError(f"--range: {lo:g} to {hi:g} reaches past what {path} may be: {why}")
 
