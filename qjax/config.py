@@ -22,6 +22,7 @@ import numpy as np
 from pydantic import AfterValidator, Field, ValidationError, create_model, model_validator
 
 from qjax import controllers, rollout, vehicles
+from qjax.controllers.interface import NEEDS
 from qjax.errors import ConfigError, LawError, PrecisionError  # noqa: F401  (re-exported: qjax.config.ConfigError)
 from qjax.rollout import SimConfig, n_steps_for
 from qjax.schema import (  # noqa: F401  (re-exported: the value types of config tables)
@@ -789,39 +790,42 @@ AIR_OFF = 'the air model is off (wind.model = "force", or "auto" with no air_vel
 
 def _inert(spec: RunSpec, swept) -> Iterator[tuple[str, str]]:
     """``(key, why)`` for each setting of ``spec`` that its switches leave without effect."""
-    value = lambda key: functools.reduce(getattr, key.split("."), spec)  # noqa: E731
-    for key, partner in PARTNER.items():
-        if key not in swept and partner not in swept and acts(key, value(key)) and not acts(partner, value(partner)):
-            yield key, partner_off(partner)
     if "payload.mass" not in swept and (spec.payload.mass > 0) != (spec.payload.mode != "none"):
         yield (("payload.mass", 'payload.mode is "none": set payload.mode = "attach" or "release"') if spec.payload.mass > 0
                else ("payload.mode", "payload.mass is 0: set payload.mass > 0"))  # fmt: skip
-    if any(spec.wind.drag_quadratic) and not spec.wind.air and not any(p.startswith(AIR_PATHS) for p in swept):
-        yield "wind.drag_quadratic", AIR_OFF
     given = dict(_flat(spec.model_dump()))
-    for keys, why in _switched_off(spec, swept):  # a value other than the default: the config means it
+    for keys, why in switched_off(spec, swept):  # a value other than the default: the config means it
         yield from ((k, why) for k in keys if k not in swept and given[k] != _defaults()[k])
 
 
 # the [controller] key of each part of the vehicle estimate a law declares it needs (LawSpec.needs)
 ESTIMATE_KEYS = {"mass": "controller.mass_estimate", "force": "controller.gamma_xy0", "com": "controller.com0",
                  "inertia": "controller.inertia_estimate", "max_tilt": "controller.max_tilt_deg"}  # fmt: skip
+TURBULENCE_KEYS = tuple(f"wind.turbulence.{k}" for k in TurbulenceSpec.model_fields)
 
 
-def _switched_off(spec: RunSpec, swept) -> Iterator[tuple[tuple[str, ...], str]]:
-    """``(keys, why)``: settings of a scenario (or reference kind) that ``spec`` leaves off and
-    that no swept path turns on."""
+def switched_off(spec: RunSpec, swept=frozenset()) -> Iterator[tuple[tuple[str, ...], str]]:
+    """``(keys, why)``: settings (run-config keys) that act only through a switch which ``spec``
+    leaves off and that no swept params path turns on: a scenario's settings, a partner's, a
+    vehicle estimate no listed law reads, a reference field its kind does not read. The one
+    statement of the rule, for a run config (:func:`check_inert`: a key set other than its
+    default) and for a sweep's axes (a swept key, through :func:`spec_key`)."""
+    value = lambda key: functools.reduce(getattr, key.split("."), spec)  # noqa: E731
+    for key, partner in PARTNER.items():
+        if partner not in swept and not acts(partner, value(partner)):
+            yield (key,), partner_off(partner)
     w, tb = spec.wind, spec.wind.turbulence
-    if not tb.on and not any(p.startswith("wind.turbulence.") for p in swept):
-        keys = ("altitude", "length", "speed_floor") + (("intensity",) if tb.intensity > 0 else ("level", "sigma"))
-        why = 'wind.turbulence is off (level = "none", no sigma): set wind.turbulence.level or sigma' if tb.intensity > 0 else "wind.turbulence.intensity is 0: set it > 0"
-        yield tuple(f"wind.turbulence.{k}" for k in keys), why
+    if tb.intensity == 0 and "wind.turbulence.intensity" not in swept:
+        yield tuple(k for k in TURBULENCE_KEYS if k != "wind.turbulence.intensity"), "wind.turbulence.intensity is 0: set it > 0"
+    elif max(tb.resolved()[0]) == 0 and "wind.turbulence.sigma" not in swept:
+        yield (tuple(k for k in TURBULENCE_KEYS if k not in ("wind.turbulence.level", "wind.turbulence.sigma")),
+               'wind.turbulence is off (level = "none", no sigma): set wind.turbulence.level or sigma')  # fmt: skip
     if w.gust.peak == 0 and "wind.gust.peak" not in swept:
         yield ("wind.gust.onset", "wind.gust.length", "wind.gust.direction"), "wind.gust.peak is 0 (no gust): set wind.gust.peak"
     if (spec.payload.mode == "none" or spec.payload.mass == 0) and "payload.mass" not in swept:
         yield ("payload.position", "payload.time", "payload.velocity"), 'there is no payload (payload.mode = "none" or payload.mass = 0)'
-    if not w.air and any(w.drag_linear) and not any(p.startswith(AIR_PATHS) for p in swept):
-        yield ("wind.drag_linear",), AIR_OFF
+    if not w.air and not any(p.startswith(AIR_PATHS) for p in swept):  # a drag of 0 claims nothing, whatever the default
+        yield tuple(k for k in ("wind.drag_linear", "wind.drag_quadratic") if any(value(k))), AIR_OFF
     needed = {need for name in spec.sim.controllers for need in controllers.spec_of(name).needs}
     for need, key in ESTIMATE_KEYS.items():
         if need not in needed:
@@ -829,6 +833,13 @@ def _switched_off(spec: RunSpec, swept) -> Iterator[tuple[tuple[str, ...], str]]
     kind = spec.reference.kind
     unread = [f for f in ReferenceSpec.model_fields if f not in ("kind", "yaw_deg", "yaw_mode") + REFERENCE_READS[kind]]
     yield tuple(f"reference.{f}" for f in unread), f'reference.kind = "{kind}" does not read it (it reads {", ".join(REFERENCE_READS[kind])} and yaw_deg)'
+
+
+def spec_key(path: str) -> str:
+    """The run-config key of a params path: the same name, but for an angle (``reference.yaw``:
+    ``reference.yaw_deg``) and the vehicle estimate (``controller.gamma_z0``: ``mass_estimate``)."""
+    estimate = {NEEDS[need]: key for need, key in ESTIMATE_KEYS.items()}
+    return estimate.get(path) or (path + "_deg" if path + "_deg" in _defaults() else path)
 
 
 @functools.cache

@@ -62,6 +62,28 @@ def test_an_axis_that_cannot_change_the_simulation_is_refused(tmp_path):
     _load(tmp_path, head + '[axes."wind.gust.peak"]\ndist = "grid"\nvalues = [0.0, 2.0]\n[axes."wind.gust.onset"]\ndist = "uniform"\nlow = 0.0\nhigh = 0.1\n')
 
 
+def test_a_sweep_axis_is_held_to_the_run_configs_rule_for_settings_left_off(tmp_path):
+    """The sweep's axes and the run config's settings each had their own statement of "this
+    scenario is off", in their own words, which could drift apart; both now read
+    ``config.switched_off``. Each params path behind a key it names is refused as an axis, in its
+    words, but for an air setting, which turns the air model on when drawn."""
+    head = "n = 2\nhorizon = 0.2\nkeep_traces = 0\n"
+    base = config.load(BASE, ["sim.horizon=0.2", "sim.controllers=['adaptive', 'non_adaptive']"])  # as the sweep sets it
+    off = {key: why for keys, why in config.switched_off(base) for key in keys}
+    params = config.to_params(base, "adaptive")
+    paths = [p for p in sampling.leaf_paths(params) if config.spec_key(p) in off]
+    assert {"wind.turbulence.length", "wind.gust.onset", "payload.time", "actuator.fault_time", "reference.start_yaw", "controller.inertia"} <= set(paths)
+    for path in paths:
+        value = np.asarray(sampling.get_path(params, path), float)
+        axis = f'[axes."{path}"]\ndist = "fixed"\nvalue = {json.dumps(np.where(np.isfinite(value), value, 0.1).tolist())}\n'
+        if path.startswith("wind.drag_"):
+            assert _load(tmp_path, head + axis).features()["air"]
+            continue
+        with pytest.raises(ConfigError) as e:
+            _load(tmp_path, head + axis)
+        assert str(e.value).endswith(f"axes.{path}: has no effect on any rollout: {off[config.spec_key(path)]}")
+
+
 def _diverging(tmp_path):
     return _load(tmp_path, """n = 16
 horizon = 0.3

@@ -48,7 +48,6 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_valida
 from qjax import config
 from qjax.config import Positive, Word32, format_validation_error
 from qjax.controllers import registry, spec_of
-from qjax.controllers.interface import NEEDS
 from qjax.errors import ConfigError
 from qjax.sim.params import Params
 from qjax.study import constraints, design
@@ -292,34 +291,18 @@ class Sweep:
         return self.run.sim_config(trace_every=trace_every, **self.features())
 
 
-def _inert_reason(sw: "Sweep", path: str) -> str | None:
-    """Why a swept ``path`` cannot change any rollout under the base config's switches (None if it can)."""
-    base = lambda p: np.asarray(get_path(sw.base_params, p), float)  # noqa: E731
-    swept = lambda p: p in sw.axes  # noqa: E731
-    turb = "wind.turbulence."
-    if path.startswith(turb) and path != turb + "sigma" and not swept(turb + "sigma") and not np.any(base(turb + "sigma")):
-        return 'the base config\'s turbulence is off (wind.turbulence.level = "none", sigma 0): set wind.turbulence.level or sigma'
-    if path.startswith(turb) and path != turb + "intensity" and not swept(turb + "intensity") and not np.any(base(turb + "intensity")):
-        return "the base config's wind.turbulence.intensity is 0: set it > 0"
-    if path.startswith("wind.gust.") and path != "wind.gust.peak" and not swept("wind.gust.peak") and not np.any(base("wind.gust.peak")):
-        return "the base config has no gust (wind.gust.peak = 0): set wind.gust.peak"
-    partner = config.PARTNER.get(path)
-    if partner is not None and not swept(partner) and not config.acts(partner, base(partner)):
-        return "the base config's " + config.partner_off(partner)
+def _inert_reason(sw: "Sweep", path: str, off: dict) -> str | None:
+    """Why a swept ``path`` cannot change any rollout under the base config's switches (None if
+    it can). ``off``: run-config key -> why, of the settings the switches leave off
+    (:func:`qjax.config.switched_off`, the rule a run config's own settings are held to)."""
+    if config.spec_key(path) in off:
+        return off[config.spec_key(path)]
     laws = [spec_of(c) for c in sw.spec.controllers]
     if path.startswith(gain_tables()) and not any(path.startswith(law.read_prefixes()) for law in laws):
         return f"none of the sweep's controllers ({', '.join(sw.spec.controllers)}) reads it"
     readers = [c for c, law in zip(sw.spec.controllers, laws) if path.startswith(law.read_prefixes())]
     if readers and all(path in law.idle_paths(v) for law, v in map(registry().lookup, readers)):  # a controller name (or reference) -> its law and variant
         return f"the switches of {', '.join(readers)} leave it idle (a variant of the same law may use it)"
-    needed = {NEEDS[n] for law in laws for n in law.needs}
-    if path in NEEDS.values() and path not in needed:
-        return f"none of the sweep's controllers ({', '.join(sw.spec.controllers)}) reads it (it is part of the vehicle estimate a law declares it needs)"
-    if path.startswith("reference."):
-        field, kind = path.removeprefix("reference."), sw.run.reference.kind
-        reads = tuple(f.removesuffix("_deg") for f in config.REFERENCE_READS[kind])  # the params' names (yaw in radians)
-        if field not in ("yaw",) + reads:
-            return f'reference.kind = "{kind}" does not read it (it reads {", ".join(reads)} and yaw)'
     return None
 
 
@@ -330,8 +313,9 @@ def gain_tables() -> tuple[str, ...]:
 
 def _check_effect(sw: "Sweep") -> None:
     """Refuse an axis that cannot change the simulation (a study would read 'no effect' into it)."""
+    off = {key: why for keys, why in config.switched_off(sw.run, sw.axes) for key in keys}
     for path in sw.axes:
-        why = _inert_reason(sw, path)
+        why = _inert_reason(sw, path, off)
         if why is not None:
             raise ConfigError(f"{sw.source}: axes.{path}: has no effect on any rollout: {why}")
 
