@@ -555,13 +555,13 @@ def _parser_reliability(sub) -> None:
     r.add_argument("--metric", help="failure: this metric >= --threshold (final_position_error, ise, final_window_rms, peak_tilt)")
     r.add_argument("--threshold", type=float, help="with --metric: the failure threshold, in the metric's units")
     r.add_argument("--method", default="form,sorm,is,subset", help="comma-separated: form, sorm, is, subset, nais (OpenTURNS), mc (default form,sorm,is,subset)")
-    r.add_argument("--target-cov", type=float, default=0.1, help="sampling estimators stop at this coefficient of variation (default 0.1)")
-    r.add_argument("--budget", type=int, default=100_000, help="rollouts per sampling estimator at most (default 100000)")
+    r.add_argument("--target-cov", type=float, help="sampling estimators stop at this coefficient of variation (default 0.1)")
+    r.add_argument("--budget", type=int, help="rollouts per sampling estimator at most (default 100000)")
     r.add_argument("--controller", help="controller of the sweep (default: its first)")
     r.add_argument("--seed", type=int, help="seed of the estimators' draws (default: the sweep's)")
-    r.add_argument("--starts", type=int, default=4, help="FORM starts (default 4)")
-    r.add_argument("--level-size", type=int, default=1000, help="subset simulation's samples per level in its first run (default 1000)")
-    r.add_argument("--kernel", default="mma", help="subset simulation's MCMC: mma (modified Metropolis, default) or acs (adaptive conditional)")
+    r.add_argument("--starts", type=int, help="FORM starts (default 4)")
+    r.add_argument("--level-size", type=int, help="subset simulation's samples per level in its first run (default 1000)")
+    r.add_argument("--kernel", help="subset simulation's MCMC: mma (modified Metropolis) or acs (adaptive conditional) (default mma)")
     r.add_argument("--noise-sample", type=int, default=0, help="the sample whose noise key every rollout uses (default 0)")
 
 

@@ -192,6 +192,8 @@ def test_form_on_a_flat_limit_state_stays_finite_and_gives_up():
     (["--requirement", "x_within", "--method", "form,sorm", "--budget", "5000"], "--budget: has no effect: it is used by is, subset, nais or mc, and --method is form,sorm"),
     (["--requirement", "x_within", "--method", "subset", "--starts", "8"], "--starts: has no effect: it is used by form, sorm or is, and --method is subset"),
     (["--requirement", "x_within", "--threshold", "0.3"], "--threshold: has no effect with --requirement"),
+    # given at its default, it was taken as not given, since the check compared it with a copy of the defaults
+    (["--requirement", "x_within", "--method", "mc", "--kernel", "mma"], "--kernel: has no effect: it is used by subset alone, and --method is mc"),
 ])  # fmt: skip
 def test_bad_reliability_input_is_one_line_and_leaves_nothing(tmp_path, capsys, args, needle):
     out = tmp_path / "out"
@@ -199,6 +201,20 @@ def test_bad_reliability_input_is_one_line_and_leaves_nothing(tmp_path, capsys, 
     err = capsys.readouterr().err.strip()
     assert needle in err and len(err.splitlines()) == 1 and "Traceback" not in err
     assert not out.exists()
+
+
+def test_the_estimator_options_defaults_are_stated_once_and_the_help_names_them():
+    """The defaults of --starts, --level-size, --kernel, --target-cov and --budget were written
+    in four places (the check of unused options, run, estimate and the command line)."""
+    import inspect
+
+    from qjax.study import reliability as rel
+
+    actions = {a.dest: a for a in cli.build_parser().verbs["reliability"]._actions}
+    for key, default in rel.DEFAULTS.items():
+        assert actions[key].default is None and f"(default {default})" in actions[key].help, key
+        assert inspect.signature(rel.run).parameters[key].default is None
+        assert inspect.signature(rel.estimate).parameters[key].default == default
 
 
 def test_a_limit_state_pads_its_calls_to_few_sizes_and_little():

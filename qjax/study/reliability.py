@@ -80,19 +80,21 @@ def check_args(methods, target_cov, budget, threshold, metric) -> tuple[str, ...
     return methods
 
 
-# the options each estimator uses, and their defaults (the command line's too)
-USED_BY = {"--starts": (("form", "sorm", "is"), 4), "--level-size": (("subset",), 1000), "--kernel": (("subset",), "mma"),
-           "--target-cov": (("is", "subset", "nais", "mc"), 0.1), "--budget": (("is", "subset", "nais", "mc"), 100_000)}  # fmt: skip
+# each estimator option: the methods that use it, and its default (the one statement of both:
+# the command line leaves an option it was not given None)
+OPTIONS = {"starts": (("form", "sorm", "is"), 4), "level_size": (("subset",), 1000), "kernel": (("subset",), "mma"),
+           "target_cov": (("is", "subset", "nais", "mc"), 0.1), "budget": (("is", "subset", "nais", "mc"), 100_000)}  # fmt: skip
+DEFAULTS = {key: default for key, (_, default) in OPTIONS.items()}
 
 
 def check_used(methods, given: dict, metric: str, threshold) -> None:
-    """Refuse an option given other than its default that none of ``methods`` uses (``given``:
-    option -> value), and a threshold beside a requirement (its robustness is the limit state)."""
+    """Refuse an option given (``given``: name -> value, None where not given) that none of
+    ``methods`` uses, and a threshold beside a requirement (its robustness is the limit state)."""
     for key, value in given.items():
-        users, default = USED_BY[key]
-        if value != default and not set(users) & set(methods):
-            raise ConfigError(f"{key}: has no effect: it is used by {', '.join(users[:-1])} or {users[-1]}, and --method is {','.join(methods)}"
-                              if len(users) > 1 else f"{key}: has no effect: it is used by {users[0]} alone, and --method is {','.join(methods)}")
+        users, flag = OPTIONS[key][0], "--" + key.replace("_", "-")
+        if value is not None and not set(users) & set(methods):
+            raise ConfigError(f"{flag}: has no effect: it is used by {', '.join(users[:-1])} or {users[-1]}, and --method is {','.join(methods)}"
+                              if len(users) > 1 else f"{flag}: has no effect: it is used by {users[0]} alone, and --method is {','.join(methods)}")
     if metric.startswith(objectives.REQUIREMENT) and threshold is not None:
         raise ConfigError("--threshold: has no effect with --requirement (failure: its robustness <= 0); it goes with --metric")
 
@@ -250,8 +252,9 @@ def _no_design_point(ls: rare.LimitState, starts: int) -> str:
     return why
 
 
-def estimate(pb: Problem, methods=METHODS, target_cov: float = 0.1, budget: int = 100_000, seed: int = 0, starts: int = 4,
-             level_size: int = 1000, kernel: str = "mma", log=print) -> tuple[dict, tuple]:  # fmt: skip
+def estimate(pb: Problem, methods=METHODS, target_cov: float = DEFAULTS["target_cov"], budget: int = DEFAULTS["budget"], seed: int = 0,
+             starts: int = DEFAULTS["starts"], level_size: int = DEFAULTS["level_size"], kernel: str = DEFAULTS["kernel"],
+             log=print) -> tuple[dict, tuple]:  # fmt: skip
     """Every requested estimator on one limit state; the FORM design points first where needed."""
     ls = limit_state(pb)
     ls.record = 20_000
@@ -338,14 +341,18 @@ def figure(result: dict, seen: tuple, path: Path) -> str | None:
     return save(fig, path).name
 
 
-def run(sweep_path: str, out_dir: str, metric: str, threshold: float | None = None, methods=METHODS, target_cov: float = 0.1,
-        budget: int = 100_000, controller: str | None = None, seed: int | None = None, starts: int = 4, level_size: int = 1000,
-        kernel: str = "mma", noise_sample: int = 0, log=print) -> dict:  # fmt: skip
-    """Validate, estimate, write ``reliability.json`` and ``reliability.png`` in ``out_dir``."""
+def run(sweep_path: str, out_dir: str, metric: str, threshold: float | None = None, methods=METHODS, target_cov: float | None = None,
+        budget: int | None = None, controller: str | None = None, seed: int | None = None, starts: int | None = None,
+        level_size: int | None = None, kernel: str | None = None, noise_sample: int = 0, log=print) -> dict:  # fmt: skip
+    """Validate, estimate, write ``reliability.json`` and ``reliability.png`` in ``out_dir``. An
+    estimator option left None takes its default (:data:`DEFAULTS`); one given that none of
+    ``methods`` uses is refused."""
     from qjax.study import storage
 
+    given = {"starts": starts, "level_size": level_size, "kernel": kernel, "target_cov": target_cov, "budget": budget}
+    starts, level_size, kernel, target_cov, budget = (DEFAULTS[k] if v is None else v for k, v in given.items())
     methods = check_args(methods, target_cov, budget, threshold, metric)
-    check_used(methods, {"--starts": starts, "--level-size": level_size, "--kernel": kernel, "--target-cov": target_cov, "--budget": budget}, metric, threshold)
+    check_used(methods, given, metric, threshold)
     if kernel not in ("mma", "acs"):
         raise ConfigError(f"--kernel: must be mma (modified Metropolis) or acs (adaptive conditional sampling), got {kernel!r}")
     # a seed is one 32-bit word, as a sweep's is (OpenTURNS' generator overflowed past 64 bits)
