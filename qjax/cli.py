@@ -363,8 +363,11 @@ def _bench(args) -> int:
 def _worst(args) -> int:
     from qjax.study import worst
 
+    if args.requirement and args.metric:  # the requirement was searched, and --metric ignored
+        raise ConfigError("--requirement / --metric: give at most one (a [[requirement]] of the sweep to falsify, or a metric to maximise)")
     metric = f"requirement:{args.requirement}" if args.requirement else args.metric
-    r = worst.run(args.sweep, args.out, metric, args.budget, args.controller, starts=args.starts, log=_note, gradient_cost=args.gradient_cost)
+    r = worst.run(args.sweep, args.out, *[metric] * bool(metric), budget=args.budget, controller=args.controller, starts=args.starts, log=_note,
+                  gradient_cost=args.gradient_cost)  # fmt: skip
     out = Path(args.out)
     if (out / "results.parquet").is_file() and (out / "manifest.json").is_file():  # a sweep folder: its report gets the section
         from qjax.study import report
@@ -520,7 +523,7 @@ def _parser_worst(sub) -> None:
                  "gradient ascent (optax) through whole rollouts; the same budget on plain Monte-Carlo is reported beside it.", _worst)  # fmt: skip
     w.add_argument("sweep", help="sweep file (TOML)")
     w.add_argument("--out", required=True, help="output folder (a sweep folder gets a section in its report)")
-    w.add_argument("--metric", default="final_position_error", help="final_position_error (default), ise, final_window_rms or peak_tilt")
+    w.add_argument("--metric", help="final_position_error (default), ise, final_window_rms or peak_tilt")
     w.add_argument("--budget", type=int, default=1024, help="rollouts to spend (a gradient counts at its measured cost; default 1024)")
     w.add_argument("--controller", help="controller of the sweep to attack (default: its first)")
     w.add_argument("--starts", type=int, default=4, help="gradient ascents from the worst Monte-Carlo draws (default 4)")

@@ -372,7 +372,10 @@ def test_the_command_lines_own_refusals_are_one_line_and_a_negative_number_is_a_
         assert one_line_exit_2(capsys, ["plan", "--half-width", "0.05", "--p", value]) == f"qjax: error: --p: must be in [0, 1], got {shown}"
     argv = ["stress", os.path.abspath("sweeps/wind_com.toml"), "--axis", "wind.force", "--range", "-1e-3", "1", "--out", str(tmp_path / "s")]
     assert "--range: -0.001 to 1 reaches past what wind.force may be" in one_line_exit_2(capsys, argv)
-    assert main(["--version"]) == 0 and not (tmp_path / "s").exists()
+    # qjax worst searched the requirement and ignored --metric, without a word
+    argv = ["worst", "sweeps/wind_com.toml", "--requirement", "r", "--metric", "ise", "--out", str(tmp_path / "w")]
+    assert one_line_exit_2(capsys, argv) == "qjax: error: --requirement / --metric: give at most one (a [[requirement]] of the sweep to falsify, or a metric to maximise)"
+    assert main(["--version"]) == 0 and not (tmp_path / "s").exists() and not (tmp_path / "w").exists()
 
 
 def test_tunes_held_out_comparison_is_checked_before_the_tuning(tmp_path, capsys, monkeypatch):
