@@ -930,12 +930,13 @@ def merge(raw: dict, other: dict) -> dict:
 
 
 def load(path: str | Path, overrides: list[str] | tuple[str, ...] = (), files: list | tuple = (), requirements: list | tuple = (),
-         alone: bool = True, named: dict | None = None) -> RunSpec:
+         alone: bool = True, named: dict | None = None, requirements_from: str | None = None) -> RunSpec:
     """Read, override and validate a run config: override ``files`` (TOML, e.g. the
     ``tuned_gains.toml`` of ``qjax tune``) are merged first, then ``KEY=VALUE`` overrides;
-    ``requirements`` (tables) are added to the config's ``[[requirement]]`` list. ``named``:
-    ``{override: the option that gave it}`` (``{"sim.horizon=5": "--horizon 5"}``), so that a
-    refusal of its key names the config and that option."""
+    ``requirements`` (tables) are added to the config's ``[[requirement]]`` list, from the file
+    ``requirements_from`` (which a refusal of one of them names). ``named``: ``{override: the
+    option that gave it}`` (``{"sim.horizon=5": "--horizon 5"}``), so that a refusal of its key
+    names the config and that option."""
     raw, origins = read_toml(path), {}
     for f in files:
         table = read_toml(f)
@@ -943,6 +944,8 @@ def load(path: str | Path, overrides: list[str] | tuple[str, ...] = (), files: l
         merge(raw, table)
     if requirements:
         raw["requirement"] = [*raw.get("requirement", []), *requirements]
+        if requirements_from is not None:
+            origins.update({f"requirement.{r.get('name')}": requirements_from for r in requirements if isinstance(r, dict)})
     for text in overrides:
         key, value = parse_override(text)
         origins.pop(".".join(key), None)  # after the files: the base config's line, or the option, names it

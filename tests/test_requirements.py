@@ -168,6 +168,24 @@ def test_bad_formulas_are_one_line_naming_the_requirement_and_column(formula, ne
     assert str(e.value).startswith("c.toml: " + needle) and "\n" not in str(e.value)
 
 
+def test_a_sweeps_bad_requirement_is_refused_naming_the_sweep_not_its_base(tmp_path):
+    """A sweep's own [[requirement]] was refused as "s.toml: configs/paper.toml: requirement.r...",
+    which sent the reader to the base config, where no such requirement is."""
+    from qjax.study import sampling
+
+    base = config.Path(__file__).resolve().parent.parent / "configs" / "paper.toml"
+    path = tmp_path / "s.toml"
+    path.write_text(f'base = "{base}"\nn = 2\nhorizon = 0.3\n[[requirement]]\nname = "r"\nformula = "G[0,2](pos_err < 1)"\n'
+                    '[axes."wind.force"]\ndist = "horizontal"\nmagnitude = { dist = "uniform", low = 0.0, high = 1.0 }\n')  # fmt: skip
+    with pytest.raises(ConfigError) as e:
+        sampling.load(path)
+    assert str(e.value) == f"{path}: requirement.r.formula: column 1: interval [0, 2] s reaches past the horizon (0.299 s)"
+    path.write_text(path.read_text().replace("G[0,2]", "G[0,0.2]").replace("[[requirement]]", '[set]\n"vehicle.mass" = -1.0\n[[requirement]]'))
+    with pytest.raises(ConfigError) as e:  # a key of the base config, set by the sweep, names both
+        sampling.load(path)
+    assert str(e.value).startswith(f"{path}: {base}") and "vehicle.mass" in str(e.value)
+
+
 def test_no_requirement_compiles_nothing_in():
     spec = config.validate({"sim": {"horizon": HORIZON}})
     assert spec.sim_config().requirements == ()

@@ -400,10 +400,10 @@ def load(path: str | Path, overrides: dict | None = None, files: list | tuple = 
         sets.append(f"sim.final_window={spec.final_window}")
     sets.append(f"sim.controllers={json.dumps(list(spec.controllers))}")
     try:
-        run = config.load(base, sets, files, spec.requirement, alone=False)
+        run = config.load(base, sets, files, spec.requirement, alone=False, requirements_from=str(path))
         config.check_inert(run, str(base), {canonical(a) for a in spec.axes})  # a drawn partner gives a setting its effect
     except ConfigError as e:  # the sweep's own keys (horizon, set, controllers) are checked here too
-        raise ConfigError(f"{path}: {e}") from None
+        raise ConfigError(str(e) if str(e).startswith(f"{path}: ") else f"{path}: {e}") from None  # its [[requirement]] names it alone
     config.check_laws(run, str(path))  # its controllers are the sweep's
     return Sweep(spec, run, str(path), text)
 
