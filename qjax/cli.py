@@ -320,6 +320,11 @@ def _bench(args) -> int:
     if len(instead) > 1 or (instead and args.grad):
         raise ConfigError(f"{' and '.join(instead + ['--grad'] * bool(args.grad))}: each of --profile, --fusion, --blocks, --segments, "
                           "--scenario and --controllers runs instead of the default measurement (which --grad extends): choose one")  # fmt: skip
+    shaping = [k for k, v in (("--quick", args.quick), ("--full", args.full), ("--sizes", args.sizes)) if v]  # the default measurement's
+    if args.quick and args.full:  # --quick ran, and --full was ignored
+        raise ConfigError("--quick and --full: choose one (or neither: the default sizes and horizon)")
+    if instead and shaping:
+        raise ConfigError(f"{shaping[0]}: has no effect with {instead[0]}, which runs its own sizes (it shapes the default measurement)")
     if args.profile:
         from qjax import controllers
 

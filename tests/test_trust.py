@@ -320,6 +320,10 @@ def test_stress_fits_clear_data_and_tells_a_failed_fit_from_data_that_cannot_loc
     (["bench", "--profile", "--fusion"], "--profile and --fusion: each of --profile"),
     (["bench", "--profile", "nope"], "controllers: unknown 'nope'; allowed: adaptive"),
     (["bench", "--scenario", "all-on", "--grad"], "--scenario and --grad: each of"),
+    # each ran without the option: --full under --quick, and the sizes of the default measurement under another
+    (["bench", "--quick", "--full"], "--quick and --full: choose one"),
+    (["bench", "--scenario", "all-off", "--sizes", "1024"], "--sizes: has no effect with --scenario, which runs its own sizes"),
+    (["bench", "--profile", "--quick"], "--quick: has no effect with --profile"),
     (["plan", "--half-width", "0.01", "--p", "0.3", "--from", "reports"], "--p: not with --from"),
     (["run", "configs/paper.toml", "--set", "vehicle.mass=1e300"], "vehicle.mass: must be at most 1e+06 kg"),
     (["run", "configs/paper.toml", "--set", "vehicle.inertia=[[1,0,0],[0,-1,0],[0,0,1]]"], "vehicle.inertia: must be positive definite"),
