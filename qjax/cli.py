@@ -18,6 +18,7 @@ def _run(args) -> int:
     from qjax import config
     from qjax.study import simulate, storage
 
+    _check_format(args, "--no-figures")
     overrides = list(args.set or [])
     named = {text: f"--set {text}" for text in overrides}  # a refused value names the option that gave it
     if args.horizon is not None:
@@ -41,7 +42,13 @@ def _note(msg: str) -> None:
 
 
 def _formats(args) -> tuple[str, ...]:
-    return () if args.format == "png" else (args.format,)
+    return () if args.format in (None, "png") else (args.format,)
+
+
+def _check_format(args, off: str) -> None:
+    """``--format`` beside ``off``, the option that writes no figure (it was ignored)."""
+    if args.format is not None and getattr(args, off.removeprefix("--").replace("-", "_")):
+        raise ConfigError(f"--format: has no effect with {off} (no figure is written)")
 
 
 def _check_devices(args) -> None:
@@ -98,6 +105,7 @@ def _supervise(argv: list[str], out: str, sweep_file: str) -> int:
 def _sweep(args) -> int:
     import os
 
+    _check_format(args, "--no-report")
     qjax.check_distributed(args.coordinator, args.num_processes, args.process_id)
     if args.coordinator is not None and os.environ.get("QJAX_SUPERVISED") != "1":
         return _supervise(sys.argv[1:] if args.argv is None else args.argv, args.out, args.sweep)
@@ -283,14 +291,22 @@ def _plan(args) -> int:
                 print(f'{row.controller}: no rate, no draw ran (every one rejected, on_invalid = "reject") -> plan with --p')
                 continue
             print(f"{row.controller}: rate {row.rate:.4g} ({crit}, n = {row.n}) -> {needed(row.rate)} draws for a 95 % half-width of {args.half_width:g}")
+            if args.sequential:  # it was ignored beside --from
+                _print_sequential(args.half_width, row.rate)
         return 0
     args.p = 0.5 if args.p is None else args.p
     print(f"{needed(args.p)} draws per controller for a 95 % interval of half-width {args.half_width:g} around p = {args.p:g}")
     if args.sequential:
-        n = stats.sequential_stop_n(args.half_width, args.p)
-        print(f"--until-half-width {args.half_width:g}: stops at a median of {n:.0f} draws at p = {args.p:g} "
-              "(2000 simulated runs, checked every 64 draws; the time-uniform band costs draws, and is valid under peeking)")  # fmt: skip
+        _print_sequential(args.half_width, args.p)
     return 0
+
+
+def _print_sequential(half_width: float, p: float) -> None:
+    from qjax.study import stats
+
+    n = stats.sequential_stop_n(half_width, p)
+    print(f"  --until-half-width {half_width:g}: stops at a median of {n:.0f} draws at p = {p:g} "
+          "(2000 simulated runs, checked every 64 draws; the time-uniform band costs draws, and is valid under peeking)")  # fmt: skip
 
 
 def _bench(args) -> int:
@@ -442,7 +458,7 @@ def _command(sub, name: str, summary: str, description: str, func):
 
 
 def _format_option(p) -> None:
-    p.add_argument("--format", choices=("png", "svg", "pdf"), default="png",
+    p.add_argument("--format", choices=("png", "svg", "pdf"),
                    help="figures: 200 dpi PNGs (default); svg or pdf adds vector copies beside them")  # fmt: skip
 
 

@@ -375,7 +375,12 @@ def test_the_command_lines_own_refusals_are_one_line_and_a_negative_number_is_a_
     # qjax worst searched the requirement and ignored --metric, without a word
     argv = ["worst", "sweeps/wind_com.toml", "--requirement", "r", "--metric", "ise", "--out", str(tmp_path / "w")]
     assert one_line_exit_2(capsys, argv) == "qjax: error: --requirement / --metric: give at most one (a [[requirement]] of the sweep to falsify, or a metric to maximise)"
-    assert main(["--version"]) == 0 and not (tmp_path / "s").exists() and not (tmp_path / "w").exists()
+    # --format beside the option that writes no figure was ignored
+    argv = ["run", "configs/paper.toml", "--no-figures", "--format", "svg", "--out", str(tmp_path / "f")]
+    assert one_line_exit_2(capsys, argv) == "qjax: error: --format: has no effect with --no-figures (no figure is written)"
+    argv = ["sweep", "sweeps/wind_com.toml", "--no-report", "--format", "pdf", "--out", str(tmp_path / "f")]
+    assert one_line_exit_2(capsys, argv) == "qjax: error: --format: has no effect with --no-report (no figure is written)"
+    assert main(["--version"]) == 0 and not any((tmp_path / d).exists() for d in "swf")
 
 
 def test_tunes_held_out_comparison_is_checked_before_the_tuning(tmp_path, capsys, monkeypatch):
@@ -500,3 +505,8 @@ def test_plan_from_a_sweep_folder_uses_its_rates(done, capsys):
     conv = report.convergence(pd.read_parquet(done[1] / "results.parquet"))
     for row in conv.itertuples():
         assert f"{row.controller}: rate {row.rate:.4g} (settled, n = {row.n}) -> {stats.n_for_half_width(0.05, row.rate)} draws" in out
+    # --sequential beside --from was ignored: each controller's rate now gets the rule's stop too
+    assert main(["plan", "--half-width", "0.05", "--from", str(done[1]), "--sequential"]) == 0
+    out = capsys.readouterr().out
+    for row in conv.itertuples():
+        assert f"--until-half-width 0.05: stops at a median of {stats.sequential_stop_n(0.05, row.rate):.0f} draws at p = {row.rate:g}" in out
