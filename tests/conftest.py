@@ -76,6 +76,14 @@ SLOW = {
     "test_a_failure_that_is_no_rare_event_says_why_sorm_and_is_did_not_run",  # a CLI run with its compiles (about 20 s)
     "test_a_sweep_whose_every_draw_is_rejected_gets_its_report",  # sweep, plan, stress and worst from the CLI (about 12 s)
     "test_multi_output_fusion_gives_a_checkpointed_gradient_its_forward_value",  # a process compiles a gradient
+    # 2026-12-23: the fast tier took 3 min 51 s with an empty compilation cache (as on a fresh
+    # machine; 2 min 6 s with a warm one): the longest, cold (each compiles programs of its own)
+    "test_multi_output_fusion_is_opt_in_asked_before_the_backend_starts_and_read_from_a_compile",
+    "test_a_variants_idle_gains_change_nothing_and_act_in_the_variant_that_uses_them", "test_held_values_are_computed_once_and_change_only_rounding",
+    "test_a_pick_up_conserves_the_momentum_of_vehicle_and_payload", "test_a_complete_sequential_folder_stays_as_it_is",
+    "test_the_console_prints_the_reports_criterion_by_name", "test_rotor_drag_makes_wind_push_a_hovering_vehicle",
+    "test_drawn_values_obey_the_config_constraints", "test_interrupt_and_resume_lose_and_duplicate_nothing",
+    "test_a_rotor_fault_is_a_weaker_rotor_from_its_time_on", "test_the_general_rotor_model_reproduces_the_plus_closed_forms",
 }  # fmt: skip
 
 
@@ -94,6 +102,10 @@ HEAVY = {
     # 2026-12-21, cold: the rest took 23.6 min beside these eleven's 22.6, before this round cut the
     # rtamt and worst-case tests (about 2.5 min) and the rest less; these two (65 + 51 s) even them
     "test_stochastic_sweeps_do_not_depend_on_chunks_and_replay_exactly", "test_gradients_flow_through_a_stochastic_rollout_with_the_key_fixed",
+    # 2026-12-23: about half (58 of 117 s, cold) of what came from the fast tier
+    "test_multi_output_fusion_is_opt_in_asked_before_the_backend_starts_and_read_from_a_compile",
+    "test_a_variants_idle_gains_change_nothing_and_act_in_the_variant_that_uses_them", "test_held_values_are_computed_once_and_change_only_rounding",
+    "test_a_pick_up_conserves_the_momentum_of_vehicle_and_payload",
 }  # fmt: skip
 assert all(name.split("[")[0] in SLOW for name in HEAVY)  # a heavy test (or one of its cases) is a second-tier test
 

@@ -58,6 +58,9 @@ def _random_state(rng, n):
     return q, rng.normal(0, 3, (n, 3)), rng.normal(0, 2, (n, 3)), rng.normal(0, 4, (n, 3))  # attitude, velocity (body), rates, wind (inertial)
 
 
+WRENCH = jax.jit(plant.wrench, static_argnums=4)  # compiled once, not run op by op 200 times
+
+
 @pytest.mark.parametrize("aero", [True, False])
 def test_wrench_equals_rotorpy_multirotor_on_200_random_cases(aero):
     """qjax's rotor force and moment (thrust, drag moments, H-force, induced inflow, translational
@@ -79,7 +82,7 @@ def test_wrench_equals_rotorpy_multirotor_on_200_random_cases(aero):
         state = PlantState(V3(0.0, 0.0, 0.0), Quat(*q[i]), V3.of(jnp.asarray(v[i])), V3.of(jnp.asarray(w[i])))
         rot = quat_to_rot(state.quat)
         dist = plant.Disturbance(V3(0.0, 0.0, 0.0), V3(0.0, 0.0, 0.0), air=V3.of(jnp.asarray(wind[i])), drag_linear=V3(0.0, 0.0, 0.0))
-        f, m = plant.wrench(state, tuple(jnp.asarray(s * s) for s in speeds), bd, dist, "physical", rot)
+        f, m = WRENCH(state, tuple(jnp.asarray(s * s) for s in speeds), bd, dist, "physical", rot)
         r = np.array([[float(c) for c in row] for row in (rot.r0, rot.r1, rot.r2)])
         airspeed = v[i] - r.T @ wind[i]
         f_o, m_o = oracle.compute_body_wrench(w[i], speeds, airspeed)

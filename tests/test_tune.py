@@ -90,7 +90,8 @@ def test_a_diverged_rollout_adds_nothing_to_the_gradient(fd_problem):
     res = jax.jit(jax.vmap(tune.rollout, in_axes=(0, None)), static_argnums=1)(tune.with_gains(bad, pb.theta0), pb.cfg)
     assert list(np.asarray(res.metrics.diverged)) == [True, False, False] and not np.isfinite(float(res.final_position_error[0]))
     value, grad = VALUE_AND_GRAD(pb.theta0, bad, pb.cfg, pb.spec.loss)
-    singles = [VALUE_AND_GRAD(pb.theta0, jax.tree.map(lambda x: x[i : i + 1], pb.train), pb.cfg, pb.spec.loss) for i in (1, 2)]
+    # each healthy row alone, as a batch of three copies of it: the same shapes, so the same compiled program
+    singles = [VALUE_AND_GRAD(pb.theta0, jax.tree.map(lambda x: x[np.array([i, i, i])], pb.train), pb.cfg, pb.spec.loss) for i in (1, 2)]
     assert float(value) == pytest.approx((pb.spec.loss.diverged_penalty + sum(float(v) for v, _ in singles)) / 3, rel=1e-12)
     for k in grad:
         np.testing.assert_allclose(grad[k], sum(g[k] for _, g in singles) / 3, rtol=1e-10, atol=1e-14)
