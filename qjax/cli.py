@@ -386,9 +386,8 @@ def _worst(args) -> int:
 
     if args.requirement and args.metric:  # the requirement was searched, and --metric ignored
         raise ConfigError("--requirement / --metric: give at most one (a [[requirement]] of the sweep to falsify, or a metric to maximise)")
-    metric = f"requirement:{args.requirement}" if args.requirement else args.metric
-    r = worst.run(args.sweep, args.out, *[metric] * bool(metric), budget=args.budget, controller=args.controller, starts=args.starts, log=_note,
-                  gradient_cost=args.gradient_cost)  # fmt: skip
+    metric = f"requirement:{args.requirement}" if args.requirement else args.metric or worst.DEFAULT_METRIC
+    r = worst.run(args.sweep, args.out, metric, args.budget, args.controller, starts=args.starts, log=_note, gradient_cost=args.gradient_cost)
     out = Path(args.out)
     if (out / "results.parquet").is_file() and (out / "manifest.json").is_file():  # a sweep folder: its report gets the section
         from qjax.study import report

@@ -49,6 +49,7 @@ from qjax.study import constraints, objectives, sampling
 MAX_BUDGET = 1_000_000  # rollouts: about 3 h of 10 s rollouts on two cores; more is a typo
 MC_CHUNK = 4096  # draws per Monte-Carlo call (memory bounded whatever the budget)
 BAD = tuple(STATUS_NAMES.index(s) for s in BAD_STATUSES)
+DEFAULT_METRIC = "final_position_error"  # what a search maximises when it is given neither a metric nor a requirement
 
 
 # ----------------------------------------------------------------------------- supports
@@ -232,7 +233,7 @@ def _ascend(vg, objective, u, batch, sup, scales, iterations: int, learning_rate
     return u, on_step(iterations, np.asarray(true, float), status, u)
 
 
-def search(sw: sampling.Sweep, metric: str = "final_position_error", budget: int = 1024, controller: str | None = None,
+def search(sw: sampling.Sweep, metric: str = DEFAULT_METRIC, budget: int = 1024, controller: str | None = None,
            starts: int = 4, sigmas: float = 3.0, learning_rate: float = 0.25, checkpoint_every: int = 25, log=print,
            gradient_cost: float | None = None) -> dict:  # fmt: skip
     """Projected gradient ascent of ``metric`` over the supports of ``sw`` (see the module doc);
@@ -468,7 +469,7 @@ def figure(result: dict, path: Path) -> str:
     return save(fig, path).name
 
 
-def run(sweep_path: str, out_dir: str, metric: str = "final_position_error", budget: int = 1024, controller: str | None = None,
+def run(sweep_path: str, out_dir: str, metric: str = DEFAULT_METRIC, budget: int = 1024, controller: str | None = None,
         starts: int = 4, log=print, gradient_cost: float | None = None) -> dict:  # fmt: skip
     from qjax.study import storage
 
