@@ -62,6 +62,21 @@ def test_an_axis_that_cannot_change_the_simulation_is_refused(tmp_path):
     _load(tmp_path, head + '[axes."wind.gust.peak"]\ndist = "grid"\nvalues = [0.0, 2.0]\n[axes."wind.gust.onset"]\ndist = "uniform"\nlow = 0.0\nhigh = 0.1\n')
 
 
+def test_a_sweep_files_key_that_another_of_its_keys_leaves_unused_is_refused(tmp_path, capsys):
+    """``trace_every`` with ``keep_traces = 0``, and ``memory_budget_mb`` beside ``chunk_size``,
+    were accepted and changed nothing. An override (tune's ``keep_traces = 0``, the command
+    line's ``--chunk-size``) is not the file's claim, and keeps working."""
+    head = "n = 2\nhorizon = 0.2\n"
+    _refuses(tmp_path, head, [
+        ("keep_traces = 0\ntrace_every = 10\n", r"s.toml: trace_every: has no effect: keep_traces is 0 \(no rollout keeps a trace\)"),
+        ("chunk_size = 1\nmemory_budget_mb = 64.0\n", r"s.toml: memory_budget_mb: has no effect: chunk_size is given"),
+    ])  # fmt: skip
+    sw = sampling.load(sweep_file(tmp_path, head + "trace_every = 10\nmemory_budget_mb = 64.0\n"), {"keep_traces": 0, "chunk_size": 1})
+    assert sw.spec.keep_traces == 0 and sw.spec.chunk_size == 1
+    assert one_line_exit_2(capsys, ["sweep", str(sweep_file(tmp_path, head + "keep_traces = 0\ntrace_every = 10\n")), "--out", str(tmp_path / "o")])
+    assert not (tmp_path / "o").exists()
+
+
 def test_a_sweep_axis_is_held_to_the_run_configs_rule_for_settings_left_off(tmp_path):
     """The sweep's axes and the run config's settings each had their own statement of "this
     scenario is off", in their own words, which could drift apart; both now read

@@ -375,12 +375,22 @@ def resolve(name: str | Path, referrer: str | Path) -> Path:
     return p if p.is_absolute() else Path(referrer).parent / p
 
 
+def _check_partners(own: dict, path) -> None:
+    """Refuse a key the file gives that another of its own keys leaves unused (an override,
+    such as tune's ``keep_traces = 0``, is not the file's claim)."""
+    if "trace_every" in own and own.get("keep_traces", SweepSpec.model_fields["keep_traces"].default) == 0:
+        raise ConfigError(f"{path}: trace_every: has no effect: keep_traces is 0 (no rollout keeps a trace): set keep_traces > 0")
+    if "memory_budget_mb" in own and "chunk_size" in own:
+        raise ConfigError(f"{path}: memory_budget_mb: has no effect: chunk_size is given, and it sizes the chunks")
+
+
 def load(path: str | Path, overrides: dict | None = None, files: list | tuple = ()) -> Sweep:
     """Read and validate a sweep file (``overrides``: top-level keys such as ``n``, ``seed``;
     ``files``: TOML files merged into the base run config, e.g. tuned gains)."""
     path = Path(path)
     text = config.read_text(path)
     raw = config.parse_toml(text, path)
+    own = dict(raw)  # the file's own keys, before the overrides
     given = {k: v for k, v in (overrides or {}).items() if v is not None}
     raw.update(given)
     try:
@@ -388,6 +398,7 @@ def load(path: str | Path, overrides: dict | None = None, files: list | tuple = 
     except ValidationError as e:  # an override (the command line's --n, --seed, ...) is named as one
         label = f"{path} (overridden: {', '.join(f'{k} = {v!r}' for k, v in given.items())})" if given else str(path)
         raise ConfigError(format_validation_error(e, label)) from None
+    _check_partners(own, path)
     base = resolve(spec.base, path)
     if not base.is_file():
         raise ConfigError(f"{path}: base: {base}: file not found (a relative base is taken from the sweep file's folder)")
