@@ -585,7 +585,7 @@ def _parser_reliability(sub) -> None:
     r.add_argument("--starts", type=int, help="FORM starts (default 4)")
     r.add_argument("--level-size", type=int, help="subset simulation's samples per level in its first run (default 1000)")
     r.add_argument("--kernel", help="subset simulation's MCMC: mma (modified Metropolis) or acs (adaptive conditional) (default mma)")
-    r.add_argument("--noise-sample", type=int, default=0, help="the sample whose noise key every rollout uses (default 0)")
+    r.add_argument("--noise-sample", type=int, help="the sample whose noise key every rollout uses (default 0)")
 
 
 def _parser_controllers(sub) -> None:

@@ -178,7 +178,9 @@ def test_form_on_a_flat_limit_state_stays_finite_and_gives_up():
     (["--metric", "final_position_error", "--threshold", "nan"], "--threshold: --metric final_position_error needs a finite threshold"),
     (["--requirement", "nope"], "--requirement: 'nope' is not a [[requirement]] of the sweep"),
     (["--requirement", "x_within", "--metric", "ise"], "--requirement / --metric: give exactly one"),
-    (["--requirement", "x_within", "--noise-sample", "5000"], "--noise-sample: must be a sample of the sweep in [0, 1023]"),
+    # the sweep draws no noise, so every sample's key gave the same rollouts (range: the next test)
+    (["--requirement", "x_within", "--noise-sample", "5000"], "--noise-sample: has no effect: the sweep draws no noise"),
+    (["--requirement", "x_within", "--noise-sample", "0"], "--noise-sample: has no effect: the sweep draws no noise"),
     (["--requirement", "x_within", "--seed", "-1"], "--seed: must be a whole number in [0, 4294967295], got -1"),  # was numpy's traceback, and an empty --out
     (["--requirement", "x_within", "--level-size", "1"], "--level-size: must be a whole number in [100, 1000000], got 1"),
     (["--requirement", "x_within", "--starts", "65"], "--starts: must be a whole number in [1, 64], got 65"),
@@ -201,6 +203,14 @@ def test_bad_reliability_input_is_one_line_and_leaves_nothing(tmp_path, capsys, 
     err = capsys.readouterr().err.strip()
     assert needle in err and len(err.splitlines()) == 1 and "Traceback" not in err
     assert not out.exists()
+
+
+def test_a_noisy_sweeps_noise_sample_is_checked_against_its_draws(tmp_path, capsys):
+    out = tmp_path / "out"
+    argv = ["reliability", "sweeps/turbulence.toml", "--metric", "ise", "--threshold", "1", "--noise-sample", "100000000", "--out", str(out)]
+    assert cli.main(argv) == 2
+    err = capsys.readouterr().err.strip()
+    assert "--noise-sample: must be a sample of the sweep in [0, " in err and len(err.splitlines()) == 1 and not out.exists()
 
 
 def test_the_estimator_options_defaults_are_stated_once_and_the_help_names_them():

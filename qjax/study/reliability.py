@@ -99,6 +99,11 @@ def check_used(methods, given: dict, metric: str, threshold) -> None:
         raise ConfigError("--threshold: has no effect with --requirement (failure: its robustness <= 0); it goes with --metric")
 
 
+def draws_noise(cfg) -> bool:
+    """Does a rollout of ``cfg`` read its noise key (turbulence or sensor noise)?"""
+    return bool(cfg.turbulence or cfg.sensors)
+
+
 def problem(sw: sampling.Sweep, metric: str, threshold: float | None, controller: str | None = None, noise_sample: int = 0,
             checkpoint_every: int = 25) -> Problem:  # fmt: skip
     objectives.check_metric(metric, [r.name for r in sw.run.requirement])
@@ -259,7 +264,8 @@ def estimate(pb: Problem, methods=METHODS, target_cov: float = DEFAULTS["target_
     ls = limit_state(pb)
     ls.record = 20_000
     out = {"failure": pb.describe(), "controller": pb.controller, "coordinates": pb.transform.names, "noise_sample": pb.noise_sample,
-           "conditioned_on": f"the noise key of sample {pb.noise_sample} (turbulence, sensor noise: one realisation for every rollout)",
+           "conditioned_on": f"the noise key of sample {pb.noise_sample} (turbulence, sensor noise: one realisation for every rollout)"
+                             if draws_noise(pb.cfg) else "no noise (the sweep draws neither turbulence nor sensor noise)",
            "target_cov": target_cov, "budget_per_method": budget, "seed": seed, "estimates": {}}  # fmt: skip
     if any(m in methods for m in ("form", "sorm", "is")):
         log(f"reliability: FORM from {starts} starts ({pb.transform.dim} standard-normal coordinates; compiling the gradient)")
@@ -343,7 +349,7 @@ def figure(result: dict, seen: tuple, path: Path) -> str | None:
 
 def run(sweep_path: str, out_dir: str, metric: str, threshold: float | None = None, methods=METHODS, target_cov: float | None = None,
         budget: int | None = None, controller: str | None = None, seed: int | None = None, starts: int | None = None,
-        level_size: int | None = None, kernel: str | None = None, noise_sample: int = 0, log=print) -> dict:  # fmt: skip
+        level_size: int | None = None, kernel: str | None = None, noise_sample: int | None = None, log=print) -> dict:  # fmt: skip
     """Validate, estimate, write ``reliability.json`` and ``reliability.png`` in ``out_dir``. An
     estimator option left None takes its default (:data:`DEFAULTS`); one given that none of
     ``methods`` uses is refused."""
@@ -361,6 +367,9 @@ def run(sweep_path: str, out_dir: str, metric: str, threshold: float | None = No
         if not isinstance(value, int) or not low <= value <= high:
             raise ConfigError(f"{key}: must be a whole number in [{low}, {high}], got {value}")
     sw = sampling.load(sweep_path)
+    if noise_sample is not None and not draws_noise(sw.sim_config()):  # every sample's key gave the same rollouts
+        raise ConfigError("--noise-sample: has no effect: the sweep draws no noise (neither turbulence nor sensor noise)")
+    noise_sample = 0 if noise_sample is None else noise_sample
     with storage.nothing_left_on_refusal(out_dir):
         out = storage.check_writable(out_dir)
         pb = problem(sw, metric, threshold, controller, noise_sample)
