@@ -100,8 +100,8 @@ def check_used(methods, given: dict, metric: str, threshold) -> None:
 
 
 def draws_noise(cfg) -> bool:
-    """Does a rollout of ``cfg`` read its noise key (turbulence or sensor noise)?"""
-    return bool(cfg.turbulence or cfg.sensors)
+    """Does a rollout of ``cfg`` read its noise key (turbulence, or a sensor's noise or bias walk)?"""
+    return bool(cfg.turbulence or (cfg.sensors and any(cfg.sensor_draws)))
 
 
 def problem(sw: sampling.Sweep, metric: str, threshold: float | None, controller: str | None = None, noise_sample: int = 0,
