@@ -658,19 +658,21 @@ def bench_grad(n: int = 256, horizon: float = 20.0, checkpoint_every: int = 25, 
     return out
 
 
-def profile_grad(n: int = 4096, horizon: float = 0.25, controller: str = "adaptive", log=print, anchor: str = "step") -> dict:
+def profile_grad(n: int = 4096, horizon: float = 0.25, controller: str = "adaptive", log=print, anchor: str = "step",
+                 programs: tuple[str, ...] = ("forward", "value_and_grad")) -> dict:  # fmt: skip
     """Where tune's forward pass and its value_and_grad (of ``controller``'s tunable gains) spend
     their time, by line of the step and direction (:mod:`qjax.profiling`), for N rollouts of the
     main sweep in float32, one profiled call each beside one unprofiled (the tracer's own cost
     per kernel is the difference). ``anchor``: the function whose lines the kernels are charged
     to, ``rollout.step`` by default; a nested one by its qualified name, such as the RK4 stage
-    ``"rk4.<locals>.stage"``."""
+    ``"rk4.<locals>.stage"``. ``programs``: which of the two to profile."""
     from qjax import profiling
 
     spec = TuneSpec(sweep=config.MAIN_SWEEP, horizon=horizon, n_train=n, n_val=1, controller=controller)
     pb = problem(spec, dtype="float32")
     args, out = (pb.theta0, pb.train), {"n": n, "horizon_s": horizon, "controller": controller}
-    for name, fn in (("forward", batch_loss), ("value_and_grad", jax.value_and_grad(batch_loss))):
+    both = (("forward", batch_loss), ("value_and_grad", jax.value_and_grad(batch_loss)))
+    for name, fn in (pair for pair in both if pair[0] in programs):
         lowered = xla.jit(fn, static_argnums=(2, 3)).lower(*args, pb.cfg, spec.loss)
         out[name] = res = profiling.profile(lowered, args, calls=1, anchor=anchor)
         log(f"{controller}, {name}, N={n} over {horizon:g} s: {res['run_s']:.3f} s a call; the profiled call's kernels, "

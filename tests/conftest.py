@@ -102,8 +102,7 @@ HEAVY = {
     # 2026-12-21, cold: the rest took 23.6 min beside these eleven's 22.6, before this round cut the
     # rtamt and worst-case tests (about 2.5 min) and the rest less; these two (65 + 51 s) even them
     "test_stochastic_sweeps_do_not_depend_on_chunks_and_replay_exactly", "test_gradients_flow_through_a_stochastic_rollout_with_the_key_fixed",
-    # 2026-12-23: about half (58 of 117 s, cold) of what came from the fast tier
-    "test_multi_output_fusion_is_opt_in_asked_before_the_backend_starts_and_read_from_a_compile",
+    # 2026-12-23: about a third (43 of 117 s, cold) of what came from the fast tier
     "test_a_variants_idle_gains_change_nothing_and_act_in_the_variant_that_uses_them", "test_held_values_are_computed_once_and_change_only_rounding",
     "test_a_pick_up_conserves_the_momentum_of_vehicle_and_payload",
 }  # fmt: skip

@@ -357,6 +357,8 @@ def test_the_gradients_profile_finds_the_plant_and_the_reverse_passes_work():
     elsewhere = sum(sum(v.values()) for k, v in grad.items() if k.startswith("elsewhere"))
     assert elsewhere < 0.3, {k: v for k, v in grad.items() if k.startswith("elsewhere")}
     # anchored in the RK4 stage: its derivative's line (with the stage's input) is its largest part
-    stage = tune.profile_grad(n=256, horizon=0.05, log=lambda *_: None, anchor="rk4.<locals>.stage")["forward"]["parts"]
+    stage = tune.profile_grad(n=256, horizon=0.05, log=lambda *_: None, anchor="rk4.<locals>.stage", programs=("forward",))
+    assert "value_and_grad" not in stage
+    stage = stage["forward"]["parts"]
     lines = {k: v["forward"] for k, v in stage.items() if k.startswith("plant.py:")}
     assert lines and "k = f(_axpy(offset, k_prev, s0)" in max(lines, key=lines.get), lines
