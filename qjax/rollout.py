@@ -255,6 +255,12 @@ def initial_carry(p: Params, cfg: SimConfig | None = None, md: Model | None = No
     return Carry(ps, controllers.family(cfg.controller).initial_state(p.controller), metrics, jnp.array(0, jnp.int32), V3(z, z, z), extra)
 
 
+def draws_noise(cfg: SimConfig) -> bool:
+    """Does a rollout of ``cfg`` read its noise key: turbulence, or a sensor's noise or bias walk
+    (a sensor with a bias alone draws nothing)? The streams :func:`_draw_ahead` draws."""
+    return bool(cfg.turbulence or (cfg.sensors and any(cfg.sensor_draws)))
+
+
 def _sensor_need(cfg: SimConfig) -> tuple:
     """Which of the 24 sensor normals (noise, then walk; 3 axes per group) the step uses."""
     return tuple(on for on in cfg.sensor_draws for _ in range(3))

@@ -43,6 +43,14 @@ class Section(BaseModel):
     model_config = ConfigDict(extra="forbid", frozen=True)
 
 
+def refuse_unused(model: BaseModel, rules: dict) -> None:
+    """In a model validator: refuse a field set other than its default that its partner leaves
+    without effect. ``rules``: field -> (whether it is without effect, why, naming the partner)."""
+    for key, (inert, why) in rules.items():
+        if inert and getattr(model, key) != type(model).model_fields[key].default:
+            raise ValueError(f"{key}: has no effect: {why}")
+
+
 def gain(default: Any, unit: str, *, tunable: bool = True, doc: str = "") -> Any:
     """A gain's declaration in a :class:`GainTable`: its default, unit and whether ``qjax tune``
     may change it (its bounds come from the field's type, e.g. ``Positive | PosVec3``)."""

@@ -46,6 +46,7 @@ from qjax.config import NonNegative, Positive, Word32, format_validation_error
 from qjax.controllers import family_of
 from qjax.errors import ConfigError
 from qjax.rollout import SimConfig, rollout
+from qjax.schema import refuse_unused
 from qjax.sim.params import Params
 from qjax.study import batch as batching
 from qjax.study import constraints, sampling, storage, sweep
@@ -80,12 +81,9 @@ class LossSpec(BaseModel):
 
     @model_validator(mode="after")
     def _partners(self):  # a setting its partner leaves without effect (accepted, it would not be what was tuned)
-        off = {"alpha": (self.aggregate == "mean", 'aggregate is "mean": set aggregate = "cvar"'),
-               "requirement_margin": (self.requirement is None, "no requirement is named: set loss.requirement"),
-               "requirement_weight": (self.requirement is None, "no requirement is named: set loss.requirement")}  # fmt: skip
-        for key, (inert, why) in off.items():
-            if inert and getattr(self, key) != type(self).model_fields[key].default:
-                raise ValueError(f"{key}: has no effect: {why}")
+        refuse_unused(self, {"alpha": (self.aggregate == "mean", 'aggregate is "mean": set aggregate = "cvar"'),
+                             "requirement_margin": (self.requirement is None, "no requirement is named: set loss.requirement"),
+                             "requirement_weight": (self.requirement is None, "no requirement is named: set loss.requirement")})  # fmt: skip
         return self
 
 
@@ -132,9 +130,7 @@ class TuneSpec(BaseModel):
             raise ValueError(f"tilt_margin_deg: must be below tilt_bound_deg ({self.tilt_bound_deg:g}), got {self.tilt_margin_deg:g}")
         if self.eval_every > self.steps:  # no validation ran, so no step's gains could be kept
             raise ValueError(f"eval_every: must be at most steps ({self.steps}), got {self.eval_every}")
-        for key in ("holdout_seed", "holdout_horizon"):
-            if self.holdout_n == 0 and getattr(self, key) != type(self).model_fields[key].default:
-                raise ValueError(f"{key}: has no effect: holdout_n is 0 (no held-out comparison): set holdout_n")
+        refuse_unused(self, dict.fromkeys(("holdout_seed", "holdout_horizon"), (self.holdout_n == 0, "holdout_n is 0 (no held-out comparison): set holdout_n")))
         return self
 
 

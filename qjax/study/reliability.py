@@ -31,7 +31,7 @@ import numpy as np
 from qjax import config, xla
 from qjax.controllers import family_of
 from qjax.errors import ConfigError
-from qjax.rollout import BAD_STATUSES, STATUS_NAMES, rollout, summarize
+from qjax.rollout import BAD_STATUSES, STATUS_NAMES, draws_noise, rollout, summarize
 from qjax.study import batch as batching
 from qjax.study import objectives, rare, sampling, standard, worst
 
@@ -97,11 +97,6 @@ def check_used(methods, given: dict, metric: str, threshold) -> None:
                               if len(users) > 1 else f"{flag}: has no effect: it is used by {users[0]} alone, and --method is {','.join(methods)}")
     if metric.startswith(objectives.REQUIREMENT) and threshold is not None:
         raise ConfigError("--threshold: has no effect with --requirement (failure: its robustness <= 0); it goes with --metric")
-
-
-def draws_noise(cfg) -> bool:
-    """Does a rollout of ``cfg`` read its noise key (turbulence, or a sensor's noise or bias walk)?"""
-    return bool(cfg.turbulence or (cfg.sensors and any(cfg.sensor_draws)))
 
 
 def problem(sw: sampling.Sweep, metric: str, threshold: float | None, controller: str | None = None, noise_sample: int = 0,
