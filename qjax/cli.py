@@ -20,10 +20,10 @@ def _run(args) -> int:
 
     _check_format(args, "--no-figures")
     overrides = list(args.set or [])
-    named = {text: f"--set {text}" for text in overrides}  # a refused value names the option that gave it
+    named = {text: f"{args.config} --set {text}" for text in overrides}  # a refused value names the option that gave it
     if args.horizon is not None:
         overrides.append(f"sim.horizon={args.horizon}")
-        named[overrides[-1]] = f"--horizon {args.horizon:g}"
+        named[overrides[-1]] = f"{args.config} --horizon {args.horizon:g}"
     spec = config.load(args.config, overrides, args.override or [], named=named)
     if spec.sim.trace_every < 1:
         raise ConfigError(f"{args.config}: sim.trace_every: qjax run records traces, so it must be >= 1 (got {spec.sim.trace_every})")

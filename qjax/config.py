@@ -931,12 +931,19 @@ def merge(raw: dict, other: dict) -> dict:
 
 def load(path: str | Path, overrides: list[str] | tuple[str, ...] = (), files: list | tuple = (), requirements: list | tuple = (),
          alone: bool = True, named: dict | None = None, requirements_from: str | None = None) -> RunSpec:
-    """Read, override and validate a run config: override ``files`` (TOML, e.g. the
-    ``tuned_gains.toml`` of ``qjax tune``) are merged first, then ``KEY=VALUE`` overrides;
+    """Read, override and validate a run config (see :func:`read`)."""
+    raw, origins = read(path, overrides, files, requirements, named, requirements_from)
+    return validate(raw, str(path), origins, alone)
+
+
+def read(path: str | Path, overrides=(), files=(), requirements=(), named: dict | None = None,
+         requirements_from: str | None = None) -> tuple[dict, dict]:
+    """A run config's table with its overrides, and where each overridden key came from
+    (``origins`` for :func:`validate` and :func:`check_inert`): override ``files`` (TOML, e.g.
+    the ``tuned_gains.toml`` of ``qjax tune``) are merged first, then ``KEY=VALUE`` overrides;
     ``requirements`` (tables) are added to the config's ``[[requirement]]`` list, from the file
-    ``requirements_from`` (which a refusal of one of them names). ``named``: ``{override: the
-    option that gave it}`` (``{"sim.horizon=5": "--horizon 5"}``), so that a refusal of its key
-    names the config and that option."""
+    ``requirements_from``. ``named``: ``{override: what gave it}`` (``{"sim.horizon=5":
+    "paper.toml --horizon 5"}``), so that a refusal of its key names that, not the config."""
     raw, origins = read_toml(path), {}
     for f in files:
         table = read_toml(f)
@@ -948,11 +955,11 @@ def load(path: str | Path, overrides: list[str] | tuple[str, ...] = (), files: l
             origins.update({f"requirement.{r.get('name')}": requirements_from for r in requirements if isinstance(r, dict)})
     for text in overrides:
         key, value = parse_override(text)
-        origins.pop(".".join(key), None)  # after the files: the base config's line, or the option, names it
+        origins.pop(".".join(key), None)  # after the files: the base config's line, or what gave it, names it
         if named and text in named:
-            origins[".".join(key)] = f"{path} {named[text]}"
+            origins[".".join(key)] = named[text]
         set_path(raw, key, value)
-    return validate(raw, str(path), origins, alone)
+    return raw, origins
 
 
 # ----------------------------------------------------------------------------- to pytrees

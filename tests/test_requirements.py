@@ -181,9 +181,9 @@ def test_a_sweeps_bad_requirement_is_refused_naming_the_sweep_not_its_base(tmp_p
         sampling.load(path)
     assert str(e.value) == f"{path}: requirement.r.formula: column 1: interval [0, 2] s reaches past the horizon (0.299 s)"
     path.write_text(path.read_text().replace("G[0,2]", "G[0,0.2]").replace("[[requirement]]", '[set]\n"vehicle.mass" = -1.0\n[[requirement]]'))
-    with pytest.raises(ConfigError) as e:  # a key of the base config, set by the sweep, names both
+    with pytest.raises(ConfigError) as e:  # a key of the base config, set by the sweep, names the sweep's [set]
         sampling.load(path)
-    assert str(e.value).startswith(f"{path}: {base}") and "vehicle.mass" in str(e.value)
+    assert str(e.value) == f"{path}: set: vehicle.mass: Input should be greater than 0 (got -1.0)"
 
 
 def test_no_requirement_compiles_nothing_in():

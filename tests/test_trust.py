@@ -833,3 +833,24 @@ def test_a_gain_that_the_listed_variants_leave_idle_is_refused_as_an_axis(tmp_pa
         ('controllers = ["non_adaptive"]\n[axes."gains.k_rc"]\ndist = "uniform"\nlow = 1.0\nhigh = 10.0\n', r"axes.controller.gains.k_rc: .*the switches of non_adaptive"),
     ])  # fmt: skip
     _load(tmp_path, head + 'controllers = ["geometric", "geometric_integral"]\n' + axis)  # the integral variant uses it
+
+
+@pytest.mark.parametrize(
+    "body, argv, origin, words",
+    [
+        ("horizon = 0.0005\n", [], "horizon", "sim.horizon: must be a positive multiple of sim.dt=0.001, got 0.0005"),
+        ("horizon = 0.2\nfinal_window = 3.0\n", [], "final_window", "sim.final_window: must be at most the horizon (0.2 s), got 3"),
+        ('horizon = 0.2\n[set]\n"sim.dt" = 0.003\n', [], "horizon", "sim.horizon: must be a positive multiple of sim.dt=0.003, got 0.2"),
+        ('horizon = 0.2\n[set]\n"gust.peak" = 1.0\n', [], "set", "gust: Extra inputs are not permitted"),
+        ('horizon = 0.2\n[set]\n"wind.gust.onset" = 0.1\n', [], "set", "wind.gust.onset: has no effect: wind.gust.peak is 0 (no gust)"),
+        ("horizon = 0.2\n", ["--horizon", "0.0005"], "(overridden: horizon = 0.0005)", "sim.horizon: must be a positive multiple"),
+    ],
+)
+def test_a_refusal_of_a_key_the_sweep_gives_its_base_config_names_the_sweep(tmp_path, capsys, body, argv, origin, words):
+    """A sweep's horizon, final_window and [set] entries were refused naming its base config
+    (s.toml: configs/paper.toml: sim.horizon: ...), which sets none of them."""
+    path = sweep_file(tmp_path, 'n = 2\ncontrollers = ["adaptive"]\n' + body)
+    err = one_line_exit_2(capsys, ["sweep", str(path), *argv, "--out", str(tmp_path / "o")])
+    sep = " " if origin.startswith("(") else ": "
+    assert err.startswith(f"qjax: error: {path}{sep}{origin}: {words}") and BASE not in err, err
+    assert not (tmp_path / "o").exists()

@@ -384,6 +384,23 @@ def _check_partners(own: dict, path) -> None:
         raise ConfigError(f"{path}: memory_budget_mb: has no effect: chunk_size is given, and it sizes the chunks")
 
 
+def _base_overrides(spec: SweepSpec, path, given: dict) -> tuple[list[str], dict]:
+    """The sweep's keys that set its base config's (``[set]``, ``horizon``, ...) as overrides,
+    each with what gave it: the sweep file's key, or the override of it (``given``)."""
+    def label(key):
+        return f"{path} (overridden: {key} = {given[key]!r})" if key in given else f"{path}: {key}"
+
+    pairs = [("set", k, v) for k, v in spec.set.items()]
+    pairs += [(k, f"sim.{k}", getattr(spec, k)) for k in ("horizon", "settle_tol", "final_window")]
+    pairs.append(("controllers", "sim.controllers", list(spec.controllers)))
+    sets, named = [], {}
+    for key, target, value in pairs:
+        if value is not None:
+            sets.append(f"{target}={json.dumps(value)}")
+            named[sets[-1]] = label(key)
+    return sets, named
+
+
 def load(path: str | Path, overrides: dict | None = None, files: list | tuple = ()) -> Sweep:
     """Read and validate a sweep file (``overrides``: top-level keys such as ``n``, ``seed``;
     ``files``: TOML files merged into the base run config, e.g. tuned gains)."""
@@ -402,19 +419,13 @@ def load(path: str | Path, overrides: dict | None = None, files: list | tuple = 
     base = resolve(spec.base, path)
     if not base.is_file():
         raise ConfigError(f"{path}: base: {base}: file not found (a relative base is taken from the sweep file's folder)")
-    sets = [f"{k}={json.dumps(v)}" for k, v in spec.set.items()]
-    if spec.horizon is not None:
-        sets.append(f"sim.horizon={spec.horizon}")
-    if spec.settle_tol is not None:
-        sets.append(f"sim.settle_tol={spec.settle_tol}")
-    if spec.final_window is not None:
-        sets.append(f"sim.final_window={spec.final_window}")
-    sets.append(f"sim.controllers={json.dumps(list(spec.controllers))}")
+    sets, named = _base_overrides(spec, path, given)
     try:
-        run = config.load(base, sets, files, spec.requirement, alone=False, requirements_from=str(path))
-        config.check_inert(run, str(base), {canonical(a) for a in spec.axes})  # a drawn partner gives a setting its effect
-    except ConfigError as e:  # the sweep's own keys (horizon, set, controllers) are checked here too
-        raise ConfigError(str(e) if str(e).startswith(f"{path}: ") else f"{path}: {e}") from None  # its [[requirement]] names it alone
+        raw, origins = config.read(base, sets, files, spec.requirement, named, requirements_from=str(path))
+        run = config.validate(raw, str(base), origins, alone=False)
+        config.check_inert(run, str(base), {canonical(a) for a in spec.axes}, origins)  # a drawn partner gives a setting its effect
+    except ConfigError as e:  # a key the sweep gave (horizon, set, ...) or its [[requirement]] names the sweep alone
+        raise ConfigError(str(e) if str(e).startswith((f"{path}: ", f"{path} (")) else f"{path}: {e}") from None
     config.check_laws(run, str(path))  # its controllers are the sweep's
     return Sweep(spec, run, str(path), text)
 
