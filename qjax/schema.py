@@ -6,6 +6,7 @@ validates its gains with the same rules and the same one-line errors as the buil
 
 from __future__ import annotations
 
+import difflib
 import math
 import types
 import typing
@@ -38,9 +39,23 @@ Word32 = Annotated[int, Field(strict=True, ge=0, lt=2**32)]
 
 
 class Section(BaseModel):
-    """A config table: unknown keys are refused, values are frozen."""
+    """A config table: values are frozen, and an unknown key is refused naming the allowed ones
+    (pydantic's own refusal, "Extra inputs are not permitted", names none, and comes after a
+    "Field required" of the key that was misspelt)."""
 
     model_config = ConfigDict(extra="forbid", frozen=True)
+    UNKNOWN: typing.ClassVar[str] = "unknown key"
+
+    @model_validator(mode="before")
+    @classmethod
+    def _own_keys(cls, data):
+        if isinstance(data, dict):
+            unknown = [k for k in data if k not in cls.model_fields]
+            if unknown:
+                close = difflib.get_close_matches(str(unknown[0]), cls.model_fields, 1)
+                hint = f" (did you mean {close[0]}?)" if close else ""
+                raise ValueError(f"{unknown[0]}: {cls.UNKNOWN}{hint}; allowed: {', '.join(cls.model_fields)}")
+        return data
 
 
 def refuse_unused(model: BaseModel, rules: dict) -> None:
@@ -65,14 +80,7 @@ class GainTable(Section):
     a per-axis gain (a scalar or three values) broadcast to three. A table whose config values
     are not numbers (a choice) overrides it."""
 
-    @model_validator(mode="before")
-    @classmethod
-    def _own_keys(cls, data):
-        if isinstance(data, dict):
-            unknown = [k for k in data if k not in cls.model_fields]
-            if unknown:
-                raise ValueError(f"{unknown[0]}: not a gain of this controller; allowed: {', '.join(cls.model_fields)}")
-        return data
+    UNKNOWN: typing.ClassVar[str] = "not a gain of this controller"
 
     def leaves(self) -> dict:
         return {name: getattr(self, name) for name in type(self).model_fields}

@@ -38,7 +38,7 @@ from typing import Annotated, Literal, NamedTuple
 import jax
 import jax.numpy as jnp
 import numpy as np
-from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
+from pydantic import Field, ValidationError, model_validator
 
 from qjax import config, controllers, xla
 from qjax import rollout as rolling
@@ -46,7 +46,7 @@ from qjax.config import NonNegative, Positive, Word32, format_validation_error
 from qjax.controllers import family_of
 from qjax.errors import ConfigError
 from qjax.rollout import SimConfig, rollout
-from qjax.schema import refuse_unused
+from qjax.schema import Section, refuse_unused
 from qjax.sim.params import Params
 from qjax.study import batch as batching
 from qjax.study import constraints, sampling, storage, sweep
@@ -63,8 +63,7 @@ Count = Annotated[int, Field(strict=True, gt=0)]
 Rows = Annotated[int, Field(strict=True, gt=0, le=65536)]  # a batch run (and differentiated) at once: its size bounds the memory
 
 
-class LossSpec(BaseModel):
-    model_config = ConfigDict(extra="forbid", frozen=True)
+class LossSpec(Section):
     position: NonNegative = 1.0
     yaw: NonNegative = 0.1
     effort: NonNegative = 0.0
@@ -90,16 +89,14 @@ class LossSpec(BaseModel):
 RESTART_RISE = 1.5  # a validation loss this many times the best sends the optimiser back to the best gains
 
 
-class GradSpec(BaseModel):
-    model_config = ConfigDict(extra="forbid", frozen=True)
+class GradSpec(Section):
     # the rotor clip's derivative: "straight_through" (identity: a saturated step still passes a
     # gradient, the descent direction of an unclipped law) or "exact" (the true derivative of the
     # simulated loss, 0 while a rotor is clipped); the controller's tilt clips stay straight-through
     clip: Literal["straight_through", "exact"] = "straight_through"
 
 
-class TuneSpec(BaseModel):
-    model_config = ConfigDict(extra="forbid", frozen=True)
+class TuneSpec(Section):
     sweep: str = "../sweeps/wind_com.toml"  # perturbations (base config and axes), relative to this file
     controller: config.ControllerName = "adaptive"
     gains: Annotated[tuple[str, ...], Field(min_length=1)] | None = None  # default: the controller's tunable gains (tunable())

@@ -10,7 +10,8 @@ from qjax.config import ConfigError
 @pytest.mark.parametrize(
     "override, needle",
     [
-        ("vehicle.masss=1.5", "vehicle.masss: Extra inputs are not permitted"),
+        # an unknown key names the allowed ones (pydantic named none) and the closest
+        ("vehicle.masss=1.5", "vehicle.masss: unknown key (did you mean mass?); allowed: preset, mass, inertia,"),
         ("vehicle.mass=-1.5", "vehicle.mass: Input should be greater than 0 (got -1.5)"),
         ("vehicle.mass=nan", "vehicle.mass: Input should be a finite number"),
         ("vehicle.mass='heavy'", "vehicle.mass: Input should be a valid number"),
@@ -20,7 +21,7 @@ from qjax.config import ConfigError
         ("sim.plant='toy'", "sim.plant: Input should be 'physical' or 'paper'"),
         ("sim.horizon=0.0105", "sim.horizon: must be a positive multiple of sim.dt"),
         ("sim.controllers=['adaptive', 'lqr']", "sim.controllers"),
-        ("simulation.dt=0.01", "simulation: Extra inputs are not permitted"),
+        ("simulation.dt=0.01", "simulation: unknown key; allowed: vehicle, wind,"),
         ("sim.substeps=1.5", "sim.substeps"),
         # a gain of one number or three: the error of the form given, without pydantic's member
         # names (it was 'gains.k_p_att.constrained-float: Input should be a valid number')

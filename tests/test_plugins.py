@@ -4,6 +4,7 @@ out-of-tree L1 example treated exactly like a built-in law (draws, report rows, 
 import dataclasses
 import json
 import os
+import re
 import shutil
 import subprocess
 import sys
@@ -45,9 +46,9 @@ def _sweep(tmp_path, names, body="", n=6, horizon=3.0):
 def test_the_gains_table_is_validated_from_the_laws_own_schema(l1, tmp_path, monkeypatch):
     spec = config.validate({"sim": {"controllers": [REF]}, "l1": {"a_v": 2.5}})
     assert spec.l1.a_v == 2.5 and float(config.to_params(spec, REF).controller.plugins.l1.a_v) == 2.5
-    for table, why in (({"a_v": -1.0}, "l1.a_v: Input should be greater than 0"), ({"a_x": 1.0}, "l1.a_x: not a gain of this controller; allowed: a_v"),
+    for table, why in (({"a_v": -1.0}, "l1.a_v: Input should be greater than 0"), ({"a_x": 1.0}, "l1.a_x: not a gain of this controller (did you mean a_w?); allowed: a_v"),
                        ({"a_v": float("nan")}, "l1.a_v: Input should be a finite number")):  # fmt: skip
-        with pytest.raises(ConfigError, match="^c.toml: " + why.replace("(", r"\(")):
+        with pytest.raises(ConfigError, match="^c.toml: " + re.escape(why)):
             config.validate({"sim": {"controllers": [REF]}, "l1": table}, "c.toml")
     with pytest.raises(ConfigError, match=r"sim.controllers.0: unknown 'nope' \(allowed adaptive, non_adaptive, .* or \"package.module:NAME\"\)$"):
         config.validate({"sim": {"controllers": ["nope"]}})

@@ -113,7 +113,9 @@ def test_grid_enumerates_exactly(tmp_path):
         ('n = 4\n[axes."vehicle.mass"]\ndist = "uniform"\nlow = 2.0\nhigh = 1.0', "axes.vehicle.mass.uniform.high: must be >= low"),
         ('n = 4\n[axes."vehicle.com"]\ndist = "uniform"\nlow = [0.0, 0.0]\nhigh = [0.1, 0.1]', "does not fit the parameter's shape (3,)"),
         ('n = 4\n[axes."vehicle.mass"]\ndist = "horizontal"\nmagnitude = { dist = "fixed", value = 1.0 }', "needs a vector parameter"),
-        ("n = 4\nseeds = 3", "seeds: Extra inputs are not permitted"),
+        ("n = 4\nseeds = 3", "seeds: unknown key (did you mean seed?); allowed: base, set, n, seed,"),
+        # a misspelt key of a distribution was refused as its true key missing: "normal.std: Field required [+1 more]"
+        ('n = 4\n[axes."vehicle.mass"]\ndist = "normal"\nmean = 1.5\nsd = 0.1', "axes.vehicle.mass.normal.sd: unknown key (did you mean std?); allowed: dist, mean, std,"),
         ('n = 4\n[set]\n"vehicle.mass" = -1.0', "vehicle.mass: Input should be greater than 0"),
     ],
 )

@@ -441,7 +441,7 @@ def test_a_sweep_whose_every_draw_is_rejected_gets_its_report(tmp_path, capsys):
 def test_a_bad_key_of_an_override_file_is_refused_naming_that_file(tmp_path, capsys):
     """--override FILE with a bad value or an unknown table was refused naming the base config."""
     for text, words in (('[vehicle]\nmass = "x"\n', "ov.toml: vehicle.mass: Input should be a valid number"),
-                        ("[nope]\nk = 1\n", "ov.toml: nope: Extra inputs are not permitted"),
+                        ("[nope]\nk = 1\n", "ov.toml: nope: unknown key; allowed: vehicle,"),
                         ("[wind]\nforce = [1e39, 0.0, 0.0]\n", "ov.toml: wind.force: 1e+39 is beyond float32's range")):  # fmt: skip
         (tmp_path / "ov.toml").write_text(text)
         err = one_line_exit_2(capsys, ["run", "configs/paper.toml", "--override", str(tmp_path / "ov.toml"), "--out", str(tmp_path / "o")])
@@ -841,7 +841,7 @@ def test_a_gain_that_the_listed_variants_leave_idle_is_refused_as_an_axis(tmp_pa
         ("horizon = 0.0005\n", [], "horizon", "sim.horizon: must be a positive multiple of sim.dt=0.001, got 0.0005"),
         ("horizon = 0.2\nfinal_window = 3.0\n", [], "final_window", "sim.final_window: must be at most the horizon (0.2 s), got 3"),
         ('horizon = 0.2\n[set]\n"sim.dt" = 0.003\n', [], "horizon", "sim.horizon: must be a positive multiple of sim.dt=0.003, got 0.2"),
-        ('horizon = 0.2\n[set]\n"gust.peak" = 1.0\n', [], "set", "gust: Extra inputs are not permitted"),
+        ('horizon = 0.2\n[set]\n"gust.peak" = 1.0\n', [], "set", "gust: unknown key; allowed: vehicle,"),
         ('horizon = 0.2\n[set]\n"wind.gust.onset" = 0.1\n', [], "set", "wind.gust.onset: has no effect: wind.gust.peak is 0 (no gust)"),
         ("horizon = 0.2\n", ["--horizon", "0.0005"], "(overridden: horizon = 0.0005)", "sim.horizon: must be a positive multiple"),
     ],

@@ -213,7 +213,7 @@ def test_tuning_lowers_validation_loss_and_gains_round_trip(tmp_path):
         ('gains = ["k_pxy", "k_foo"]\n', "gains"),
         ("[loss]\naggregate = 'max'\n", "loss.aggregate: Input should be 'mean' or 'cvar'"),
         ("learning_rate = -1.0\n", "learning_rate: Input should be greater than 0"),
-        ("stepz = 3\n", "stepz: Extra inputs are not permitted"),
+        ("stepz = 3\n", "stepz: unknown key (did you mean steps?); allowed: sweep,"),
         ('controller = "pid"\ngains = ["k_p", "k_rc"]\n', "gains: 'k_rc' is not a tunable gain of pid; allowed: k_p, k_d, k_i, k_p_att, k_v_att"),
         ('controller = "lqr"\n', "controller: unknown 'lqr' (allowed adaptive, non_adaptive"),
         # every validation rollout was "within the margin" of the bound: no step's gains could be kept

@@ -15,9 +15,10 @@ import zlib
 from typing import Annotated, Literal, Union
 
 import numpy as np
-from pydantic import BaseModel, ConfigDict, Field, model_validator
+from pydantic import Field, model_validator
 
 from qjax.config import Finite, NonNegative, Positive
+from qjax.schema import Section
 
 Number = Finite
 
@@ -25,8 +26,8 @@ Number = Finite
 Value = Union[Finite, list[Finite], list[list[Finite]]]
 
 
-class _Dist(BaseModel):
-    model_config = ConfigDict(extra="forbid", frozen=True)
+class _Dist(Section):
+    pass
 
 
 class Fixed(_Dist):

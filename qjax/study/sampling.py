@@ -43,12 +43,13 @@ from typing import Annotated, Literal
 
 import jax
 import numpy as np
-from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
+from pydantic import Field, ValidationError, model_validator
 
 from qjax import config
 from qjax.config import Positive, Word32, format_validation_error
 from qjax.controllers import registry, spec_of
 from qjax.errors import ConfigError
+from qjax.schema import Section
 from qjax.sim.params import Params
 from qjax.study import constraints, design
 from qjax.study.distributions import (  # noqa: F401
@@ -82,8 +83,7 @@ FEATURE_OF = {
 }  # fmt: skip
 
 
-class SweepSpec(BaseModel):
-    model_config = ConfigDict(extra="forbid", frozen=True)
+class SweepSpec(Section):
 
     base: str = "../configs/paper.toml"  # run config, relative to the sweep file
     set: dict[str, object] = {}  # overrides of the base config, KEY = VALUE
