@@ -413,6 +413,8 @@ class SimSpec(_Section):
         check_controllers(self.controllers)
         if self.final_window > self.horizon:
             raise ValueError(f"final_window: must be at most the horizon ({self.horizon:g} s), got {self.final_window:g}")
+        if self.final_window > 0:  # whole control periods (0.0105 s ran as 10 of 1 ms, 0.0005 s as none)
+            n_steps_for(self.final_window, self.dt, "final_window")
         return self
 
 

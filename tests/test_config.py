@@ -20,6 +20,9 @@ from qjax.config import ConfigError
         ("gains.k_pxy=0", "gains.k_pxy"),
         ("sim.plant='toy'", "sim.plant: Input should be 'physical' or 'paper'"),
         ("sim.horizon=0.0105", "sim.horizon: must be a positive multiple of sim.dt"),
+        # a window of part of a control period ran rounded to whole ones (0.0105 s as 10 ms)
+        ("sim.final_window=0.0105", "sim.final_window: must be a positive multiple of sim.dt=0.001, got 0.0105"),
+        ("sim.final_window=0.0005", "sim.final_window: must be a positive multiple of sim.dt=0.001, got 0.0005"),
         ("sim.controllers=['adaptive', 'lqr']", "sim.controllers"),
         ("simulation.dt=0.01", "simulation: unknown key; allowed: vehicle, wind,"),
         ("sim.substeps=1.5", "sim.substeps"),
