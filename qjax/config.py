@@ -67,6 +67,17 @@ def steps_of(horizon: float, dt: float, key: str = "horizon") -> int:
     return n
 
 
+def shortest(path: str, dt: float) -> float:
+    """The shortest duration ``path`` (a key of ``RunSpec.DURATIONS``) may take, in s."""
+    return RunSpec.DURATIONS[path] * dt
+
+
+def duration_rule(path: str, dt: float) -> str:
+    """What a duration of ``path`` must be, in words (a config's and a sweep's refusal)."""
+    return (f"must span at least {RunSpec.DURATIONS[path]} control periods ({shortest(path, dt):g} s): the air is sampled "
+            "once a period, and a shorter gust is cut below its peak or missed")
+
+
 def _known_controller(name: str) -> str:
     try:
         controllers.registry().lookup(name)
@@ -483,6 +494,9 @@ class RunSpec(_Section):
 
     # the event times, in s, that an event needs inside the horizon (True: inf, never, is allowed)
     EVENT_TIMES: typing.ClassVar[dict] = {"payload.time": False, "wind.gust.onset": False, "actuator.fault_time": True, "wind.step_time": True}
+    # the durations, in s, that the air, sampled once a control period, must resolve: at least so
+    # many periods (a "1 - cos" gust shorter than two is cut below its peak, or missed: Nyquist)
+    DURATIONS: typing.ClassVar[dict] = {"wind.gust.length": 2}
 
     @model_validator(mode="after")
     def _events(self):
@@ -501,6 +515,8 @@ class RunSpec(_Section):
                 raise ValueError("payload.position: with the payload the inertia about the centre of mass is not positive definite")
         if self.wind.gust.peak != 0 and self.wind.gust.onset > h:
             raise ValueError(f"wind.gust.onset: must lie inside the horizon [0, {h:g}] s, got {self.wind.gust.onset:g}")
+        if self.wind.gust.peak != 0 and self.wind.gust.length < shortest("wind.gust.length", self.sim.dt):
+            raise ValueError(f"wind.gust.length: {duration_rule('wind.gust.length', self.sim.dt)}, got {self.wind.gust.length:g}")
         if self.actuator.fault and self.actuator.fault_time > h:
             raise ValueError(f"actuator.fault_time: must lie inside the horizon [0, {h:g}] s, got {self.actuator.fault_time:g}")
         if any(self.wind.step_velocity) and math.isfinite(self.wind.step_time) and self.wind.step_time > h:

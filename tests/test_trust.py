@@ -3,8 +3,10 @@ tracebacks and refusals in the wrong words. Each test names the defect it holds 
 
 Sweeps here are tiny (0.2 s horizons, a few draws): what is tested is the bookkeeping."""
 
+import dataclasses
 import json
 import math
+import re
 import textwrap
 import time
 from pathlib import Path
@@ -814,13 +816,50 @@ def test_a_swept_event_time_past_the_horizon_is_refused_or_rejected(tmp_path, ca
     assert bad.tolist() == [False, False, True, True] and why[2] == "wind.gust.onset must lie inside the horizon [0, 0.2] s"
     fault = '[set]\n"actuator.effectiveness" = [0.5, 1.0, 1.0, 1.0]\n[axes."actuator.fault_time"]\ndist = "grid"\nvalues = [0.1, 0.2]\n'
     assert _load(tmp_path, SWEEP + fault).features()["rotor_fault"]  # inside the horizon: runs
-    assert not constraints.past_horizon(_load(tmp_path, SWEEP + fault), "actuator.fault_time", np.array([0.1, np.inf])).any()  # inf: never
+    assert not constraints.breaks_timing(_load(tmp_path, SWEEP + fault), "actuator.fault_time", np.array([0.1, np.inf])).any()  # inf: never
     err = one_line_exit_2(capsys, ["sweep", str(sweep_file(tmp_path, SWEEP + fault)), "--horizon", "0.15", "--out", str(tmp_path / "o")])
     assert "axes.actuator.fault_time: the distribution reaches 0.2 s, but actuator.fault_time must lie inside the horizon [0, 0.15] s" in err
     assert not (tmp_path / "o").exists()
     grid = sampling.load(sweep_file(tmp_path, SWEEP.replace("horizon = 0.2", "horizon = 0.3") + fault))
     with pytest.raises(ConfigError, match=r"^--range: 0 to 0.5 reaches past what actuator.fault_time may be: actuator.fault_time must lie inside the horizon \[0, 0.3\] s$"):
         stress.stress(grid, "actuator.fault_time", 0.0, 0.5)
+
+
+def test_a_gust_shorter_than_two_control_periods_is_refused_where_the_sampled_air_would_miss_it(tmp_path):
+    """The air is sampled once a control period, so a gust of 0.5 ms at dt = 1 ms ran as no gust
+    at all (every sample at or past its ends), while the run recorded it. Two periods is the rule
+    (Nyquist): every sampling of such a gust sees at least half its peak, and a shorter one can
+    be cut further."""
+    from qjax.sim import scenarios
+    from qjax.study import constraints
+
+    spec = config.load(BASE, ["sim.dtype='float64'", "wind.model='air'", "wind.gust.peak=3.0", "wind.gust.onset=0.1", "wind.gust.length=1.0"])
+    p = config.to_params(spec)
+
+    def peak_seen(length, phase):  # the largest gust the air sampled at k dt sees, onset `phase` periods after one
+        gust = dataclasses.replace(p.wind.gust, onset=jnp.asarray(0.1 + phase * 1e-3), length=jnp.asarray(length))
+        q = dataclasses.replace(p, wind=dataclasses.replace(p.wind, gust=gust))
+        return max(float(scenarios.gust_velocity(q, jnp.asarray(k * 1e-3)).x) for k in range(90, 110))
+
+    phases = np.linspace(0, 1, 9)
+    assert peak_seen(0.0005, 0.0) == 0.0 and min(peak_seen(0.0015, ph) for ph in phases) < 0.5 * 3.0  # missed; cut below half
+    assert min(peak_seen(0.002, ph) for ph in phases) >= 0.5 * 3.0 - 1e-12  # two periods: half at least, at any phase
+    words = "wind.gust.length: must span at least 2 control periods (0.002 s): the air is sampled once a period"
+    for length in (0.0005, 0.0015):
+        with pytest.raises(ConfigError, match=f"^{BASE}: " + re.escape(words)):
+            config.load(BASE, ["wind.model='air'", "wind.gust.peak=3.0", f"wind.gust.length={length}"])
+    config.load(BASE, ["wind.model='air'", "wind.gust.peak=3.0", "wind.gust.length=0.002"])  # two periods: runs
+    config.load(BASE, ["sim.dt=0.0005", "wind.model='air'", "wind.gust.peak=3.0", "wind.gust.length=0.001"])  # of its own dt
+    head = SWEEP.replace('[axes."wind.force"]', '[set]\n"wind.model" = "air"\n"wind.gust.peak" = 2.0\n"wind.gust.onset" = 0.1\n[axes."wind.force"]')
+    length = '[axes."wind.gust.length"]\ndist = "uniform"\nlow = 0.001\nhigh = 0.1\n'
+    with pytest.raises(ConfigError, match=r"axes.wind.gust.length: the distribution reaches 0.001 s, but " + re.escape(words.replace(":", "", 1))):
+        _load(tmp_path, head + length)
+    sw = _load(tmp_path, head.replace("n = 6", 'n = 6\non_invalid = "reject"') + length)
+    values = {"wind.gust.length": np.array([0.0019, 0.002, 0.05]), "wind.force": np.zeros((3, 3)), "vehicle.com": np.zeros((3, 3))}
+    bad, why = constraints.invalid(sw, values, 3)
+    assert bad.tolist() == [True, False, False] and why[0].startswith(words.replace(":", "", 1))
+    with pytest.raises(ConfigError, match=r"^--range: 0.001 to 0.1 reaches past what wind.gust.length may be: " + re.escape(words.replace(":", "", 1))):
+        stress.stress(sw, "wind.gust.length", 0.001, 0.1)
 
 
 def test_a_gain_that_the_listed_variants_leave_idle_is_refused_as_an_axis(tmp_path):

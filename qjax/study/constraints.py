@@ -124,15 +124,23 @@ def _latest(lo, hi, never: bool) -> float:
     return 0.0 if never and np.all(np.isinf(lo) & np.isinf(hi) & (lo > 0)) else float(np.max(hi))
 
 
-def horizon_rule(sweep, path: str) -> str:
-    """What an event time of ``path`` must be, in words."""
-    return f"{path} must lie inside the horizon [0, {sweep.run.sim.horizon:g}] s"
+def timing_rule(sweep, path: str) -> str | None:
+    """What a time of ``path`` must be, in words: an event time inside the horizon, a duration
+    at least its control periods (None: ``path`` is neither)."""
+    if path in config.RunSpec.EVENT_TIMES:
+        return f"{path} must lie inside the horizon [0, {sweep.run.sim.horizon:g}] s"
+    if path in config.RunSpec.DURATIONS:
+        return f"{path} {config.duration_rule(path, sweep.run.sim.dt)}"
+    return None
 
 
-def past_horizon(sweep, path: str, values) -> np.ndarray:
-    """Where drawn event times of ``path`` lie past the horizon (or are inf where an event must happen)."""
-    never = config.RunSpec.EVENT_TIMES[path]
+def breaks_timing(sweep, path: str, values) -> np.ndarray:
+    """Where drawn times of ``path`` break its :func:`timing_rule`: an event time past the
+    horizon (or inf where the event must happen), a duration too short."""
     v = np.asarray(values, float)
+    if path in config.RunSpec.DURATIONS:
+        return v < config.shortest(path, sweep.run.sim.dt)
+    never = config.RunSpec.EVENT_TIMES[path]
     return (np.isfinite(v) & (v > sweep.run.sim.horizon)) | (np.isinf(v) & (not never))
 
 
@@ -149,7 +157,9 @@ def check_supports(sweep) -> None:
             reach = f"{np.min(lo):.3g}" if not ({"lt", "le"} & set(b)) else f"[{np.min(lo):.3g}, {np.max(hi):.3g}]"
             raise ConfigError(f"{where}: the distribution reaches {reach}, but {path} must {_rule(b)}; {hint}")
         if path in config.RunSpec.EVENT_TIMES and (latest := _latest(lo, hi, config.RunSpec.EVENT_TIMES[path])) > sweep.run.sim.horizon:
-            raise ConfigError(f"{where}: the distribution reaches {latest:.3g} s, but {horizon_rule(sweep, path)}; {hint}")
+            raise ConfigError(f"{where}: the distribution reaches {latest:.3g} s, but {timing_rule(sweep, path)}; {hint}")
+        if path in config.RunSpec.DURATIONS and breaks_timing(sweep, path, lo).any():
+            raise ConfigError(f"{where}: the distribution reaches {np.min(lo):.3g} s, but {timing_rule(sweep, path)}; {hint}")
     if not any(p in bounds for p in BODY):
         return
     base = {p: np.asarray(get_path(sweep.base_params, p), float) for p in BODY}
@@ -194,8 +204,8 @@ def invalid(sweep, values: dict[str, np.ndarray], n: int) -> tuple[np.ndarray, l
         b = bounds_of(path)
         if b:
             flag(~_meets(b, flat), f"{path} must {_rule(b)}")
-        if path in config.RunSpec.EVENT_TIMES:
-            flag(np.any(past_horizon(sweep, path, flat), axis=1), horizon_rule(sweep, path))
+        if (rule := timing_rule(sweep, path)) is not None:
+            flag(np.any(breaks_timing(sweep, path, flat), axis=1), rule)
     if any(p in values for p in BODY):
         get = lambda p: values[p] if p in values else np.broadcast_to(np.asarray(get_path(sweep.base_params, p), float), (n,) + np.shape(get_path(sweep.base_params, p)))  # noqa: E731
         m, i_o, r = get("vehicle.mass"), get("vehicle.inertia"), get("vehicle.com")

@@ -291,11 +291,13 @@ def _entry(u, k, m, fit, lo: float, hi: float, thresholds) -> dict:
 
 def _check_levels(sw: sampling.Sweep, path: str, lo: float, hi: float) -> None:
     """Refuse a range of levels the axis cannot take: a scalar's bounds (a mass > 0), an event
-    time past the horizon, or a negative norm of a vector axis (the level is its norm)."""
+    time past the horizon, a gust shorter than the sampled air resolves, or a negative norm of
+    a vector axis (the level is its norm)."""
     shape = sw.axes[path][1]
     why = constraints.range_breaks(path, lo, hi) if not shape else ("the level of a vector axis is its norm, >= 0" if lo < 0 else None)
-    if why is None and path in config.RunSpec.EVENT_TIMES and constraints.past_horizon(sw, path, [lo, hi]).any():  # a level after it has no event
-        why = constraints.horizon_rule(sw, path)
+    rule = constraints.timing_rule(sw, path)
+    if why is None and rule is not None and constraints.breaks_timing(sw, path, [lo, hi]).any():  # a level past the horizon has no event
+        why = rule
     if why is not None:
         raise ConfigError(f"--range: {lo:g} to {hi:g} reaches past what {path} may be: {why}")
 
