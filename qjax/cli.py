@@ -634,6 +634,11 @@ class Parser(argparse.ArgumentParser):
         # in any float notation, inf and nan included
         self._negative_number_matcher = re.compile(r"^-(\d+\.?\d*|\.\d+)([eE][-+]?\d+)?$|^-(inf|nan)$", re.IGNORECASE)
 
+    def add_argument(self, *args, **kwargs):
+        action = super().add_argument(*args, **kwargs)
+        self.__dict__.setdefault("arguments", []).append(action)  # for parse_args' check of empty values
+        return action
+
     def error(self, message):
         verb = self.prog.removeprefix("qjax").strip()
         self.exit(2, f"qjax: error: {verb + ': ' if verb else ''}{message} (see {self.prog} --help)\n")
@@ -642,9 +647,13 @@ class Parser(argparse.ArgumentParser):
         """As argparse's, but an argument the verb does not know is refused by the verb's parser
         (argparse's top-level parser refused it without naming the verb)."""
         ns, extras = self.parse_known_args(args, namespace)
+        verb = getattr(self, "verbs", {}).get(getattr(ns, "command", None), self)
         if extras:
-            verbs = getattr(self, "verbs", {})
-            verbs.get(getattr(ns, "command", None), self).error(f"unrecognized arguments: {' '.join(extras)}")
+            verb.error(f"unrecognized arguments: {' '.join(extras)}")
+        for action in getattr(verb, "arguments", []):  # an empty value names nothing (--out "" wrote the sweep into the working folder)
+            value = getattr(ns, action.dest, None)
+            if any(isinstance(v, str) and not v.strip() for v in (value if isinstance(value, list) else [value])):
+                verb.error(f"argument {'/'.join(action.option_strings) or action.dest}: is empty")
         return ns
 
 

@@ -360,7 +360,7 @@ def test_a_seed_past_32_bits_is_refused_everywhere_it_is_given(tmp_path, capsys)
     assert not out.exists()
 
 
-def test_the_command_lines_own_refusals_are_one_line_and_a_negative_number_is_a_value(tmp_path, capsys):
+def test_the_command_lines_own_refusals_are_one_line_and_a_negative_number_is_a_value(tmp_path, capsys, monkeypatch):
     # argparse printed its usage before the error, and took -1e-3 for an option
     assert one_line_exit_2(capsys, ["plan"]) == "qjax: error: plan: the following arguments are required: --half-width (see qjax plan --help)"
     assert one_line_exit_2(capsys, ["nope"]).startswith("qjax: error: argument command: invalid choice: 'nope'")
@@ -368,6 +368,14 @@ def test_the_command_lines_own_refusals_are_one_line_and_a_negative_number_is_a_
     # an option another verb has was refused by the top-level parser, without naming the verb
     argv = ["reliability", "sweeps/wind_com.toml", "--metric", "ise", "--threshold", "1", "--horizon", "1", "--out", str(tmp_path / "r")]
     assert one_line_exit_2(capsys, argv) == "qjax: error: reliability: unrecognized arguments: --horizon 1 (see qjax reliability --help)"
+    # an empty value names nothing: --out "" wrote the sweep's files into the working folder
+    tiny = str(sweep_file(tmp_path, SWEEP.replace("n = 6", "n = 2")))
+    with monkeypatch.context() as m:
+        m.chdir(tmp_path)  # where --out "" wrote
+        for what, argv in (("--out", ["sweep", tiny, "--out", "", "--no-report"]), ("config", ["run", " ", "--out", "r"]),
+                           ("--set", ["run", BASE, "--set", "", "--out", "r"])):  # fmt: skip
+            assert one_line_exit_2(capsys, argv) == f"qjax: error: {argv[0]}: argument {what}: is empty (see qjax {argv[0]} --help)"
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["s.toml"]
     for value, shown in (("-1e-3", "-0.001"), ("-.5E+1", "-5.0"), ("-inf", "-inf")):
         assert one_line_exit_2(capsys, ["plan", "--half-width", "0.05", "--p", value]) == f"qjax: error: --p: must be in [0, 1], got {shown}"
     argv = ["stress", os.path.abspath("sweeps/wind_com.toml"), "--axis", "wind.force", "--range", "-1e-3", "1", "--out", str(tmp_path / "s")]
