@@ -725,7 +725,7 @@ def test_no_report_skips_the_gradient_sensitivity_and_the_manifest_times_every_p
     report's wall time left that phase out."""
     from qjax.cli import main
 
-    path = sweep_file(tmp_path, "sensitivity_draws = 2\n" + SWEEP.replace("keep_traces = 0", "keep_traces = 2"))
+    path = sweep_file(tmp_path, "sensitivity_draws = 8\n" + SWEEP.replace("keep_traces = 0", "keep_traces = 2"))
     out = tmp_path / "o"
     assert main(["sweep", str(path), "--out", str(out), "--no-report"]) == 0
     err = capsys.readouterr().err
@@ -735,8 +735,12 @@ def test_no_report_skips_the_gradient_sensitivity_and_the_manifest_times_every_p
     phases = man["phases_s"]
     assert {"chunks_s", "merge_s", "traces_s"} <= set(phases) and man["wall_s"] == pytest.approx(sum(phases.values()), rel=1e-9)
     assert main(["report", str(out)]) == 0
-    assert "gradient sensitivity: jax.grad through 2 draws" in capsys.readouterr().err
-    assert (out / "sensitivity_gradient.csv").is_file()
+    # 8 asked of a sweep of 6: it went through 6 and said 8 (the log, the report)
+    assert "gradient sensitivity: jax.grad through 6 draws" in capsys.readouterr().err
+    assert set(pd.read_csv(out / "sensitivity_gradient.csv").draws) == {6}
+    assert "Over the sweep&#39;s first 6 draws per controller (sensitivity_draws = 8; the sweep has 6)," in (out / "report.html").read_text()
+    note = report.sensitivity_draws_note(pd.DataFrame({"draws": [4, 4]}), {"sweep": {"sensitivity_draws": 6}, "n_samples": 6})
+    assert note == "the sweep's first 6 draws per controller, less the 2 its constraints rejected"
 
 
 def test_drawn_values_obey_the_bounds_the_spec_states(tmp_path):

@@ -237,6 +237,16 @@ def versus_reference(table: pd.DataFrame, ctrls: list[str], ref: str, seed: int 
     return (pd.concat(frames, ignore_index=True) if frames else pd.DataFrame()), tests
 
 
+def sensitivity_draws_note(grad, manifest: dict) -> str:
+    """Which draws the gradient sensitivity went through, in words: the first ``sensitivity_draws``
+    (or all, where the sweep has fewer), less those its constraints rejected."""
+    asked = manifest.get("sweep", {}).get("sensitivity_draws", 0)
+    first = min(asked, int(manifest.get("n_samples", asked)))
+    note = f"the sweep's first {first} draws per controller" + (f" (sensitivity_draws = {asked}; the sweep has {first})" if first < asked else "")
+    kept = int(grad["draws"].min()) if isinstance(grad, pd.DataFrame) and "draws" in grad and len(grad) else first
+    return note + (f", less the {first - kept} its constraints rejected" if kept < first else "")
+
+
 def sensitivity_tables(table: pd.DataFrame, manifest: dict, out: Path) -> dict:
     """The sensitivity ranking of a sweep (see :mod:`qjax.study.sensitivity`): Spearman's rank
     correlation always, between-level tests for discrete axes, Sobol' indices for a Saltelli
@@ -611,7 +621,7 @@ def ensure_sensitivity(out: Path, manifest: dict) -> None:
     from qjax.study import sweep as sweep_mod
 
     sw, _ = sweep_mod.from_manifest(out)
-    print(f"gradient sensitivity: jax.grad through {draws} draws per controller (compiles the gradient)", file=sys.stderr, flush=True)
+    print(f"gradient sensitivity: jax.grad through {min(draws, sw.n_samples)} draws per controller (compiles the gradient)", file=sys.stderr, flush=True)
     seconds = sensitivity.write(sw, out)
     manifest["phases_s"] = {**manifest.get("phases_s", {}), "sensitivity_s": seconds}
     manifest["wall_s"] = float(manifest.get("wall_s") or 0.0) + seconds
@@ -684,7 +694,7 @@ def build(out_dir: str | Path, k_worst: int = 10, formats: tuple[str, ...] = ())
         paired=None if pair_df is None else pair_df.to_dict("records"), tests=tests, reference=ref,
         pairwise=None if pw is None else pw.to_dict("records"), ranking=None if rank_df is None else rank_df.to_dict("records"),
         alpha=ALPHA, laws=LAW_NOTES, sens={k: (v.to_dict("records") if isinstance(v, pd.DataFrame) else v) for k, v in sens.items()},
-        sequential=manifest.get("sequential"), worst_case=worst_case, sens_draws=manifest.get("sweep", {}).get("sensitivity_draws", 0),
+        sequential=manifest.get("sequential"), worst_case=worst_case, sens_draws=sensitivity_draws_note(sens.get("gradient"), manifest),
         worst=worst_df.to_dict("records"), worst_cols=list(worst_df.columns), worst_labels=worst_labels(worst_df.columns), figs=figs, tol=tol, plan=plan,
         n_rows=len(table), status_names=shown, hidden_statuses=[st for st in ("diverged", "non_finite") if st not in shown], k_worst=k_worst,
         rule_of_three=bool(conv.failure_upper_rule_of_three.notna().any()),

@@ -155,7 +155,9 @@ def _total_gradient(xs, batch, keep, cfg, metric):
 
 def gradient(sw, controller: str, n: int, metric: str = "ise", checkpoint_every: int = 25) -> pd.DataFrame:
     """Gradient sensitivity of ``metric`` (a :mod:`qjax.study.worst` surrogate) to every
-    component of every continuous axis, over the sweep's first ``n`` draws (see the module doc)."""
+    component of every continuous axis, over the sweep's first ``n`` draws (see the module doc);
+    its ``draws`` column: how many it differentiated (fewer where the sweep has fewer, or its
+    constraints reject some)."""
     import jax
     import jax.numpy as jnp
 
@@ -194,7 +196,7 @@ def gradient(sw, controller: str, n: int, metric: str = "ise", checkpoint_every:
                 continue
             mag = float(np.mean(np.abs(gp[:, j])))
             rows.append({"controller": controller, "parameter": name, "mean_abs_gradient": mag, "spread": float(spread[j]), "sensitivity": mag * float(spread[j])})
-    df = pd.DataFrame(rows, columns=["controller", "parameter", "mean_abs_gradient", "spread", "sensitivity"])
+    df = pd.DataFrame(rows, columns=["controller", "parameter", "mean_abs_gradient", "spread", "sensitivity"]).assign(draws=int((~bad).sum()))
     return df.sort_values("sensitivity", ascending=False, kind="stable").reset_index(drop=True)
 
 
