@@ -289,6 +289,16 @@ def test_worst_refuses_an_impossible_budget_and_zero_starts(tmp_path, capsys):
     for bad in ("0.5", "nan", "inf"):
         assert "--gradient-cost: must be a number of rollouts per gradient in [1, 1000000]" in one_line_exit_2(
             capsys, ["worst", path, "--out", out, "--gradient-cost", bad])  # fmt: skip
+    # a budget no gradient cost could leave a step in ran the Monte-Carlo phase and compiled the
+    # gradient first; its "use at least" left out that the phase grows with the budget
+    err = one_line_exit_2(capsys, ["worst", path, "--out", out, "--budget", "3", "--starts", "2"])
+    assert err.endswith("--budget: 3 rollouts leave no gradient step for 2 starts, even at 1 rollout per gradient (the least; measured, "
+                        "it is more); use at least 6") and "Monte-Carlo" not in err, err  # nothing ran  # fmt: skip
+    assert one_line_exit_2(capsys, ["worst", path, "--out", out, "--budget", "7", "--starts", "2", "--gradient-cost", "4"]).endswith(
+        "even at 4 rollouts per gradient (given); use at least 13")  # fmt: skip
+    for starts, cost, least in ((2, 1.0, 6), (2, 9.9, 29), (4, 4.0, 26)):  # 29: 7 Monte-Carlo, 2 end points, one step of 19.8
+        assert worst.least_budget(starts, cost) == least and worst.ascent_steps(least - 1, starts, cost) == 0
+    assert not (tmp_path / "w").exists()
 
 
 def test_stress_on_a_grid_axis_runs(tmp_path):

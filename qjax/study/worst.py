@@ -145,6 +145,22 @@ def check_budget(budget, starts, gradient_cost=None) -> None:
         raise ConfigError(f"--starts: must be in [1, {MC_CHUNK}] gradient ascents, got {starts}")
     if gradient_cost is not None and not (isinstance(gradient_cost, (int, float)) and 1.0 <= gradient_cost <= MAX_BUDGET):
         raise ConfigError(f"--gradient-cost: must be a number of rollouts per gradient in [1, {MAX_BUDGET}], got {gradient_cost}")
+    cost = 1.0 if gradient_cost is None else float(gradient_cost)  # measured, a gradient costs more than one rollout
+    if ascent_steps(budget, starts, cost) < 1:  # before anything is compiled: no cost could leave a step
+        raise ConfigError(f"--budget: {budget} rollouts leave no gradient step for {starts} starts, even at {cost:g} rollout{'s' * (cost != 1)} per gradient"
+                          f"{' (given)' if gradient_cost is not None else ' (the least; measured, it is more)'}; use at least "
+                          f"{least_budget(starts, cost)}")  # fmt: skip
+
+
+def ascent_steps(budget: int, starts: int, cost: float) -> int:
+    """Gradient steps a budget leaves: less the Monte-Carlo phase and the end points' evaluation."""
+    starts = min(starts, budget)
+    return int((budget - max(starts, budget // 4) - starts) // (starts * cost))
+
+
+def least_budget(starts: int, cost: float) -> int:
+    """The smallest budget that leaves one gradient step of ``starts`` starts at ``cost``."""
+    return next(b for b in range(1, MAX_BUDGET + 1) if ascent_steps(b, starts, cost) >= 1)
 
 
 def _chunk(n: int) -> int:
@@ -276,7 +292,7 @@ def search(sw: sampling.Sweep, metric: str = DEFAULT_METRIC, budget: int = 1024,
     iterations = int((budget - n_mc - starts) // step_cost)  # the last `starts`: evaluating the end points
     if iterations < 1:
         raise ConfigError(f"--budget: {budget} rollouts leave no gradient step ({n_mc} Monte-Carlo, {step_cost:.1f} per step of "
-                          f"{starts} starts); use at least {int(math.ceil(n_mc + starts + step_cost))}")  # fmt: skip
+                          f"{starts} starts); use at least {least_budget(starts, ratio)}")  # fmt: skip
     log(f"worst: {metric} of {controller}, budget {budget} rollouts: {n_mc} Monte-Carlo, then {iterations} steps of {starts} starts "
         f"(a gradient costs {ratio:.4g} rollouts, {'given' if gradient_cost is not None else 'measured'})")  # fmt: skip
     # 3. ascent, every point evaluated checked for divergence
