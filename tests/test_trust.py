@@ -322,6 +322,9 @@ def test_stress_fits_clear_data_and_tells_a_failed_fit_from_data_that_cannot_loc
     assert stress.why_no_fit(x, np.array([8, 8, 0, 0]), n) == "separated between 0.5 and 1"
     assert stress.why_no_fit(x, n, n) == "all" and stress.why_no_fit(x, 0 * n, n) == "none"
     assert "in that gap" in stress._no_fit_note("separated between 0.5 and 1", 0.0, 1.5)
+    # nothing converged from a norm's 0 up: "the boundary lies below the range" named a level no axis can take
+    assert stress._no_fit_note("none", 0.2, 1.5).endswith("the boundary lies below the range")
+    assert "from 0, the least this axis takes: the boundary is not along it" in stress._no_fit_note("none", 0.0, 1.5, floor=True)
     # with informative data the profile interval is the delta method's
     from scipy.special import ndtr
 
@@ -420,7 +423,7 @@ def test_stress_refuses_levels_an_axis_cannot_take_and_counts_the_draws_it_could
     assert r["rejected"][0]["reason"] == "the inertia about the centre of mass must be positive definite"
     for entry in r["controllers"].values():
         assert [lv["level"] for lv in entry["levels"]] == [0.0]
-        assert all("from -" not in b["note"] and ("above it (the levels above broke" in b["note"] or "below the range" in b["note"])
+        assert all("from -" not in b["note"] and ("above it (the levels above broke" in b["note"] or "from 0, the least this axis takes" in b["note"])
                    for b in entry["boundaries"].values())  # fmt: skip
 
 

@@ -265,17 +265,18 @@ def stress(sw: sampling.Sweep, axis: str, low: float | None = None, high: float 
     if rejected:
         k, (x, (_, r)) = sum(v[0] for v in rejected.values()), min(rejected.items())
         log(f"stress: {k} of {counter[0]} draws broke a constraint and did not run, at {len(rejected)} level(s) (first at {x:g}: {r})")
-    result["controllers"] = {c: _entry(u, k, m, fit, lo, hi, thresholds) for c, (u, k, m, fit) in f.items()}
+    least = 0.0 if sw.axes[path][1] else constraints.bounds_of(path).get("ge")  # a vector axis's level is its norm
+    result["controllers"] = {c: _entry(u, k, m, fit, lo, hi, thresholds, least) for c, (u, k, m, fit) in f.items()}
     return result
 
 
-def _entry(u, k, m, fit, lo: float, hi: float, thresholds) -> dict:
+def _entry(u, k, m, fit, lo: float, hi: float, thresholds, least: float | None = None) -> dict:
     """One controller's levels (rate, Wilson band) and boundaries, from its fit (None: a note)."""
     entry = {"levels": [{"level": float(x), "n": int(mm), "converged": int(kk), "rate": kk / mm,
                          "wilson": list(stats.wilson(int(kk), int(mm)))} for x, kk, mm in zip(u, k, m)]}  # fmt: skip
     if fit is None:
         ran = (float(u.min()), float(u.max())) if u.size else (lo, hi)  # the levels that ran, not the range asked for
-        note = _no_fit_note(why_no_fit(u, k, m), *ran, cut=(ran[0] > lo, ran[1] < hi))
+        note = _no_fit_note(why_no_fit(u, k, m), *ran, cut=(ran[0] > lo, ran[1] < hi), floor=least is not None and ran[0] <= least)
         entry["boundaries"] = {str(q): {"level": None, "note": note} for q in thresholds}
         return entry
     entry["probit"] = {"a": fit[0], "b": fit[1]}
@@ -302,13 +303,17 @@ def _check_levels(sw: sampling.Sweep, path: str, lo: float, hi: float) -> None:
         raise ConfigError(f"--range: {lo:g} to {hi:g} reaches past what {path} may be: {why}")
 
 
-def _no_fit_note(why: str | None, lo: float, hi: float, cut=(False, False)) -> str:
+def _no_fit_note(why: str | None, lo: float, hi: float, cut=(False, False), floor: bool = False) -> str:
     """``lo``, ``hi``: the lowest and highest levels that ran; ``cut``: whether levels below,
-    above them broke a constraint and did not run."""
+    above them broke a constraint and did not run; ``floor``: ``lo`` is the least level the axis
+    takes (a norm's 0), so that no boundary can lie below it."""
     if why == "empty":
         return "no draw ran: every one broke a constraint"
     if why == "all":
         return f"converged at every level up to {hi:g}: the boundary lies above " + ("it (the levels above broke a constraint)" if cut[1] else "the range")
+    if why == "none" and floor:
+        return (f"converged at no level from {lo:g}, the least this axis takes: the boundary is not along it (even there every "
+                "rollout fails; look at the other axes, the horizon and the tolerance)")
     if why == "none":
         return f"converged at no level from {lo:g}: the boundary lies below " + ("it (the levels below broke a constraint)" if cut[0] else "the range")
     if why is not None:
