@@ -10,11 +10,11 @@ checked against the JAX rollout's.
 from __future__ import annotations
 
 import dataclasses
-import json
 import os
 import platform
 import re
 import time
+from pathlib import Path
 
 import jax
 import jax.numpy as jnp
@@ -433,5 +433,6 @@ def fraction_of_peak(res: dict, cost: dict, peak: dict) -> dict:
 
 
 def write_json(report: dict, path: str) -> None:
-    with open(path, "w") as f:
-        json.dump(report, f, indent=2)
+    from qjax.study import storage
+
+    storage.write_json(report, Path(path))

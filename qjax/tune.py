@@ -29,7 +29,6 @@ kept. Long horizons are checkpointed
 from __future__ import annotations
 
 import dataclasses
-import json
 import math
 import time
 from pathlib import Path
@@ -545,7 +544,7 @@ def compare(pb: Problem, gains_after: dict, out: Path) -> dict:
     manifest = {**manifest, "controllers": ["tuned", "initial"], "sweep_file": f"{manifest['sweep_file']} (held out: tuned vs initial {spec.controller} gains)",
                 "results_sha256": storage.file_sha256(out / "results.parquet"), "chunk_sha256": None,
                 "sweep": {**manifest["sweep"], "sensitivity_draws": 0}}  # fmt: skip  (no gradient sensitivity of the comparison)
-    (out / "manifest.json").write_text(json.dumps(manifest, indent=2, default=str))
+    storage.write_json(manifest, out / "manifest.json")
     report.build(out)
     g = table.groupby("controller")
     return {
@@ -577,7 +576,7 @@ def run(path: str | Path, out_dir: str | Path, log=print) -> dict:
         summary["holdout"]["ise_reduction"] = ise["initial"] / ise["tuned"]
         summary["bounds"] = bound_margins(spec, summary["holdout"])
     summary["gradient"] = {"clip": spec.grad.clip}
-    (out / "tune.json").write_text(json.dumps(summary, indent=2) + "\n")
+    storage.write_json(summary, out / "tune.json")
     return summary
 
 

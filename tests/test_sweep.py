@@ -1,6 +1,7 @@
 """Sampling, sweeps (chunked, sharded, resumable) and the NumPy twin."""
 
 import json
+import math
 import os
 import subprocess
 import sys
@@ -198,8 +199,9 @@ def test_interrupt_and_resume_lose_and_duplicate_nothing(tmp_path):
     pd.testing.assert_frame_equal(table, sweep.run(sampling.load(path), quiet=True).table)
     traces = pd.read_parquet(out / "traces.parquet")
     assert set(traces["sample"]) == {0, 1}
-    man = json.loads((out / "manifest.json").read_text())
-    assert man["complete"] and man["versions"]["jax"] == jax.__version__
+    # strict JSON (Python wrote Infinity and NaN, which JSON has not): the resume above read it back
+    man = json.loads((out / "manifest.json").read_text(), parse_constant=lambda c: pytest.fail(f"not JSON: {c}"))
+    assert man["complete"] and man["versions"]["jax"] == jax.__version__ and man["run_config"]["actuator"]["fault_time"] == math.inf
     other = write_sweep(tmp_path, tiny("chunk_size = 2").replace("n = 5", "n = 6"), "other.toml")
     with pytest.raises(ConfigError, match="different sweep"):
         sweep.run(sampling.load(other), out, resume=True, quiet=True)

@@ -910,3 +910,13 @@ def test_a_refusal_of_a_key_the_sweep_gives_its_base_config_names_the_sweep(tmp_
     sep = " " if origin.startswith("(") else ": "
     assert err.startswith(f"qjax: error: {path}{sep}{origin}: {words}") and BASE not in err, err
     assert not (tmp_path / "o").exists()
+
+
+def test_every_json_file_is_strict_json_and_reads_back():
+    """Python's json wrote NaN and Infinity (manifest.json's fault_time = inf, reliability.json's
+    p = NaN where FORM finds no design point), which JSON has not: JavaScript's JSON.parse and
+    other strict readers refused the files. NaN is now null, +-inf +-1e999."""
+    obj = {"p": math.nan, "t": math.inf, "lo": -math.inf, "note": 'NaN, "Infinity" and -Infinity \\ in a string', "NaN": [1.0, math.nan]}
+    text = storage.to_json(obj)
+    back = json.loads(text, parse_constant=lambda c: pytest.fail(f"not JSON: {c}"))
+    assert back == {**obj, "p": None, "NaN": [1.0, None]} and '"t": 1e999' in text and '"lo": -1e999' in text

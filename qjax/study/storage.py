@@ -14,6 +14,7 @@ import errno
 import fcntl
 import json
 import os
+import re
 import shutil
 import uuid
 from pathlib import Path
@@ -93,8 +94,21 @@ def write_parquet(df, path: Path, metadata: dict | None = None) -> None:
     write_atomic(path, lambda tmp: pq.write_table(table, tmp))
 
 
+# a JSON string (kept as it is) or one of the non-finite tokens Python writes, outside strings
+_TOKENS = re.compile(r'"(?:[^"\\]|\\.)*"|-?Infinity|NaN')
+_STRICT = {"NaN": "null", "Infinity": "1e999", "-Infinity": "-1e999"}
+
+
+def to_json(obj) -> str:
+    """JSON text that a strict parser reads: RFC 8259 has no NaN or Infinity, which Python's
+    ``json`` writes (and JavaScript's ``JSON.parse`` refuses). NaN is written as null (no value),
+    +-inf as +-1e999, a number that Python, JavaScript and pandas read back as +-inf."""
+    text = json.dumps(obj, indent=2, default=str)
+    return _TOKENS.sub(lambda m: _STRICT.get(m[0], m[0]), text) + "\n"
+
+
 def write_json(obj: dict, path: Path) -> None:
-    write_atomic(path, lambda tmp: tmp.write_text(json.dumps(obj, indent=2, default=str) + "\n"))
+    write_atomic(path, lambda tmp: tmp.write_text(to_json(obj)))
 
 
 def write_text(text: str, path: Path) -> None:
