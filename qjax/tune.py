@@ -127,6 +127,11 @@ class TuneSpec(Section):
         if self.eval_every > self.steps:  # no validation ran, so no step's gains could be kept
             raise ValueError(f"eval_every: must be at most steps ({self.steps}), got {self.eval_every}")
         refuse_unused(self, dict.fromkeys(("holdout_seed", "holdout_horizon"), (self.holdout_n == 0, "holdout_n is 0 (no held-out comparison): set holdout_n")))
+        seeds = {"seed_train": self.seed_train, "seed_val": self.seed_val} | ({"holdout_seed": self.holdout_seed} if self.holdout_n else {})
+        for i, (key, seed) in enumerate(seeds.items()):  # a seed draws the same perturbations: the batches would repeat each other
+            if (first := next((k for k in list(seeds)[:i] if seeds[k] == seed), None)) is not None:
+                raise ValueError(f"{key}: must differ from {first} ({seed}): the same seed draws the same perturbations, so that batch "
+                                 "would repeat the other's first draws")
         return self
 
 
@@ -312,11 +317,21 @@ def sweep_at(spec: TuneSpec, horizon: float, key: str, source: str | None = None
     return sampling.load(spec.sweep, {**over, "horizon": horizon})
 
 
+def _check_random(sw: sampling.Sweep, source) -> None:
+    """Refuse a sweep that draws nothing at random (grid or fixed axes, no noise): its training,
+    validation and held-out batches are the same rollouts whatever their seeds."""
+    random = [p for p, (d, _) in sw.axes.items() if not isinstance(d, (sampling.Fixed, sampling.Grid))]
+    if not random and not rolling.draws_noise(sw.sim_config()):
+        raise ConfigError(f"{source}: sweep: {sw.source} draws nothing at random (its axes are grids or fixed values, and nothing is "
+                          "noisy), so every batch tune draws from it (training, validation, held-out) would be the same rollouts; give it a random axis")
+
+
 def problem(spec: TuneSpec, dtype: str | None = None, source: str | None = None) -> Problem:
     """``source``: the tune file, which a refusal of its own keys names (default: the sweep)."""
     sw = sweep_at(spec, spec.horizon, "horizon", source)
     if spec.holdout_horizon is not None:  # checked now: the comparison runs after the tuning
         sweep_at(spec, spec.holdout_horizon, "holdout_horizon", source)
+    _check_random(sw, source or spec.sweep)
     steps = sw.sim_config().n_steps
     if source is not None and spec.checkpoint_every > steps:  # a tune file's chunk longer than the rollout: no checkpoints, and
         raise ConfigError(f"{source}: checkpoint_every: must be at most the horizon's {steps} steps (0: no checkpoints), "  # none of

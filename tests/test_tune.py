@@ -223,6 +223,9 @@ def test_tuning_lowers_validation_loss_and_gains_round_trip(tmp_path):
         ("[loss]\nalpha = 0.8\n", 'loss.alpha: has no effect: aggregate is "mean": set aggregate = "cvar"'),
         ("[loss]\nrequirement_weight = 5.0\n", "loss.requirement_weight: has no effect: no requirement is named: set loss.requirement"),
         ("holdout_n = 0\nholdout_horizon = 5.0\n", "holdout_horizon: has no effect: holdout_n is 0 (no held-out comparison): set holdout_n"),
+        # one seed draws the same perturbations: validation on the training draws, a "held-out" comparison on them
+        ("seed_train = 7\nseed_val = 7\n", "seed_val: must differ from seed_train (7): the same seed draws the same perturbations"),
+        ("holdout_seed = 200\n", "holdout_seed: must differ from seed_val (200): the same seed draws the same perturbations"),
     ],
 )
 def test_bad_tune_config_names_the_key(tmp_path, body, needle):
@@ -249,6 +252,20 @@ def test_tune_values_checked_against_the_sweep_name_the_tune_file_before_anythin
     err = capsys.readouterr().err.strip()
     assert err == f"qjax: error: {path}: {needle}" or err.startswith(f"qjax: error: {path}: {needle}"), err
     assert "\n" not in err and not out.exists()
+
+
+def test_a_sweep_that_draws_nothing_at_random_is_refused_and_a_held_out_seed_need_not_differ_without_one(tmp_path):
+    """A grid sweep gave tune the same rollouts for every seed: it validated on its training
+    draws and called them held out."""
+    grid = tmp_path / "grid.toml"
+    grid.write_text(f'base = "{BASE}"\nn = 2\n[axes."vehicle.mass"]\ndist = "grid"\nvalues = [1.4, 1.6]\n')
+    (tmp_path / "t.toml").write_text(f'sweep = "{grid}"\nhorizon = 0.5\n')
+    with pytest.raises(ConfigError, match=r"^t.toml: sweep: .*grid.toml draws nothing at random \(its axes are grids or fixed values"):
+        tune.problem(tune.load(tmp_path / "t.toml"), source="t.toml")
+    noisy = "\n[set]\n\"wind.turbulence.level\" = \"light\"\n\"wind.model\" = \"air\"\n"
+    grid.write_text(grid.read_text().replace("\n[axes", noisy + "[axes"))  # a grid with noise: each seed its own turbulence
+    assert tune.problem(tune.load(tmp_path / "t.toml"), source="t.toml").cfg.turbulence
+    assert tune.load(tune_file(tmp_path, "holdout_n = 0\nseed_val = 300\n")).seed_val == 300  # the held-out seed's 300, unused
 
 
 def test_a_tune_horizon_shorter_than_the_sweeps_trace_period_is_accepted(tmp_path):
