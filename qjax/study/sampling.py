@@ -84,7 +84,6 @@ FEATURE_OF = {
 
 
 class SweepSpec(Section):
-
     base: str = "../configs/paper.toml"  # run config, relative to the sweep file
     set: dict[str, object] = {}  # overrides of the base config, KEY = VALUE
     n: Annotated[int, Field(strict=True, gt=0)]  # draws (per grid cell when there are grid axes)
