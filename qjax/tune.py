@@ -320,8 +320,7 @@ def sweep_at(spec: TuneSpec, horizon: float, key: str, source: str | None = None
 def _check_random(sw: sampling.Sweep, source) -> None:
     """Refuse a sweep that draws nothing at random (grid or fixed axes, no noise): its training,
     validation and held-out batches are the same rollouts whatever their seeds."""
-    random = [p for p, (d, _) in sw.axes.items() if not isinstance(d, (sampling.Fixed, sampling.Grid))]
-    if not random and not rolling.draws_noise(sw.sim_config()):
+    if not sw.draws_at_random():
         raise ConfigError(f"{source}: sweep: {sw.source} draws nothing at random (its axes are grids or fixed values, and nothing is "
                           "noisy), so every batch tune draws from it (training, validation, held-out) would be the same rollouts; give it a random axis")
 

@@ -288,8 +288,8 @@ def test_choice_weights_whose_sum_overflows_are_still_probabilities(tmp_path):
 
 def test_a_utf8_bom_is_accepted(tmp_path):
     path = tmp_path / "bom.toml"
-    path.write_bytes(b"\xef\xbb\xbf" + f'base = "{BASE}"\nn = 3\n'.encode())
-    assert sampling.load(path).n_samples == 3
+    path.write_bytes(b"\xef\xbb\xbf" + f'base = "{BASE}"\nn = 1\n'.encode())
+    assert sampling.load(path).n_samples == 1
 
 
 def test_run_inputs(tmp_path, capsys):

@@ -37,7 +37,7 @@ def _refuses(tmp_path, head, cases):
 
 def test_an_integer_axis_refuses_continuous_and_fractional_draws(tmp_path):
     """A latency grid [0, 0.5, 1] ran its 0.5 cell as 0 (rounded) and recorded 0.5."""
-    head = "n = 2\nhorizon = 0.2\nkeep_traces = 0\n"
+    head = "n = 1\nhorizon = 0.2\nkeep_traces = 0\n"
     _refuses(tmp_path, head, [
         ('[axes."actuator.delay_steps"]\ndist = "uniform"\nlow = 0\nhigh = 1e9\n', r"axes.actuator.delay_steps: is a whole number of control periods"),
         ('[axes."actuator.delay_steps"]\ndist = "grid"\nvalues = [0.0, 0.5, 1.0]\n', r"whole numbers in \[0, 199\].*got 0.5"),
@@ -68,7 +68,7 @@ def test_a_sweep_files_key_that_another_of_its_keys_leaves_unused_is_refused(tmp
     """``trace_every`` with ``keep_traces = 0``, and ``memory_budget_mb`` beside ``chunk_size``,
     were accepted and changed nothing. An override (tune's ``keep_traces = 0``, the command
     line's ``--chunk-size``) is not the file's claim, and keeps working."""
-    head = "n = 2\nhorizon = 0.2\n"
+    head = "n = 1\nhorizon = 0.2\n"
     _refuses(tmp_path, head, [
         ("keep_traces = 0\ntrace_every = 10\n", r"s.toml: trace_every: has no effect: keep_traces is 0 \(no rollout keeps a trace\)"),
         ("chunk_size = 1\nmemory_budget_mb = 64.0\n", r"s.toml: memory_budget_mb: has no effect: chunk_size is given"),
@@ -84,7 +84,7 @@ def test_a_sweep_axis_is_held_to_the_run_configs_rule_for_settings_left_off(tmp_
     scenario is off", in their own words, which could drift apart; both now read
     ``config.switched_off``. Each params path behind a key it names is refused as an axis, in its
     words, but for an air setting, which turns the air model on when drawn."""
-    head = "n = 2\nhorizon = 0.2\nkeep_traces = 0\n"
+    head = "n = 1\nhorizon = 0.2\nkeep_traces = 0\n"
     base = config.load(BASE, ["sim.horizon=0.2", "sim.controllers=['adaptive', 'non_adaptive']"])  # as the sweep sets it
     off = {key: why for keys, why in config.switched_off(base) for key in keys}
     params = config.to_params(base, "adaptive")
@@ -238,7 +238,7 @@ def test_a_bad_coordinator_is_one_line_at_once(tmp_path, capsys, address, words)
 
 
 def test_the_delay_line_enters_the_memory_estimate(tmp_path):
-    head = "n = 2\nhorizon = 2.0\nkeep_traces = 0\n"
+    head = "n = 1\nhorizon = 2.0\nkeep_traces = 0\n"
     small = _load(tmp_path, head + '[axes."actuator.delay_steps"]\ndist = "grid"\nvalues = [0, 1]\n', "a.toml")
     large = _load(tmp_path, head + '[axes."actuator.delay_steps"]\ndist = "grid"\nvalues = [0, 1000]\n', "b.toml")
     assert sweep.bytes_per_row(large) - sweep.bytes_per_row(small) == 5 * 4 * 4 * 999
@@ -275,9 +275,9 @@ def test_a_truncated_normal_far_in_its_tail_draws_inside_its_bounds(tmp_path):
 
 def test_a_horizon_equal_to_the_final_window_runs(tmp_path):
     """--horizon equal to final_window raised ZeroDivisionError in the progress segments."""
-    sw = _load(tmp_path, "n = 2\nhorizon = 0.2\nfinal_window = 0.2\nkeep_traces = 0\ncriterion = \"bounded\"\n")
+    sw = _load(tmp_path, "n = 1\nhorizon = 0.2\nfinal_window = 0.2\nkeep_traces = 0\ncriterion = \"bounded\"\n")
     t = sweep.run(sw, quiet=True).table
-    assert len(t) == 4 and t.final_window_max_m.notna().all()
+    assert len(t) == 2 and t.final_window_max_m.notna().all()
 
 
 def test_worst_refuses_an_impossible_budget_and_zero_starts(tmp_path, capsys):
@@ -703,7 +703,7 @@ def test_sensitivity_ranks_the_drawn_magnitude_and_direction_in_both_tables(tmp_
 
 
 def test_worst_stress_and_tune_refusals_leave_no_folder(tmp_path, capsys):
-    path = str(sweep_file(tmp_path, "n = 2\nhorizon = 0.2\nkeep_traces = 0\n[axes.\"wind.gust.peak\"]\ndist = \"grid\"\nvalues = [0.0, 4.0]\n"))
+    path = str(sweep_file(tmp_path, "n = 1\nhorizon = 0.2\nkeep_traces = 0\n[axes.\"wind.gust.peak\"]\ndist = \"grid\"\nvalues = [0.0, 4.0]\n"))
     assert "no continuous axis to search" in one_line_exit_2(capsys, ["worst", path, "--out", str(tmp_path / "w")])
     assert "--axis" in one_line_exit_2(capsys, ["stress", path, "--axis", "vehicle.mass", "--out", str(tmp_path / "s")])
     for key, value, allowed in (("--levels", "1", "[2, 1000]"), ("--n", "100000", "[1, 65536]"), ("--rounds", "-1", "[0, 20]")):
@@ -920,3 +920,25 @@ def test_every_json_file_is_strict_json_and_reads_back():
     text = storage.to_json(obj)
     back = json.loads(text, parse_constant=lambda c: pytest.fail(f"not JSON: {c}"))
     assert back == {**obj, "p": None, "NaN": [1.0, None]} and '"t": 1e999' in text and '"lo": -1e999' in text
+
+
+def test_a_sweep_that_draws_nothing_at_random_runs_each_cell_once(tmp_path, capsys):
+    """A grid of 3 masses with n = 4 ran each cell 4 times, 4 identical rollouts, and the report's
+    intervals counted 12 independent draws (a 95 % half-width of 12 points from 3 rollouts); its
+    seed changed nothing. stress's --n draws per level were copies in the same way."""
+    grid = '[axes."vehicle.mass"]\ndist = "grid"\nvalues = [1.4, 1.5, 1.6]\n'
+    with pytest.raises(ConfigError, match=r"s.toml: n: 4 draws per grid cell would be 4 copies of one rollout, since no axis is drawn at "
+                                          r"random \(grids and fixed values\) and nothing is noisy; .*set n = 1"):  # fmt: skip
+        _load(tmp_path, "n = 4\nhorizon = 0.2\nkeep_traces = 0\n" + grid)
+    path = sweep_file(tmp_path, "n = 1\nhorizon = 0.2\nkeep_traces = 0\n" + grid)
+    assert sampling.load(path).n_samples == 3
+    for argv, words in ((["--n", "2"], "(overridden: n = 2): n: 2 draws per grid cell"), (["--seed", "5"], "(overridden: seed = 5): seed: has no effect")):
+        assert one_line_exit_2(capsys, ["sweep", str(path), *argv, "--out", str(tmp_path / "o")]).startswith(f"qjax: error: {path} {words}")
+    noisy = '[set]\n"wind.model" = "air"\n"wind.turbulence.level" = "light"\n'
+    assert _load(tmp_path, "n = 4\nseed = 5\nhorizon = 0.2\nkeep_traces = 0\n" + noisy + grid, "noisy.toml").n_samples == 12  # own noise
+    sw = sampling.load(path)
+    with pytest.raises(ConfigError, match=r"^--n: 4 draws per level would be 4 copies of one rollout, since nothing but the level varies"):
+        stress.stress(sw, "vehicle.mass", 1.0, 2.0, n=4)
+    stress._check_copies(_load(tmp_path, SWEEP, "random.toml"), "wind.force", 4)  # the other axis, and the force's own direction, are drawn
+    stress._check_copies(sw, "vehicle.mass", 1)
+    assert not (tmp_path / "o").exists()

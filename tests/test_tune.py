@@ -258,7 +258,7 @@ def test_a_sweep_that_draws_nothing_at_random_is_refused_and_a_held_out_seed_nee
     """A grid sweep gave tune the same rollouts for every seed: it validated on its training
     draws and called them held out."""
     grid = tmp_path / "grid.toml"
-    grid.write_text(f'base = "{BASE}"\nn = 2\n[axes."vehicle.mass"]\ndist = "grid"\nvalues = [1.4, 1.6]\n')
+    grid.write_text(f'base = "{BASE}"\nn = 1\n[axes."vehicle.mass"]\ndist = "grid"\nvalues = [1.4, 1.6]\n')
     (tmp_path / "t.toml").write_text(f'sweep = "{grid}"\nhorizon = 0.5\n')
     with pytest.raises(ConfigError, match=r"^t.toml: sweep: .*grid.toml draws nothing at random \(its axes are grids or fixed values"):
         tune.problem(tune.load(tmp_path / "t.toml"), source="t.toml")

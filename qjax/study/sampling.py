@@ -45,7 +45,7 @@ import jax
 import numpy as np
 from pydantic import Field, ValidationError, model_validator
 
-from qjax import config
+from qjax import config, rollout
 from qjax.config import Positive, Word32, format_validation_error
 from qjax.controllers import registry, spec_of
 from qjax.errors import ConfigError
@@ -289,6 +289,12 @@ class Sweep:
     def sim_config(self, trace_every: int = 0):
         return self.run.sim_config(trace_every=trace_every, **self.features())
 
+    def draws_at_random(self) -> bool:
+        """Does a draw depend on the seed: an axis drawn at random (not a grid or a fixed value),
+        or noise in the rollouts (turbulence, sensor noise)?"""
+        random = any(not isinstance(d, (Fixed, Grid)) for d, _ in self.axes.values())
+        return random or rollout.draws_noise(self.sim_config())
+
 
 def _inert_reason(sw: "Sweep", path: str, off: dict) -> str | None:
     """Why a swept ``path`` cannot change any rollout under the base config's switches (None if
@@ -426,7 +432,23 @@ def load(path: str | Path, overrides: dict | None = None, files: list | tuple = 
     except ConfigError as e:  # a key the sweep gave (horizon, set, ...) or its [[requirement]] names the sweep alone
         raise ConfigError(str(e) if str(e).startswith((f"{path}: ", f"{path} (")) else f"{path}: {e}") from None
     config.check_laws(run, str(path))  # its controllers are the sweep's
-    return Sweep(spec, run, str(path), text)
+    sweep = Sweep(spec, run, str(path), text)
+    _check_deterministic(sweep, own, given, path)
+    return sweep
+
+
+def _check_deterministic(sweep: Sweep, own: dict, given: dict, path) -> None:
+    """A sweep that draws nothing at random: its ``n`` draws per grid cell would be copies of one
+    rollout (counted as independent by every interval of the report), and its seed changes nothing."""
+    if sweep.draws_at_random():
+        return
+    why = "no axis is drawn at random (grids and fixed values) and nothing is noisy"
+    label = lambda key: f"{path} (overridden: {key} = {given[key]!r})" if key in given else f"{path}"  # noqa: E731
+    if sweep.spec.n > 1:
+        raise ConfigError(f"{label('n')}: n: {sweep.spec.n} draws per grid cell would be {sweep.spec.n} copies of one rollout, since {why}; "
+                          "the report would count them as independent: set n = 1, or draw an axis at random")
+    if "seed" in own or "seed" in given:
+        raise ConfigError(f"{label('seed')}: seed: has no effect: {why}")
 
 
 # ----------------------------------------------------------------------------- drawing

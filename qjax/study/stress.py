@@ -30,6 +30,7 @@ from scipy.special import ndtr, ndtri
 from qjax import config
 from qjax.errors import ConfigError
 from qjax.rollout import STATUS_NAMES, rollout_mixed, summarize
+from qjax.rollout import draws_noise as rollout_draws_noise
 from qjax.study import batch as batching
 from qjax.study import constraints, sampling, stats
 from qjax.study import sweep as sweep_mod
@@ -213,6 +214,7 @@ def stress(sw: sampling.Sweep, axis: str, low: float | None = None, high: float 
         raise ConfigError(f"--range: needs LOW < HIGH, both finite, got {lo}, {hi}")
     config.check_range({"--range": [float(lo), float(hi)]}, sw.run.sim.dtype, "")  # in float32, a level of 1e39 ran as inf
     _check_levels(sw, path, lo, hi)
+    _check_copies(sw, path, n)
     controllers = list(sw.spec.controllers)
     cfg = sw.sim_config()
     rows: dict[str, list] = {c: [] for c in controllers}  # (level, converged) per rollout
@@ -301,6 +303,15 @@ def _check_levels(sw: sampling.Sweep, path: str, lo: float, hi: float) -> None:
         why = rule
     if why is not None:
         raise ConfigError(f"--range: {lo:g} to {hi:g} reaches past what {path} may be: {why}")
+
+
+def _check_copies(sw: sampling.Sweep, path: str, n: int) -> None:
+    """Refuse ``n > 1`` draws per level where nothing but the level varies (no other axis, a
+    scalar level, no noise): they would be copies of one rollout, counted as independent."""
+    varies = [p for p, (d, shape) in sw.axes.items() if not isinstance(d, sampling.Fixed) and (p != path or shape)]  # a vector keeps its direction
+    if n > 1 and not varies and not rollout_draws_noise(sw.sim_config()):
+        raise ConfigError(f"--n: {n} draws per level would be {n} copies of one rollout, since nothing but the level varies (no other "
+                          "axis, and nothing is noisy), and the rates would count them as independent: use --n 1")
 
 
 def _no_fit_note(why: str | None, lo: float, hi: float, cut=(False, False), floor: bool = False) -> str:
