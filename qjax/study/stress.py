@@ -29,8 +29,7 @@ from scipy.special import ndtr, ndtri
 
 from qjax import config
 from qjax.errors import ConfigError
-from qjax.rollout import STATUS_NAMES, rollout_mixed, summarize
-from qjax.rollout import draws_noise as rollout_draws_noise
+from qjax.rollout import STATUS_NAMES, draws_noise, rollout_mixed, summarize
 from qjax.study import batch as batching
 from qjax.study import constraints, sampling, stats
 from qjax.study import sweep as sweep_mod
@@ -309,7 +308,7 @@ def _check_copies(sw: sampling.Sweep, path: str, n: int) -> None:
     """Refuse ``n > 1`` draws per level where nothing but the level varies (no other axis, a
     scalar level, no noise): they would be copies of one rollout, counted as independent."""
     varies = [p for p, (d, shape) in sw.axes.items() if not isinstance(d, sampling.Fixed) and (p != path or shape)]  # a vector keeps its direction
-    if n > 1 and not varies and not rollout_draws_noise(sw.sim_config()):
+    if n > 1 and not varies and not draws_noise(sw.sim_config()):
         raise ConfigError(f"--n: {n} draws per level would be {n} copies of one rollout, since nothing but the level varies (no other "
                           "axis, and nothing is noisy), and the rates would count them as independent: use --n 1")
 

@@ -152,10 +152,16 @@ def check_budget(budget, starts, gradient_cost=None) -> None:
                           f"{least_budget(starts, cost)}")  # fmt: skip
 
 
+def monte_carlo_phase(budget: int, starts: int) -> int:
+    """The draws of the Monte-Carlo phase that picks the starts: a quarter of the budget, at
+    least one per start."""
+    return max(min(starts, budget), budget // 4)
+
+
 def ascent_steps(budget: int, starts: int, cost: float) -> int:
     """Gradient steps a budget leaves: less the Monte-Carlo phase and the end points' evaluation."""
     starts = min(starts, budget)
-    return int((budget - max(starts, budget // 4) - starts) // (starts * cost))
+    return int((budget - monte_carlo_phase(budget, starts) - starts) // (starts * cost))
 
 
 def least_budget(starts: int, cost: float) -> int:
@@ -259,8 +265,7 @@ def search(sw: sampling.Sweep, metric: str = DEFAULT_METRIC, budget: int = 1024,
     check_budget(budget, starts, gradient_cost)
     sw, controller, cfg, sup, column, forward = _problem(sw, metric, controller, sigmas, checkpoint_every)
     # 1. Monte-Carlo phase: the sweep's first draws, the worst become the starts
-    starts = min(starts, budget)
-    n_mc = max(starts, budget // 4)
+    starts, n_mc = min(starts, budget), monte_carlo_phase(budget, starts)
     log(f"worst: Monte-Carlo phase, {n_mc} draws (compiling the forward rollout first)")
     fwd = xla.jit(forward)
     true_mc, status_mc, (sel, values, host) = _phase(sw, fwd, n_mc, keep=starts)
