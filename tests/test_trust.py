@@ -937,8 +937,14 @@ def test_a_sweep_that_draws_nothing_at_random_runs_each_cell_once(tmp_path, caps
     noisy = '[set]\n"wind.model" = "air"\n"wind.turbulence.level" = "light"\n'
     assert _load(tmp_path, "n = 4\nseed = 5\nhorizon = 0.2\nkeep_traces = 0\n" + noisy + grid, "noisy.toml").n_samples == 12  # own noise
     sw = sampling.load(path)
-    with pytest.raises(ConfigError, match=r"^--n: 4 draws per level would be 4 copies of one rollout, since nothing but the level varies"):
+    with pytest.raises(ConfigError, match=r"^--n: 4 draws per level would be copies of 1 distinct rollout\(s\), since nothing is drawn at "
+                                          r"random and nothing is noisy \(1 grid cell\(s\)\); .*use --n 1$"):  # fmt: skip
         stress.stress(sw, "vehicle.mass", 1.0, 2.0, n=4)
-    stress._check_copies(_load(tmp_path, SWEEP, "random.toml"), "wind.force", 4)  # the other axis, and the force's own direction, are drawn
+    two = _load(tmp_path, "n = 1\nhorizon = 0.2\nkeep_traces = 0\n" + grid + '[axes."wind.force"]\ndist = "grid"\nvalues = [[0.0, 0.0, 0.0], [1.0, 0.0, 0.0]]\n', "two.toml")
+    with pytest.raises(ConfigError, match=r"copies of 2 distinct rollout\(s\).*use --n 2$"):  # the draws cycle through the force's 2 cells
+        stress.stress(two, "vehicle.mass", 1.0, 2.0, n=3)
+    drawn = _load(tmp_path, SWEEP, "random.toml")
+    assert drawn.draws_at_random()
+    stress._check_copies(drawn, "wind.force", 4)  # the other axis, and the force's own direction, are drawn
     stress._check_copies(sw, "vehicle.mass", 1)
     assert not (tmp_path / "o").exists()

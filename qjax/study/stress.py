@@ -305,12 +305,13 @@ def _check_levels(sw: sampling.Sweep, path: str, lo: float, hi: float) -> None:
 
 
 def _check_copies(sw: sampling.Sweep, path: str, n: int) -> None:
-    """Refuse ``n > 1`` draws per level where nothing but the level varies (no other axis, a
-    scalar level, no noise): they would be copies of one rollout, counted as independent."""
-    varies = [p for p, (d, shape) in sw.axes.items() if not isinstance(d, sampling.Fixed) and (p != path or shape)]  # a vector keeps its direction
-    if n > 1 and not varies and not draws_noise(sw.sim_config()):
-        raise ConfigError(f"--n: {n} draws per level would be {n} copies of one rollout, since nothing but the level varies (no other "
-                          "axis, and nothing is noisy), and the rates would count them as independent: use --n 1")
+    """Refuse more draws per level than there are distinct rollouts where nothing is drawn at
+    random (a scalar level, grid and fixed axes, no noise): the draws cycle through the grid's
+    cells, and the copies would be counted as independent. (A stressed grid axis is fixed by now.)"""
+    random = any(not isinstance(d, (sampling.Fixed, sampling.Grid)) and (p != path or shape) for p, (d, shape) in sw.axes.items())
+    if n > sw.n_cells and not random and not draws_noise(sw.sim_config()):  # a vector level keeps its drawn direction
+        raise ConfigError(f"--n: {n} draws per level would be copies of {sw.n_cells} distinct rollout(s), since nothing is drawn at random "
+                          f"and nothing is noisy ({sw.n_cells} grid cell(s)); the rates would count them as independent: use --n {sw.n_cells}")
 
 
 def _no_fit_note(why: str | None, lo: float, hi: float, cut=(False, False), floor: bool = False) -> str:
