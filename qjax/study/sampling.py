@@ -289,10 +289,11 @@ class Sweep:
     def sim_config(self, trace_every: int = 0):
         return self.run.sim_config(trace_every=trace_every, **self.features())
 
-    def draws_at_random(self) -> bool:
+    def draws_at_random(self, level: str | None = None) -> bool:
         """Does a draw depend on the seed: an axis drawn at random (not a grid or a fixed value),
-        or noise in the rollouts (turbulence, sensor noise)?"""
-        random = any(not isinstance(d, (Fixed, Grid)) for d, _ in self.axes.values())
+        or noise in the rollouts (turbulence, sensor noise)? ``level``: an axis that a stress
+        level replaces (a scalar's value is the level; a vector keeps its drawn direction)."""
+        random = any(not isinstance(d, (Fixed, Grid)) and (p != level or shape) for p, (d, shape) in self.axes.items())
         return random or rollout.draws_noise(self.sim_config())
 
 
@@ -389,11 +390,16 @@ def _check_partners(own: dict, path) -> None:
         raise ConfigError(f"{path}: memory_budget_mb: has no effect: chunk_size is given, and it sizes the chunks")
 
 
+def _given_by(path, key: str, given: dict) -> str:
+    """What a refusal of ``key`` names: the sweep file, or the override that gave the key."""
+    return f"{path} (overridden: {key} = {given[key]!r})" if key in given else str(path)
+
+
 def _base_overrides(spec: SweepSpec, path, given: dict) -> tuple[list[str], dict]:
     """The sweep's keys that set its base config's (``[set]``, ``horizon``, ...) as overrides,
     each with what gave it: the sweep file's key, or the override of it (``given``)."""
     def label(key):
-        return f"{path} (overridden: {key} = {given[key]!r})" if key in given else f"{path}: {key}"
+        return _given_by(path, key, given) if key in given else f"{path}: {key}"
 
     pairs = [("set", k, v) for k, v in spec.set.items()]
     pairs += [(k, f"sim.{k}", getattr(spec, k)) for k in ("horizon", "settle_tol", "final_window")]
@@ -443,12 +449,11 @@ def _check_deterministic(sweep: Sweep, own: dict, given: dict, path) -> None:
     if sweep.draws_at_random():
         return
     why = "no axis is drawn at random (grids and fixed values) and nothing is noisy"
-    label = lambda key: f"{path} (overridden: {key} = {given[key]!r})" if key in given else f"{path}"  # noqa: E731
     if sweep.spec.n > 1:
-        raise ConfigError(f"{label('n')}: n: {sweep.spec.n} draws per grid cell would be {sweep.spec.n} copies of one rollout, since {why}; "
+        raise ConfigError(f"{_given_by(path, 'n', given)}: n: {sweep.spec.n} draws per grid cell would be {sweep.spec.n} copies of one rollout, since {why}; "
                           "the report would count them as independent: set n = 1, or draw an axis at random")
     if "seed" in own or "seed" in given:
-        raise ConfigError(f"{label('seed')}: seed: has no effect: {why}")
+        raise ConfigError(f"{_given_by(path, 'seed', given)}: seed: has no effect: {why}")
 
 
 # ----------------------------------------------------------------------------- drawing

@@ -29,7 +29,7 @@ from scipy.special import ndtr, ndtri
 
 from qjax import config
 from qjax.errors import ConfigError
-from qjax.rollout import STATUS_NAMES, draws_noise, rollout_mixed, summarize
+from qjax.rollout import STATUS_NAMES, rollout_mixed, summarize
 from qjax.study import batch as batching
 from qjax.study import constraints, sampling, stats
 from qjax.study import sweep as sweep_mod
@@ -308,8 +308,7 @@ def _check_copies(sw: sampling.Sweep, path: str, n: int) -> None:
     """Refuse more draws per level than there are distinct rollouts where nothing is drawn at
     random (a scalar level, grid and fixed axes, no noise): the draws cycle through the grid's
     cells, and the copies would be counted as independent. (A stressed grid axis is fixed by now.)"""
-    random = any(not isinstance(d, (sampling.Fixed, sampling.Grid)) and (p != path or shape) for p, (d, shape) in sw.axes.items())
-    if n > sw.n_cells and not random and not draws_noise(sw.sim_config()):  # a vector level keeps its drawn direction
+    if n > sw.n_cells and not sw.draws_at_random(level=path):
         raise ConfigError(f"--n: {n} draws per level would be copies of {sw.n_cells} distinct rollout(s), since nothing is drawn at random "
                           f"and nothing is noisy ({sw.n_cells} grid cell(s)); the rates would count them as independent: use --n {sw.n_cells}")
 
