@@ -87,10 +87,10 @@ def main(sweep: str = "sweeps/reliability_offset.toml", requirement: str = "x_wi
         print(f"| {name} | {w.calls} | {w.rows} | {wall:.2f} | {w.inside:.2f} | {wall - w.inside:.2f} | P = {p:.4g} ({extra:.4g}) |")
     for name, fn in (("qjax FORM (batched iHLRF, 4 starts)", lambda: rare.form(ls, np.random.default_rng(0).standard_normal((4, ls.dim)))),
                      ("qjax subset simulation", lambda: rare.subset(ls, np.random.default_rng(0), 1000, 0.1, 1.0, 10**6))):  # fmt: skip
-        ls.grad_cost, spent = 1.0, ls.spent
+        ls.grad_cost, spent = 1.0, ls.mark()
         t0 = time.perf_counter()
         r = fn()
-        print(f"| {name} | - | {ls.spent - spent:.0f} | {time.perf_counter() - t0:.2f} | - | - | P = {r['p']:.4g} |")
+        print(f"| {name} | - | {ls.since(spent):.0f} | {time.perf_counter() - t0:.2f} | - | - | P = {r['p']:.4g} |")
 
 
 if __name__ == "__main__":

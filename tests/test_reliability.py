@@ -151,6 +151,17 @@ def test_form_keeps_both_design_points_of_a_two_sided_failure():
     assert sorted(round(p["u"][0], 9) for p in f["design_points"]) == [-3.0, 3.0]
 
 
+def test_a_sampling_estimators_rollouts_are_a_whole_number_after_fractional_gradients():
+    """Regression: the rollouts spent were one float sum, a gradient row counted as its
+    fractional cost, so that plain Monte-Carlo after FORM reported 1999.9999999999998 rollouts
+    (``qjax reliability --method form,mc --budget 2000``) and its budget was a float compare."""
+    value = lambda u: 2.0 - u[:, 0]  # noqa: E731
+    ls = rare.LimitState(value, 2, lambda u: (value(u), np.tile([-1.0, 0.0], (len(u), 1))), grad_cost=4.368476962126268)
+    f = rare.form(ls, np.array([[0.1, 0.0], [0.3, 0.2], [0.7, -0.1]]))
+    assert f["rollouts"] == pytest.approx(ls.grad_rows * 4.368476962126268 + ls.runs) and f["rollouts"] != int(f["rollouts"])
+    mc = rare.monte_carlo(ls, np.random.default_rng(0), 0.01, 2000, batch=700)
+    assert type(mc["rollouts"]) is int and mc["rollouts"] == mc["samples"] == 2000 and mc["failures"] > 0
+
 def test_form_on_a_flat_limit_state_stays_finite_and_gives_up():
     """Regression: a failure that never happens (``qjax reliability --threshold 1e30``) has a
     flat limit state; HL-RF's step was ~1e300 long, no step passed the line search, the

@@ -54,18 +54,31 @@ METHOD_NOTES = {
 @dataclasses.dataclass
 class LimitState:
     """``g`` on standard-normal points ``(n, d) -> (n,)`` (failure: ``g <= 0``; a diverged
-    rollout is ``-inf``), its gradient, and the rollouts spent so far."""
+    rollout is ``-inf``), its gradient, and the rollouts spent so far: whole rollouts and
+    gradient rows counted apart, so that what an estimator spent without gradients is a whole
+    number (``since``), not a difference of float sums."""
 
     value_fn: Callable
     dim: int
     grad_fn: Callable | None = None  # (n, d) -> (g (n,), dg/du (n, d))
     grad_cost: float = 1.0  # rollouts per gradient row
-    spent: float = 0.0
+    runs: int = 0  # rollouts evaluated
+    grad_rows: int = 0  # gradient rows evaluated, each ``grad_cost`` rollouts
     record: int = 0  # keep up to this many evaluated points (for figures)
     _seen: list = dataclasses.field(default_factory=list)
 
+    def mark(self) -> tuple[int, int]:
+        """What has been spent so far, for :meth:`since`."""
+        return self.runs, self.grad_rows
+
+    def since(self, mark: tuple[int, int]) -> float:
+        """Rollouts spent since ``mark``, a gradient row counted as ``grad_cost`` of them (an
+        int where no gradient was taken)."""
+        runs, rows = self.runs - mark[0], self.grad_rows - mark[1]
+        return runs + rows * self.grad_cost if rows else runs
+
     def value(self, u: np.ndarray) -> np.ndarray:
-        self.spent += len(u)
+        self.runs += len(u)
         g = np.asarray(self.value_fn(np.asarray(u, float)), float)
         if self.record and sum(len(a) for a, _ in self._seen) < self.record:
             self._seen.append((np.asarray(u, float)[:2000], g[:2000]))
@@ -78,7 +91,7 @@ class LimitState:
         return np.concatenate([a for a, _ in self._seen]), np.concatenate([b for _, b in self._seen])
 
     def value_and_grad(self, u: np.ndarray):
-        self.spent += len(u) * self.grad_cost
+        self.grad_rows += len(u)
         g, dg = self.grad_fn(np.asarray(u, float))
         return np.asarray(g, float), np.asarray(dg, float)
 
@@ -88,8 +101,8 @@ def mc_equivalent(p: float, cov: float) -> float:
     return (1 - p) / (p * cov * cov) if p > 0 and cov > 0 else math.inf
 
 
-def estimate_record(method: str, p: float, lo: float, hi: float, cov: float, ls: LimitState, spent0: float, t0: float, **extra) -> dict:
-    spent = ls.spent - spent0
+def estimate_record(method: str, p: float, lo: float, hi: float, cov: float, ls: LimitState, spent0: tuple, t0: float, **extra) -> dict:
+    spent = ls.since(spent0)
     return {"method": method, "p": p, "ci": [lo, hi], "cov": cov, "rollouts": spent, "wall_s": time.perf_counter() - t0,
             "mc_equivalent": mc_equivalent(p, cov), "beta_equivalent": float(-ndtri(p)) if 0 < p < 1 else math.nan, **extra}  # fmt: skip
 
@@ -135,7 +148,7 @@ def _line_search(ls, u, d, g, dg, c, halvings: int):
 
 def form(ls: LimitState, starts: np.ndarray, iterations: int = 60, tol: float = 1e-4, halvings: int = 8) -> dict:
     """Improved HL-RF from every start at once; the distinct design points, nearest first."""
-    t0, spent0 = time.perf_counter(), ls.spent
+    t0, spent0 = time.perf_counter(), ls.mark()
     u = np.array(starts, float)
     g, dg = ls.value_and_grad(u)
     g0 = np.where(np.isfinite(g), g, 1.0)
@@ -164,7 +177,7 @@ def form(ls: LimitState, starts: np.ndarray, iterations: int = 60, tol: float = 
     points = distinct(u, g, dg, done)
     p = float(sum(ndtr(-pt["beta"]) for pt in points)) if points else math.nan
     return {"method": "form", "p": p, "ci": None, "cov": None, "design_points": points, "starts": len(u), "converged": int(done.sum()),
-            "iterations": steps.tolist(), "rollouts": ls.spent - spent0, "wall_s": time.perf_counter() - t0,
+            "iterations": steps.tolist(), "rollouts": ls.since(spent0), "wall_s": time.perf_counter() - t0,
             "beta": points[0]["beta"] if points else math.nan}  # fmt: skip
 
 
@@ -206,7 +219,7 @@ def curvatures(u_star: np.ndarray, grad: np.ndarray, hessian: np.ndarray) -> np.
 def sorm(ls: LimitState, point: dict, step: float = 1e-2) -> dict:
     """Breitung's and Hohenbichler-Rackwitz's SORM at one design point (Hessian by central
     differences of the exact gradient, step ``step`` in U)."""
-    t0, spent0 = time.perf_counter(), ls.spent
+    t0, spent0 = time.perf_counter(), ls.mark()
     u, d = np.asarray(point["u"], float), ls.dim
     rows = np.concatenate([u + step * np.eye(d), u - step * np.eye(d), u[None]])
     _, grads = ls.value_and_grad(rows)
@@ -219,16 +232,16 @@ def sorm(ls: LimitState, point: dict, step: float = 1e-2) -> dict:
     breitung = pf / math.sqrt(np.prod(a)) if np.all(a > 0) else math.nan
     hr = pf / math.sqrt(np.prod(b)) if np.all(b > 0) else math.nan
     return {"beta": beta, "curvatures": kappa.tolist(), "p_breitung": breitung, "p_hohenbichler": hr, "p_form": pf,
-            "rollouts": ls.spent - spent0, "wall_s": time.perf_counter() - t0,
+            "rollouts": ls.since(spent0), "wall_s": time.perf_counter() - t0,
             "note": "" if np.all(a > 0) else "a curvature <= -1/beta (the failure surface curls round the origin): Breitung's formula does not apply"}  # fmt: skip
 
 
 def sorm_all(ls: LimitState, form_result: dict, step: float = 1e-2) -> dict:
-    t0, spent0 = time.perf_counter(), ls.spent
+    t0, spent0 = time.perf_counter(), ls.mark()
     points = [sorm(ls, pt, step) for pt in form_result["design_points"]]
     p = float(sum(pt["p_breitung"] for pt in points)) if points else math.nan
     return {"method": "sorm", "p": p, "p_hohenbichler": float(sum(pt["p_hohenbichler"] for pt in points)) if points else math.nan,
-            "ci": None, "cov": None, "points": points, "rollouts": ls.spent - spent0, "wall_s": time.perf_counter() - t0}  # fmt: skip
+            "ci": None, "cov": None, "points": points, "rollouts": ls.since(spent0), "wall_s": time.perf_counter() - t0}  # fmt: skip
 
 
 # ----------------------------------------------------------------------------- sampling
@@ -239,7 +252,7 @@ def importance(ls: LimitState, centres: list, rng, target_cov: float = 0.1, budg
     """Importance sampling from a mixture of unit normals at ``centres`` (dicts with u, beta);
     ``defensive > 0`` adds the standard normal itself with that weight (Hesterberg 1995), which
     bounds every weight by ``1 / defensive`` where the design points miss part of the domain."""
-    t0, spent0 = time.perf_counter(), ls.spent
+    t0, spent0 = time.perf_counter(), ls.mark()
     mu = np.array([c["u"] for c in centres], float)
     logw = np.log(np.maximum(ndtr(-np.array([c["beta"] for c in centres], float)), 1e-300))
     logw -= logsumexp(logw)
@@ -261,7 +274,7 @@ def importance(ls: LimitState, centres: list, rng, target_cov: float = 0.1, budg
         p = s1 / n
         var = max(s2 / n - p * p, 0.0) / n
         cov = math.sqrt(var) / p if p > 0 else math.inf
-        if (k >= min_failures and cov <= target_cov and n >= min_batches * batch) or ls.spent - spent0 + batch > budget:
+        if (k >= min_failures and cov <= target_cov and n >= min_batches * batch) or ls.since(spent0) + batch > budget:
             break
     wf = np.concatenate(w_fail)
     ess = float(wf.sum() ** 2 / (wf * wf).sum()) if wf.size else 0.0
@@ -321,7 +334,7 @@ def subset_run(ls: LimitState, rng, n: int = 1000, p0: float = 0.1, max_levels: 
     ns = n // nc
     if nc * ns > cap:
         return None
-    start = ls.spent
+    start = ls.mark()
     u = rng.standard_normal((nc * ns, ls.dim))
     g = ls.value(u)
     chains = None  # level 0 is plain Monte-Carlo (no correlation)
@@ -339,7 +352,7 @@ def subset_run(ls: LimitState, rng, n: int = 1000, p0: float = 0.1, max_levels: 
         p, d2, d1 = p * pi, d2 + di2, d1 + math.sqrt(di2)
         if last or pi == 0:
             break
-        if ls.spent - start + (ns - 1) * nc > cap:
+        if ls.since(start) + (ns - 1) * nc > cap:
             return None
         su, sg = _mcmc_level(ls, rng, u[order[:nc]], g[order[:nc]], b, ns, kernel)
         chains = sg
@@ -353,8 +366,8 @@ def subset(ls: LimitState, rng, n: int = 1000, p0: float = 0.1, target_cov: floa
     level, then runs whose level size the pilot's cov sets (``n (cov / target)^2``, as the budget
     allows; wider levels are also wider batches). Runs are pooled by their level sizes; the cov
     is Au and Beck's upper bound (levels fully correlated), the CI log-normal on it."""
-    t0, spent0 = time.perf_counter(), ls.spent
-    left = lambda: budget - (ls.spent - spent0)  # noqa: E731
+    t0, spent0 = time.perf_counter(), ls.mark()
+    left = lambda: budget - ls.since(spent0)  # noqa: E731
     first = subset_run(ls, rng, n, p0, kernel=kernel, cap=left())
     if first is None:
         return estimate_record("subset", math.nan, math.nan, math.nan, math.inf, ls, spent0, t0, runs=0, level_sizes=[], p0=p0, kernel=kernel,
@@ -362,7 +375,7 @@ def subset(ls: LimitState, rng, n: int = 1000, p0: float = 0.1, target_cov: floa
     runs, sizes = [first], [n]
     while len(runs) < max_runs:
         p, cov = _pooled(runs, sizes)
-        per_sample = (ls.spent - spent0) / sum(sizes)  # rollouts per unit of level size so far
+        per_sample = ls.since(spent0) / sum(sizes)  # rollouts per unit of level size so far
         if cov <= target_cov:
             break
         total = sum(sizes) * (cov / target_cov) ** 2 if math.isfinite(cov) else 2 * sum(sizes)
@@ -391,10 +404,10 @@ def _pooled(runs, sizes) -> tuple[float, float]:
 
 def monte_carlo(ls: LimitState, rng, target_cov: float = 0.1, budget: float = 1e5, batch: int = 4096, min_failures: int = 10) -> dict:
     """Plain Monte-Carlo in batches until the target cov (and ``min_failures``) or the budget."""
-    t0, spent0 = time.perf_counter(), ls.spent
+    t0, spent0 = time.perf_counter(), ls.mark()
     n = k = 0
     while True:
-        m = int(round(min(batch, budget - (ls.spent - spent0))))
+        m = int(round(min(batch, budget - ls.since(spent0))))
         if m <= 0:
             break
         k += int(np.sum(ls.value(rng.standard_normal((m, ls.dim))) <= 0))

@@ -215,7 +215,7 @@ def nais(ls: rare.LimitState, seed: int, target_cov: float, budget: int, levels:
     except ImportError:
         raise ConfigError("--method nais: needs OpenTURNS (pip install 'qjax[reliability]')") from None
     ot.Log.Show(ot.Log.NONE)
-    t0, spent0 = time.perf_counter(), ls.spent
+    t0, spent0 = time.perf_counter(), ls.mark()
     f = ot.PythonFunction(ls.dim, 1, func_sample=lambda u: ls.value(np.asarray(u, float))[:, None])
     event = ot.ThresholdEvent(ot.CompositeRandomVector(f, ot.RandomVector(ot.Normal(ls.dim))), ot.LessOrEqual(), 0.0)
     ot.RandomGenerator.SetSeed(int(seed))
@@ -264,18 +264,18 @@ def estimate(pb: Problem, methods=METHODS, target_cov: float = DEFAULTS["target_
            "target_cov": target_cov, "budget_per_method": budget, "seed": seed, "estimates": {}}  # fmt: skip
     if any(m in methods for m in ("form", "sorm", "is")):
         log(f"reliability: FORM from {starts} starts ({pb.transform.dim} standard-normal coordinates; compiling the gradient)")
-        spent0 = ls.spent
+        spent0 = ls.mark()
         u0 = form_starts(ls, _rng(seed, "starts"), starts, max(64, 16 * starts))
         ls.grad_cost = gradient_cost(ls, u0)
-        ls.spent += 2 * len(u0) * (1 + ls.grad_cost)  # the timing runs
+        ls.runs, ls.grad_rows = ls.runs + 2 * len(u0), ls.grad_rows + 2 * len(u0)  # the timing runs
         fr = rare.form(ls, u0)
-        fr["rollouts"] = ls.spent - spent0  # with the starts' draws and the timing
+        fr["rollouts"] = ls.since(spent0)  # with the starts' draws and the timing
         fr["design_points"] = [design_point_record(pb, p) for p in fr["design_points"]]
         fr["gradient_cost_rollouts"] = ls.grad_cost
         out["estimates"]["form"] = fr
         if not fr["design_points"]:
             fr["note"] = _no_design_point(ls, starts)
-            fr["rollouts"] = ls.spent - spent0
+            fr["rollouts"] = ls.since(spent0)
             out["skipped"] = {m: "it starts from a design point, and FORM found none" for m in ("sorm", "is") if m in methods}
             log(f"reliability: {fr['note']}")
     if "sorm" in methods and out["estimates"]["form"]["design_points"]:
