@@ -888,7 +888,8 @@ _LAWS_CHECKED: set = set()  # (family, id of its LawSpec) of the plug-in laws th
 def check_laws(spec: RunSpec, source: str) -> None:
     """Each plug-in law of ``spec.sim.controllers`` is traced once per process (one step,
     abstractly: :func:`qjax.rollout.check_law`) when a config first names it, so that one that
-    breaks its contract is refused in one line, naming ``source``, before anything runs.
+    breaks its contract is refused in one line, naming ``source``, before anything runs; so is
+    one whose ``needs`` or gains tables are not what its step reads (:func:`declared_reads`).
     qjax's own laws are not (their tests hold them to it)."""
     for name in spec.sim.controllers:
         law = controllers.spec_of(name)
@@ -896,10 +897,35 @@ def check_laws(spec: RunSpec, source: str) -> None:
         if controllers.is_builtin(law) or key in _LAWS_CHECKED or (spec.sim.dtype == "float64" and not jax.config.jax_enable_x64):
             continue  # (float64 without x64: the run is refused later, for its precision; the trace guard still holds)
         try:
-            rollout.check_law(to_params(spec, name), dataclasses.replace(spec.sim_config(trace_every=0), controller=law.family))
+            p, cfg = to_params(spec, name), dataclasses.replace(spec.sim_config(trace_every=0), controller=law.family)
+            rollout.check_law(p, cfg)
+            problem = declared_reads(law, rollout.check_law(p, SimConfig(controller=law.family)))
         except LawError as e:
             raise LawError(f"{source}: controllers: {name}: {e}") from None
+        if problem:
+            raise LawError(f"{source}: controllers: {name}: {problem}")
         _LAWS_CHECKED.add(key)
+
+
+def declared_reads(law, unread: set[str]) -> str | None:
+    """What is wrong with what ``law`` declares it reads, given the params paths its step
+    leaves ``unread`` (:func:`qjax.rollout.check_law`, every scenario off, so that only the law
+    reads the vehicle estimate): a need it does not read (a sweep of it would be accepted and
+    change nothing), one it reads undeclared (the config key would be refused as having no
+    effect), or a gain of its tables that nothing reads. None when all agree."""
+    for need, path in NEEDS.items():
+        key = ESTIMATE_KEYS[need]
+        if need in law.needs and path in unread:
+            return f"{law.family}'s needs declare {need}, but its step never reads {path} (so {key} would change nothing): drop {need!r} from its needs"
+        if need not in law.needs and path not in unread:
+            return (f"{law.family}'s step reads {path} ({need} of the vehicle estimate), which its needs do not declare "
+                    f"(so {key} would be refused as having no effect): add {need!r} to its needs")
+    for table, cls in law.tables.items():
+        for gain in cls.model_fields:
+            if f"{law.table_path(table)}.{gain}" in unread:
+                return (f"{law.family}'s table [{table}] declares {gain}, but its step never reads it "
+                        f"(a sweep of {table}.{gain} would change nothing): read it, or remove it from the table")
+    return None
 
 
 def _origin(key: str, origins: dict, default: str) -> str:

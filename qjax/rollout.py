@@ -18,6 +18,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from qjax import controllers, xla
+from qjax.controllers import contract
 from qjax.controllers.common import Measured
 from qjax.sim import allocation, plant, reference, scenarios, stl
 from qjax.sim.params import Params
@@ -705,18 +706,22 @@ def _result(p: Params, cfg: SimConfig, md: Model, carry: Carry, trace, window_e)
     )
 
 
-def check_law(p: Params, cfg: SimConfig) -> None:
+def check_law(p: Params, cfg: SimConfig) -> set[str]:
     """Trace ``cfg``'s law through one step and the result, for one rollout's params and
     abstractly (nothing runs, nothing compiles): a law from outside qjax that breaks its
     contract raises :class:`~qjax.errors.LawError` here (see :mod:`qjax.controllers.contract`),
-    before a study computes anything."""
+    before a study computes anything. Returns the params paths (``controller.com0``) that
+    nothing of the step, its carry and the result depends on."""
 
     def one(p, on):
         md = model(p, cfg)
         carry, _ = step(cfg, p, md, start(p, cfg), gate_of(cfg, on))
-        return _result(p, cfg, md, carry, None, None)
+        return carry, _result(p, cfg, md, carry, None, None)
 
-    jax.eval_shape(one, p, jnp.asarray(True))
+    leaves, tree = jax.tree_util.tree_flatten_with_path(p)
+    closed = jax.make_jaxpr(lambda xs: one(jax.tree.unflatten(tree, xs), jnp.asarray(True)))([x for _, x in leaves])
+    names = [jax.tree_util.keystr(k, simple=True, separator=".") for k, _ in leaves]
+    return {name for name, unread in zip(names, contract.unread_inputs(closed)) if unread}
 
 
 def event_time(p: Params, cfg: SimConfig):

@@ -152,11 +152,12 @@ def wrong_dtype(state, *a):
     cmd, nxt = good(state, *a)
     return cmd, S(jnp.int32(1))
 
-def spec(name, control, est=estimates):
+def spec(name, control, est=estimates, needs=("mass",), reads_gain=True):
     class Gains(qjax.GainTable):
         k: Positive = gain(1.0, "1")
-    return qjax.LawSpec(name, law, lambda c: S(jnp.zeros_like(c.gamma_z0)), control, est, tables={name: Gains},
-                        variants={name: qjax.Variant()}, needs=("mass",))
+    own = (lambda c: (c.gamma_z0 * getattr(c.plugins, name).k,)) if reads_gain else law
+    return qjax.LawSpec(name, own, lambda c: S(jnp.zeros_like(c.gamma_z0)), control, est, tables={name: Gains},
+                        variants={name: qjax.Variant()}, needs=needs)
 
 GOOD = spec("c_good", good)
 TWO_STATES = spec("c_two", two_states)
@@ -165,6 +166,9 @@ RAISES = spec("c_raises", raises)
 VECTOR = spec("c_vector", vector)
 WRONG_DTYPE = spec("c_dtype", wrong_dtype)
 NO_ESTIMATES = spec("c_noest", good, lambda s, lw: lw)
+UNREAD_NEED = spec("c_unread", good, needs=("mass", "inertia"))
+UNDECLARED = spec("c_undeclared", good, needs=())
+UNREAD_GAIN = spec("c_idle", good, reads_gain=False)
 """
 
 
@@ -176,6 +180,14 @@ NO_ESTIMATES = spec("c_noest", good, lambda s, lw: lw)
     ("VECTOR", r"c_vector.control\(\) returned Command.z as float32\[2\]; each field is one floating-point scalar per rollout"),
     ("WRONG_DTYPE", r"c_dtype.control\(\) returned the next state's .a as int32\[\], where the state it was given has float32\[\]"),
     ("NO_ESTIMATES", r"c_noest.estimates\(\) must return a qjax.controllers.common.Estimates, got a tuple"),
+    # what a law declares it reads is checked against what its step reads (a need or gain it
+    # declares but never reads was accepted in a sweep, which then changed nothing)
+    ("UNREAD_NEED", r"c_unread's needs declare inertia, but its step never reads controller.inertia \(so "
+                    r"controller.inertia_estimate would change nothing\): drop 'inertia' from its needs"),
+    ("UNDECLARED", r"c_undeclared's step reads controller.gamma_z0 \(mass of the vehicle estimate\), which its needs do not declare "
+                   r"\(so controller.mass_estimate would be refused as having no effect\): add 'mass' to its needs"),
+    ("UNREAD_GAIN", r"c_idle's table \[c_idle\] declares k, but its step never reads it \(a sweep of c_idle.k would change nothing\): "
+                    r"read it, or remove it from the table"),
 ])  # fmt: skip
 def test_a_law_that_breaks_its_contract_is_refused_in_one_line_before_anything_runs(tmp_path, monkeypatch, capsys, name, why):
     """Each of these ended in a JAX traceback of 70-106 lines (exit 1), after the sweep had made
@@ -207,7 +219,8 @@ def test_the_contract_passes_every_builtin_law_and_a_good_plugin_and_guards_a_tr
     for name in ("adaptive", "adaptive_full", "pid", "geometric"):
         law = controllers.spec_of(name)
         monkeypatch.setattr(controllers, "family", lambda f, law=law: contract.checked(law))
-        rolling.check_law(config.to_params(spec, name), dataclasses.replace(cfg, controller=law.family))
+        unread = rolling.check_law(config.to_params(spec, name), dataclasses.replace(cfg, controller=law.family))
+        assert config.declared_reads(law, unread) is None  # its needs and gains are what its step reads
     monkeypatch.undo()
     (tmp_path / "broken_laws.py").write_text(BROKEN)
     monkeypatch.syspath_prepend(str(tmp_path))

@@ -123,3 +123,39 @@ def _control(out, state, *args) -> str | None:
 
 def _estimates(out, *args) -> str | None:
     return _scalars(out, Estimates)
+
+
+# calls whose jaxpr maps their inputs and outputs one to one (followed into); any other
+# equation with a sub-jaxpr (a loop, a conditional) reads every input once any output is live
+_CALLS = ("pjit", "jit", "closed_call", "core_call", "custom_jvp_call", "custom_vjp_call", "checkpoint", "remat")
+
+
+def unread_inputs(closed) -> list[bool]:
+    """Per input of a closed jaxpr, whether no output depends on it. Sound, not exact: a loop
+    or a conditional counts as reading all its inputs, so an input called unread is unread."""
+    return [not r for r in _reads(closed.jaxpr, (True,) * len(closed.jaxpr.outvars), {})]
+
+
+def _reads(jaxpr, wanted: tuple, memo: dict) -> tuple:
+    """Per input of ``jaxpr``, whether an output in ``wanted`` depends on it (memoised per
+    jaxpr and ``wanted``: a call's jaxpr recurs at every call site)."""
+    key = (id(jaxpr), wanted)
+    if key not in memo:
+        live = {v for v, w in zip(jaxpr.outvars, wanted) if w and not hasattr(v, "val")}
+        for eqn in reversed(jaxpr.eqns):
+            out = tuple(v in live for v in eqn.outvars)
+            if not (any(out) or eqn.effects):
+                continue
+            inner = _call_jaxpr(eqn)
+            reads = (True,) * len(eqn.invars) if inner is None else _reads(inner, out, memo)
+            live |= {v for v, r in zip(eqn.invars, reads) if r and not hasattr(v, "val")}
+        memo[key] = (jaxpr, tuple(v in live for v in jaxpr.invars))  # the jaxpr is kept so that its id stays its own
+    return memo[key][1]
+
+
+def _call_jaxpr(eqn):
+    if eqn.primitive.name not in _CALLS:
+        return None
+    subs = [getattr(v, "jaxpr", v) for v in eqn.params.values() if hasattr(v, "eqns") or hasattr(getattr(v, "jaxpr", None), "eqns")]
+    fits = [j for j in subs if len(j.invars) == len(eqn.invars) and len(j.outvars) == len(eqn.outvars)]
+    return fits[0] if fits else None

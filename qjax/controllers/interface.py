@@ -26,7 +26,9 @@ The functions (scalars on the hot path; every argument is a JAX value or a Named
   (the allocation uses it) and the mass, for traces and the results table.
 
 What a law reads of the vehicle estimate is declared in ``needs`` (``NEEDS`` lists the
-choices), so that a swept estimate no listed law reads is refused as having no effect.
+choices), so that a swept estimate no listed law reads is refused as having no effect; a
+plug-in's ``needs`` and gains are checked against what its step reads
+(:func:`qjax.config.declared_reads`).
 """
 
 from __future__ import annotations
