@@ -11,6 +11,7 @@ import textwrap
 import time
 from pathlib import Path
 
+import jax
 import jax.numpy as jnp
 import numpy as np
 import pandas as pd
@@ -816,6 +817,70 @@ def test_a_sweep_that_draws_a_scenarios_switch_gives_its_settings_their_effect(t
     assert _load(tmp_path, SWEEP + gust).features()["gust"]
     with pytest.raises(ConfigError, match=r"wind.gust.onset: has no effect: wind.gust.peak is 0"):
         _load(tmp_path, SWEEP + gust.split("[axes")[0])
+
+
+ALL_ON = """
+"actuator.tau_m" = 0.02
+"actuator.delay_steps" = 1
+"sensors.delay_steps" = 1
+"sensors.noise_std" = [[0.002, 0.002, 0.002], [0.01, 0.01, 0.01], [0.0017, 0.0017, 0.0017], [0.0087, 0.0087, 0.0087]]
+"sensors.bias" = [[0.001, 0.0, 0.0], [0.0, 0.0, 0.0], [0.0, 0.0, 0.0], [0.0, 0.0, 0.0]]
+"sensors.bias_walk" = [[0.001, 0.0, 0.0], [0.0, 0.0, 0.0], [0.0, 0.0, 0.0], [0.0, 0.0, 0.0]]
+"wind.air_velocity" = [1.0, 0.0, 0.0]
+"wind.drag_linear" = [0.1, 0.1, 0.1]
+"wind.drag_quadratic" = [0.05, 0.05, 0.05]
+"wind.turbulence.level" = "light"
+"wind.gust.peak" = 2.0
+"wind.gust.onset" = 0.05
+"wind.gust.length" = 0.05
+"wind.step_velocity" = [0.5, 0.0, 0.0]
+"wind.step_time" = 0.1
+"wind.step_ramp" = 0.02
+"payload.mode" = "release"
+"payload.mass" = 0.2
+"payload.time" = 0.1
+"actuator.effectiveness" = [0.8, 1.0, 1.0, 1.0]
+"actuator.fault_time" = 0.1
+"vehicle.max_rotor_speed_sq" = 100.0
+"""
+
+
+@pytest.mark.parametrize("scenarios", ["", ALL_ON], ids=["all-off", "all-on"])
+def test_every_axis_a_sweep_accepts_is_read_by_a_step_of_one_of_its_controllers(tmp_path, scenarios):
+    """The rules that refuse an axis as having no effect (a scenario off, a partner unset, a
+    reference field its kind does not read, a gain or estimate no listed law reads) against an
+    independent oracle: the traced step itself, walked back from its outputs to the params it
+    reads (``rollout.check_law``). Each params leaf is swept in turn; every axis the loader
+    accepts must be read by one of the sweep's controllers."""
+    from qjax import controllers, rollout
+
+    laws = '["adaptive", "non_adaptive", "adaptive_full", "pid", "geometric", "geometric_integral"]'
+    body = f"n = 1\nhorizon = 0.2\ncontrollers = {laws}\n[set]\n{scenarios}"
+    base = sampling.load(sweep_file(tmp_path, body))
+    leaves = {".".join(k.name for k in kp): np.asarray(x) for kp, x in jax.tree_util.tree_flatten_with_path(config.to_params(base.run, "pid"))[0]}
+    unread, accepted = {}, []
+    for path in sampling.leaf_paths(config.to_params(base.run, "pid")):
+        v = leaves[path]
+        if v.dtype.kind != "f":
+            continue
+        axis = {"dist": "grid", "values": [float(v), float(v) + 1.0]} if "delay_steps" in path else {"dist": "relative", "spread": 0.05}
+        if "delay_steps" not in path and not np.all(np.isfinite(v) & (v != 0)):  # relative needs a finite, nonzero value
+            axis = {"dist": "uniform", "low": 0.5, "high": 1.0} if v.shape == () else {"dist": "normal", "mean": np.where(np.isfinite(v), v, 1.0).tolist(), "std": 1e-3}
+        try:
+            sw = sampling.load(sweep_file(tmp_path, body + f"[axes.\"{path}\"]\n" + "\n".join(f"{k} = {json.dumps(x)}" for k, x in axis.items()) + "\n"))
+            cfg = sw.sim_config()
+        except ConfigError:
+            continue
+        accepted.append(path)
+        for name in sw.spec.controllers:  # traced as needed: most paths are read by the first
+            family = controllers.spec_of(name).family
+            if (cfg, family) not in unread:
+                unread[cfg, family] = rollout.check_law(config.to_params(sw.run, name), dataclasses.replace(cfg, controller=family))
+            if path not in unread[cfg, family]:
+                break
+        else:
+            raise AssertionError(f"{path} accepted, but no step of {', '.join(sw.spec.controllers)} reads it")
+    assert len(accepted) >= (65 if scenarios else 50), accepted  # 71 and 55 when written
 
 
 def test_a_swept_event_time_past_the_horizon_is_refused_or_rejected(tmp_path, capsys):
