@@ -332,23 +332,7 @@ def _bench(args) -> int:
         from qjax.study import storage
 
         storage.check_writable(Path(args.json).parent or Path("."), "--json")
-    instead = [f"--{k}" for k in ("profile", "fusion", "blocks", "segments", "scenario", "controllers") if getattr(args, k)]
-    if len(instead) > 1 or (instead and args.grad):
-        raise ConfigError(f"{' and '.join(instead + ['--grad'] * bool(args.grad))}: each of --profile, --fusion, --blocks, --segments, "
-                          "--scenario and --controllers runs instead of the default measurement (which --grad extends): choose one")  # fmt: skip
-    shaping = [k for k, v in (("--quick", args.quick), ("--full", args.full), ("--sizes", args.sizes)) if v]  # the default measurement's
-    if args.quick and args.full:  # --quick ran, and --full was ignored
-        raise ConfigError("--quick and --full: choose one (or neither: the default sizes and horizon)")
-    if instead and shaping:
-        raise ConfigError(f"{shaping[0]}: has no effect with {instead[0]}, which runs its own sizes (it shapes the default measurement)")
-    if args.profile:
-        from qjax import controllers
-
-        controllers.registry().lookup(args.profile)  # an unknown law: refused in one line, before any compile
-    if args.profile and args.horizon is not None and args.horizon > 2:
-        raise ConfigError(f"--horizon: with --profile must be in (0, 2] s (the profile keeps an event per kernel and step), got {args.horizon:g}")
-    if args.blocks and any(b < 1 or b > 4096 for b in args.blocks):
-        raise ConfigError(f"--blocks: rows per device must be in 1 .. 4096, got {list(args.blocks)}")
+    instead = _check_bench(args)
     if instead:
         if args.profile:
             from qjax import tune
@@ -379,6 +363,36 @@ def _bench(args) -> int:
         bench.write_json(report, args.json)
         print(f"wrote {args.json}")
     return 0
+
+
+def _check_bench(args) -> list[str]:
+    """Refuse ``qjax bench`` options that clash or name nothing, before anything compiles;
+    the options that run instead of the default measurement."""
+    instead = [f"--{k}" for k in ("profile", "fusion", "blocks", "segments", "scenario", "controllers") if getattr(args, k)]
+    if len(instead) > 1 or (instead and args.grad):
+        raise ConfigError(f"{' and '.join(instead + ['--grad'] * bool(args.grad))}: each of --profile, --fusion, --blocks, --segments, "
+                          "--scenario and --controllers runs instead of the default measurement (which --grad extends): choose one")  # fmt: skip
+    shaping = [k for k, v in (("--quick", args.quick), ("--full", args.full), ("--sizes", args.sizes)) if v]  # the default measurement's
+    if args.quick and args.full:  # --quick ran, and --full was ignored
+        raise ConfigError("--quick and --full: choose one (or neither: the default sizes and horizon)")
+    if instead and shaping:
+        raise ConfigError(f"{shaping[0]}: has no effect with {instead[0]}, which runs its own sizes (it shapes the default measurement)")
+    for option, values in (("--sizes", args.sizes), ("--controllers", args.controllers), ("--scenario", args.scenario), ("--blocks", args.blocks)):
+        twice = sorted({str(v) for v in values or () if list(values).count(v) > 1})
+        if twice:  # each was measured again, as if it were another case
+            raise ConfigError(f"{option}: {', '.join(twice)} listed twice (each is measured once)")
+    from qjax import controllers
+
+    for option, name in [("--profile", args.profile)] * bool(args.profile) + [("--controllers", c) for c in args.controllers or ()]:
+        try:  # an unknown law: refused in one line naming the option, before any compile
+            controllers.registry().lookup(name)
+        except ConfigError as e:
+            raise ConfigError(f"{option}: {str(e).removeprefix('controllers: ')}") from None
+    if args.profile and args.horizon is not None and args.horizon > 2:
+        raise ConfigError(f"--horizon: with --profile must be in (0, 2] s (the profile keeps an event per kernel and step), got {args.horizon:g}")
+    if args.blocks and any(b < 1 or b > 4096 for b in args.blocks):
+        raise ConfigError(f"--blocks: rows per device must be in 1 .. 4096, got {list(args.blocks)}")
+    return instead
 
 
 def _worst(args) -> int:

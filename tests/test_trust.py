@@ -349,7 +349,13 @@ def test_stress_fits_clear_data_and_tells_a_failed_fit_from_data_that_cannot_loc
     (["bench", "--sizes", "100000000"], "--sizes: every batch size must be in [1, 1048576], got [100000000]"),  # one batch: unbounded
     (["bench", "--profile", "--horizon", "10"], "--horizon: with --profile must be in (0, 2] s"),
     (["bench", "--profile", "--fusion"], "--profile and --fusion: each of --profile"),
-    (["bench", "--profile", "nope"], "controllers: unknown 'nope'; allowed: adaptive"),
+    (["bench", "--profile", "nope"], "--profile: unknown 'nope'; allowed: adaptive"),
+    # named the main sweep and its overrides (n = 65536, ...), or nothing of the option; and the
+    # same case listed twice was measured twice, as another case
+    (["bench", "--controllers", "pid", "nope"], "--controllers: unknown 'nope'; allowed: adaptive"),
+    (["bench", "--controllers", "pid", "pid"], "--controllers: pid listed twice (each is measured once)"),
+    (["bench", "--sizes", "64", "64"], "--sizes: 64 listed twice"),
+    (["bench", "--scenario", "all-on", "all-on"], "--scenario: all-on listed twice"),
     (["bench", "--scenario", "all-on", "--grad"], "--scenario and --grad: each of"),
     # each ran without the option: --full under --quick, and the sizes of the default measurement under another
     (["bench", "--quick", "--full"], "--quick and --full: choose one"),
