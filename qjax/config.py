@@ -67,6 +67,29 @@ def steps_of(horizon: float, dt: float, key: str = "horizon") -> int:
     return n
 
 
+def last_start(horizon: float, dt: float, dtype: str) -> float:
+    """The start of the last control period as the rollout computes it (``rollout.time_of``:
+    ``(n - 1) dt`` in ``dtype``): the latest time an event acts at, since an event takes effect
+    at the first period that starts at or after its time."""
+    return float(np.asarray(n_steps_for(horizon, dt) - 1, dtype) * np.asarray(dt, dtype))
+
+
+def too_late(path: str, t, horizon: float, dt: float, dtype: str) -> np.ndarray:
+    """Where event times ``t`` of ``path`` (a key of ``RunSpec.EVENT_TIMES``) act on no control
+    period: after the last one's start (in ``dtype``, as the rollout compares them), or inf
+    where the event must happen."""
+    t = np.asarray(t, float)
+    with np.errstate(over="ignore"):
+        late = t.astype(dtype) > np.asarray(last_start(horizon, dt, dtype), dtype)
+    return (late & np.isfinite(t)) | (np.isinf(t) & (t > 0) & (not RunSpec.EVENT_TIMES[path]))
+
+
+def event_rule(path: str, horizon: float, dt: float, dtype: str) -> str:
+    """What an event time of ``path`` must be, in words (a config's and a sweep's refusal)."""
+    return (f"must lie inside the horizon, by the start of its last control period ({last_start(horizon, dt, dtype):g} s of {horizon:g} s: "
+            "an event acts from the first period at or after its time)")
+
+
 def shortest(path: str, dt: float) -> float:
     """The shortest duration ``path`` (a key of ``RunSpec.DURATIONS``) may take, in s."""
     return RunSpec.DURATIONS[path] * dt
@@ -505,22 +528,24 @@ class RunSpec(_Section):
         for key, d in (("actuator.delay_steps", self.actuator.delay_steps), ("sensors.delay_steps", self.sensors.delay_steps)):
             if d >= n:
                 raise ValueError(f"{key}: must be shorter than the horizon ({n} steps), got {d}")
+        late = lambda key, t: too_late(key, t, h, self.sim.dt, self.sim.dtype)  # noqa: E731
+        rule = lambda key, t: f"{key}: {event_rule(key, h, self.sim.dt, self.sim.dtype)}, got {t:g}"  # noqa: E731
         if self.payload.mode != "none":
-            if self.payload.time > h:
-                raise ValueError(f"payload.time: the event must lie inside the horizon [0, {h:g}] s, got {self.payload.time:g}")
+            if late("payload.time", self.payload.time):
+                raise ValueError(rule("payload.time", self.payload.time))
             m, r = self.vehicle.mass + self.payload.mass, np.asarray(self.payload.position)
             i_o = self.vehicle.inertia_matrix() + self.payload.mass * (r @ r * np.eye(3) - np.outer(r, r))
             com = (self.vehicle.mass * np.asarray(self.vehicle.com) + self.payload.mass * r) / m
             if np.linalg.eigvalsh(i_o - m * (com @ com * np.eye(3) - np.outer(com, com))).min() <= 0:
                 raise ValueError("payload.position: with the payload the inertia about the centre of mass is not positive definite")
-        if self.wind.gust.peak != 0 and self.wind.gust.onset > h:
-            raise ValueError(f"wind.gust.onset: must lie inside the horizon [0, {h:g}] s, got {self.wind.gust.onset:g}")
+        if self.wind.gust.peak != 0 and late("wind.gust.onset", self.wind.gust.onset):
+            raise ValueError(rule("wind.gust.onset", self.wind.gust.onset))
         if self.wind.gust.peak != 0 and self.wind.gust.length < shortest("wind.gust.length", self.sim.dt):
             raise ValueError(f"wind.gust.length: {duration_rule('wind.gust.length', self.sim.dt)}, got {self.wind.gust.length:g}")
-        if self.actuator.fault and self.actuator.fault_time > h:
-            raise ValueError(f"actuator.fault_time: must lie inside the horizon [0, {h:g}] s, got {self.actuator.fault_time:g}")
-        if any(self.wind.step_velocity) and math.isfinite(self.wind.step_time) and self.wind.step_time > h:
-            raise ValueError(f"wind.step_time: must lie inside the horizon [0, {h:g}] s, got {self.wind.step_time:g}")
+        if self.actuator.fault and late("actuator.fault_time", self.actuator.fault_time):
+            raise ValueError(rule("actuator.fault_time", self.actuator.fault_time))
+        if any(self.wind.step_velocity) and late("wind.step_time", self.wind.step_time):
+            raise ValueError(rule("wind.step_time", self.wind.step_time))
         return self
 
     def features(self) -> dict:

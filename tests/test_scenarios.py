@@ -437,7 +437,7 @@ def test_gradients_flow_through_a_stochastic_rollout_with_the_key_fixed():
         ("actuator.delay_steps=70000", "actuator.delay_steps"),
         ("actuator.effectiveness=[0.5, 1, 1]", "actuator.effectiveness: needs 4 values"),
         ("wind.gust.onset=100.0", "wind.gust.onset: must lie inside the horizon"),
-        ("payload.time=100.0", "payload.time: the event must lie inside the horizon"),
+        ("payload.time=100.0", "payload.time: must lie inside the horizon"),
         # a point mass added to a valid body always leaves the inertia about the new CoM positive
         # definite; the only way to an indefinite one is a negative payload mass
         ("payload.mass=-0.1", "payload.mass: Input should be greater than or equal to 0"),

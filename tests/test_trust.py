@@ -803,7 +803,7 @@ def test_drawn_values_obey_the_bounds_the_spec_states(tmp_path):
         (["sim.controllers=['geometric', 'pid']", "controller.com0=[0.01, 0.0]"], "controller.com0: has no effect: none of the controllers (geometric, pid) reads it"),
         (["controller.inertia_estimate=[0.03, 0.03, 0.03]"], "controller.inertia_estimate: has no effect: none of the controllers (adaptive, non_adaptive) reads it"),
         # every other event past the horizon was refused; a wind step after it ran as no step
-        (["wind.step_velocity=[1.0, 0.0, 0.0]", "wind.step_time=5.0"], "wind.step_time: must lie inside the horizon [0, 0.2] s, got 5"),
+        (["wind.step_velocity=[1.0, 0.0, 0.0]", "wind.step_time=5.0"], "wind.step_time: must lie inside the horizon, by the start of its last control period (0.199 s of 0.2 s"),
     ],
 )
 def test_a_setting_the_config_leaves_without_effect_is_refused_naming_its_origin(tmp_path, capsys, sets, words):
@@ -889,27 +889,51 @@ def test_every_axis_a_sweep_accepts_is_read_by_a_step_of_one_of_its_controllers(
     assert len(accepted) >= (65 if scenarios else 50), accepted  # 71 and 55 when written
 
 
+LAST = "must lie inside the horizon, by the start of its last control period "  # an event time's rule
+
+@pytest.mark.parametrize("dtype", ["float32", "float64"])
+def test_an_event_after_the_last_control_periods_start_is_refused_it_acted_on_no_period(dtype):
+    """Regression: an event time was accepted up to the horizon itself, but an event acts from
+    the first control period that starts at or after it, and the last one starts at horizon - dt.
+    A payload attached at 0.9995 s of a 1 s flight flew exactly as no payload (bit for bit), and
+    a grid of fault times [0.1, 0.2] over 0.2 s ran its 0.2 cell without a fault, each row
+    recording the event."""
+    from qjax import rollout
+
+    sets = [f"sim.dtype='{dtype}'", "sim.horizon=0.2", "payload.mode='attach'", "payload.mass=0.3"]
+    for t in ("0.2", "0.1995"):
+        with pytest.raises(ConfigError, match=r"payload.time: must lie inside the horizon, by the start of its last control period \(0.199 s of 0.2 s"):
+            config.load(BASE, sets + [f"payload.time={t}"])
+    config.load(BASE, sets + ["payload.time=0.199"])  # the last period's start: it acts on that period
+    assert config.too_late("payload.time", [0.199, 0.1995, 0.2, np.inf], 0.2, 0.001, dtype).tolist() == [False, True, True, True]
+    assert config.too_late("actuator.fault_time", [0.199, np.inf], 0.2, 0.001, dtype).tolist() == [False, False]  # inf: no fault
+    # the bound is the rollout's own comparison: the last period's time, in the state's dtype, reaches it
+    last = rollout.time_of(jnp.asarray(199), 0.001, jnp.dtype(dtype))
+    assert bool(last >= jnp.asarray(config.last_start(0.2, 0.001, dtype), dtype)) and float(last) == config.last_start(0.2, 0.001, dtype)
+
+
 def test_a_swept_event_time_past_the_horizon_is_refused_or_rejected(tmp_path, capsys):
     """A sweep drew a gust onset (fault, payload, wind step time) past the horizon without a word,
     and its rows recorded an event the flight never had; the base config's own event was refused."""
     head = SWEEP.replace('[axes."wind.force"]', '[set]\n"wind.gust.peak" = 2.0\n"wind.gust.onset" = 0.1\n[axes."wind.force"]')
     onset = '[axes."wind.gust.onset"]\ndist = "uniform"\nlow = 0.0\nhigh = 0.4\n'
-    with pytest.raises(ConfigError, match=r'axes.wind.gust.onset: the distribution reaches 0.4 s, but wind.gust.onset must lie inside the horizon \[0, 0.2\] s; narrow it'):
+    with pytest.raises(ConfigError, match=r"axes.wind.gust.onset: the distribution reaches 0.4 s, but wind.gust.onset " + LAST + r"\(0.199 s of 0.2 s: .*\); narrow it"):
         _load(tmp_path, head + onset)
     sw = _load(tmp_path, head.replace("n = 6", 'n = 6\non_invalid = "reject"') + onset)
-    values = {"wind.gust.onset": np.array([0.0, 0.2, 0.2001, np.inf]), "wind.force": np.zeros((4, 3)), "vehicle.com": np.zeros((4, 3))}
+    values = {"wind.gust.onset": np.array([0.0, 0.199, 0.1995, np.inf]), "wind.force": np.zeros((4, 3)), "vehicle.com": np.zeros((4, 3))}
     from qjax.study import constraints
 
     bad, why = constraints.invalid(sw, values, 4)
-    assert bad.tolist() == [False, False, True, True] and why[2] == "wind.gust.onset must lie inside the horizon [0, 0.2] s"
-    fault = '[set]\n"actuator.effectiveness" = [0.5, 1.0, 1.0, 1.0]\n[axes."actuator.fault_time"]\ndist = "grid"\nvalues = [0.1, 0.2]\n'
-    assert _load(tmp_path, SWEEP + fault).features()["rotor_fault"]  # inside the horizon: runs
+    assert bad.tolist() == [False, False, True, True] and why[2].startswith("wind.gust.onset " + LAST + "(0.199 s of 0.2 s")
+    fault = '[set]\n"actuator.effectiveness" = [0.5, 1.0, 1.0, 1.0]\n[axes."actuator.fault_time"]\ndist = "grid"\nvalues = [0.1, 0.199]\n'
+    assert _load(tmp_path, SWEEP + fault).features()["rotor_fault"]  # inside the horizon (at the last period's start): runs
     assert not constraints.breaks_timing(_load(tmp_path, SWEEP + fault), "actuator.fault_time", np.array([0.1, np.inf])).any()  # inf: never
     err = one_line_exit_2(capsys, ["sweep", str(sweep_file(tmp_path, SWEEP + fault)), "--horizon", "0.15", "--out", str(tmp_path / "o")])
-    assert "axes.actuator.fault_time: the distribution reaches 0.2 s, but actuator.fault_time must lie inside the horizon [0, 0.15] s" in err
+    assert "axes.actuator.fault_time: the distribution reaches 0.199 s, but actuator.fault_time " + LAST + "(0.149 s of 0.15 s" in err
     assert not (tmp_path / "o").exists()
     grid = sampling.load(sweep_file(tmp_path, SWEEP.replace("horizon = 0.2", "horizon = 0.3") + fault))
-    with pytest.raises(ConfigError, match=r"^--range: 0 to 0.5 reaches past what actuator.fault_time may be: actuator.fault_time must lie inside the horizon \[0, 0.3\] s$"):
+    tail = r"\(0.299 s of 0.3 s: an event acts from the first period at or after its time\)$"
+    with pytest.raises(ConfigError, match=r"^--range: 0 to 0.5 reaches past what actuator.fault_time may be: actuator.fault_time " + LAST + tail):
         stress.stress(grid, "actuator.fault_time", 0.0, 0.5)
 
 

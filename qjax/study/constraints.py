@@ -128,20 +128,19 @@ def timing_rule(sweep, path: str) -> str | None:
     """What a time of ``path`` must be, in words: an event time inside the horizon, a duration
     at least its control periods (None: ``path`` is neither)."""
     if path in config.RunSpec.EVENT_TIMES:
-        return f"{path} must lie inside the horizon [0, {sweep.run.sim.horizon:g}] s"
+        return f"{path} {config.event_rule(path, sweep.run.sim.horizon, sweep.run.sim.dt, sweep.run.sim.dtype)}"
     if path in config.RunSpec.DURATIONS:
         return f"{path} {config.duration_rule(path, sweep.run.sim.dt)}"
     return None
 
 
 def breaks_timing(sweep, path: str, values) -> np.ndarray:
-    """Where drawn times of ``path`` break its :func:`timing_rule`: an event time past the
-    horizon (or inf where the event must happen), a duration too short."""
+    """Where drawn times of ``path`` break its :func:`timing_rule`: an event time after the last
+    control period's start (or inf where the event must happen), a duration too short."""
     v = np.asarray(values, float)
     if path in config.RunSpec.DURATIONS:
         return v < config.shortest(path, sweep.run.sim.dt)
-    never = config.RunSpec.EVENT_TIMES[path]
-    return (np.isfinite(v) & (v > sweep.run.sim.horizon)) | (np.isinf(v) & (not never))
+    return config.too_late(path, v, sweep.run.sim.horizon, sweep.run.sim.dt, sweep.run.sim.dtype)
 
 
 def check_supports(sweep) -> None:
@@ -156,7 +155,8 @@ def check_supports(sweep) -> None:
         if b and _violates(b, lo, hi):
             reach = f"{np.min(lo):.3g}" if not ({"lt", "le"} & set(b)) else f"[{np.min(lo):.3g}, {np.max(hi):.3g}]"
             raise ConfigError(f"{where}: the distribution reaches {reach}, but {path} must {_rule(b)}; {hint}")
-        if path in config.RunSpec.EVENT_TIMES and (latest := _latest(lo, hi, config.RunSpec.EVENT_TIMES[path])) > sweep.run.sim.horizon:
+        latest = _latest(lo, hi, config.RunSpec.EVENT_TIMES[path]) if path in config.RunSpec.EVENT_TIMES else 0.0
+        if path in config.RunSpec.EVENT_TIMES and (not math.isfinite(latest) or breaks_timing(sweep, path, latest)):  # inf: unbounded
             raise ConfigError(f"{where}: the distribution reaches {latest:.3g} s, but {timing_rule(sweep, path)}; {hint}")
         if path in config.RunSpec.DURATIONS and breaks_timing(sweep, path, lo).any():
             raise ConfigError(f"{where}: the distribution reaches {np.min(lo):.3g} s, but {timing_rule(sweep, path)}; {hint}")
