@@ -713,15 +713,53 @@ def check_law(p: Params, cfg: SimConfig) -> set[str]:
     before a study computes anything. Returns the params paths (``controller.com0``) that
     nothing of the step, its carry and the result depends on."""
 
-    def one(p, on):
-        md = model(p, cfg)
-        carry, _ = step(cfg, p, md, start(p, cfg), gate_of(cfg, on))
-        return carry, _result(p, cfg, md, carry, None, None)
-
     leaves, tree = jax.tree_util.tree_flatten_with_path(p)
-    closed = jax.make_jaxpr(lambda xs: one(jax.tree.unflatten(tree, xs), jnp.asarray(True)))([x for _, x in leaves])
+    closed = jax.make_jaxpr(lambda xs: _one_step(jax.tree.unflatten(tree, xs), cfg))([x for _, x in leaves])
     names = [jax.tree_util.keystr(k, simple=True, separator=".") for k, _ in leaves]
     return {name for name, unread in zip(names, contract.unread_inputs(closed)) if unread}
+
+
+def _one_step(p: Params, cfg: SimConfig):
+    md = model(p, cfg)
+    carry, _ = step(cfg, p, md, start(p, cfg), gate_of(cfg, jnp.asarray(True)))
+    return carry, _result(p, cfg, md, carry, None, None)
+
+
+def flat_in(p: Params, cfg: SimConfig) -> frozenset[str]:
+    """The floating params paths the flight's derivative is zero in by construction: the
+    tangent of the state after the start and one step (whose code every step runs; the
+    metrics left out) does not read them, so no derivative of the trajectory, and of a metric
+    made of it (``ise``, the final error, ...), does. An event time that acts as a step at a
+    control period is one (a payload, a rotor fault, an unramped wind step: ``t >= time`` has
+    no derivative in ``time``). The trace reads shapes, not values: cached per config and shapes."""
+    key = (cfg, jax.tree.structure(p), tuple((jnp.shape(x), jnp.result_type(x)) for x in jax.tree.leaves(p)))
+    if key not in _FLAT:
+        _FLAT[key] = frozenset(_flat_in(p, cfg))
+    return _FLAT[key]
+
+
+_FLAT: dict = {}
+
+
+def _flat_in(p: Params, cfg: SimConfig) -> set[str]:
+    leaves, tree = jax.tree_util.tree_flatten_with_path(p)
+    floating = [i for i, (_, x) in enumerate(leaves) if jnp.issubdtype(jnp.result_type(x), jnp.floating)]
+
+    def tangents(xs, ts):
+        def f(ys):
+            full = [x for _, x in leaves]
+            for i, y in zip(floating, ys):
+                full[i] = y
+            carry = _one_step(jax.tree.unflatten(tree, full), cfg)[0]
+            out = jax.tree.leaves((carry.plant, carry.ctrl, carry.position_comp, carry.extra))
+            return [o for o in out if jnp.issubdtype(jnp.result_type(o), jnp.floating)]
+
+        return jax.jvp(f, (xs,), (ts,))[1]
+
+    xs = [jnp.asarray(leaves[i][1]) for i in floating]
+    closed = jax.make_jaxpr(tangents)(xs, [jnp.zeros_like(x) for x in xs])
+    unread = contract.unread_inputs(closed)[len(xs):]
+    return {jax.tree_util.keystr(leaves[i][0], simple=True, separator=".") for i, u in zip(floating, unread) if u}
 
 
 def event_time(p: Params, cfg: SimConfig):

@@ -127,15 +127,22 @@ controllers = ["adaptive"]
 "sim.dtype" = "float64"
 "reference.kind" = "min_jerk"
 "reference.duration" = 2.0
+"actuator.effectiveness" = [0.8, 1.0, 1.0, 1.0]
 [axes."wind.force"]
 dist = "horizontal"
 magnitude = { dist = "uniform", low = 0.2, high = 1.0 }
 [axes."vehicle.mass"]
 dist = "relative"
 spread = 0.1
+[axes."actuator.fault_time"]
+dist = "uniform"
+low = 0.05
+high = 0.25
 """
     sw = sampling.load(_sweep(tmp_path, body))
     df = sensitivity.gradient(sw, "adaptive", 3, "ise", checkpoint_every=0)
+    fault = df[df.parameter == "actuator.fault_time"]  # a step at a period: no gradient, where it was reported as a measured 0
+    assert len(fault) == 1 and fault.mean_abs_gradient.isna().all() and fault.sensitivity.isna().all() and df.mean_abs_gradient.notna().sum() == 3
     from qjax.rollout import rollout
     from qjax.study import batch as batching
 

@@ -912,6 +912,39 @@ def test_an_event_after_the_last_control_periods_start_is_refused_it_acted_on_no
     assert bool(last >= jnp.asarray(config.last_start(0.2, 0.001, dtype), dtype)) and float(last) == config.last_start(0.2, 0.001, dtype)
 
 
+def test_a_derivative_that_is_zero_by_construction_is_no_measured_zero(tmp_path):
+    """Regression: the gradient sensitivity of a sweep drawing a rotor fault's time gave it
+    "mean |gradient| 0, sensitivity 0", last of its table, where Spearman ranked it first
+    (rho -0.83 on 16 draws): the fault acts as a step at a control period, so the flight's
+    derivative in its time is zero by construction. ``rollout.flat_in`` finds such params from
+    the traced step's tangent; the table gives them no gradient (NaN, shown "-") and says why."""
+    from qjax import rollout
+
+    sw = sampling.load(sweep_file(tmp_path, "n = 1\nhorizon = 0.2\ncontrollers = [\"adaptive\"]\n[set]\n" + ALL_ON))
+    p = config.to_params(sw.run, "adaptive")
+    flat = rollout.flat_in(p, dataclasses.replace(sw.sim_config(), controller="adaptive"))
+    assert {"actuator.fault_time", "payload.time"} <= flat  # steps at a period
+    assert not {"wind.gust.onset", "wind.gust.length", "wind.force", "vehicle.mass", "vehicle.com", "controller.gains.k_pxy"} & flat  # smooth
+    grad = pd.DataFrame({"parameter": ["wind.force.x", "actuator.fault_time"], "mean_abs_gradient": [0.14, np.nan]})
+    assert report.sensitivity_flat_note(grad).startswith("No gradient (-) for actuator.fault_time: the flight's derivative in it is zero by construction")
+    assert report.sensitivity_flat_note(grad.iloc[:1]) == ""
+
+
+def test_worst_and_form_refuse_a_search_along_a_derivative_that_is_zero_by_construction(tmp_path, capsys):
+    """Regression: ``qjax worst`` ascended a rotor fault's time with a gradient of 0 (it stayed
+    where it started, reported as the search's finding), and FORM's HL-RF would put a design
+    point at its median, whatever its effect. Each is refused before anything compiles."""
+    fault = '[set]\n"actuator.effectiveness" = [0.7, 1.0, 1.0, 1.0]\n[axes."actuator.fault_time"]\ndist = "uniform"\nlow = 0.05\nhigh = 0.15\n'
+    path = str(sweep_file(tmp_path, "n = 8\nseed = 1\nhorizon = 0.2\ncontrollers = [\"adaptive\"]\n" + fault))
+    err = one_line_exit_2(capsys, ["worst", path, "--out", str(tmp_path / "w")])
+    assert err.endswith("no axis the ascent can move: actuator.fault_time: the flight's derivative in it is zero by construction "
+                        "(an event that acts as a step at a control period); use qjax sweep or qjax stress along it")
+    err = one_line_exit_2(capsys, ["reliability", path, "--metric", "ise", "--threshold", "1", "--out", str(tmp_path / "r")])
+    assert err.startswith("qjax: error: --method form,sorm,is: they need the gradient, and actuator.fault_time: the flight's derivative")
+    assert err.endswith("use --method subset, nais or mc (sampling, no gradient)")
+    assert not (tmp_path / "w").exists() and not (tmp_path / "r").exists()
+
+
 def test_a_swept_event_time_past_the_horizon_is_refused_or_rejected(tmp_path, capsys):
     """A sweep drew a gust onset (fault, payload, wind step time) past the horizon without a word,
     and its rows recorded an event the flight never had; the base config's own event was refused."""

@@ -31,7 +31,7 @@ import numpy as np
 from qjax import config, xla
 from qjax.controllers import family_of
 from qjax.errors import ConfigError
-from qjax.rollout import BAD_STATUSES, STATUS_NAMES, draws_noise, rollout, summarize
+from qjax.rollout import BAD_STATUSES, STATUS_NAMES, draws_noise, flat_in, rollout, summarize
 from qjax.study import batch as batching
 from qjax.study import objectives, rare, sampling, standard, worst
 
@@ -115,6 +115,18 @@ def problem(sw: sampling.Sweep, metric: str, threshold: float | None, controller
                               soft_tilt=objectives.SOFT_TILT_BETA if metric == "peak_tilt" else 0.0)  # fmt: skip
     _, template, _ = batching.draw_batch_at(sw, np.array([noise_sample]))
     return Problem(sw, controller, metric, threshold, transform, noise_sample, cfg, template)
+
+
+def check_gradient(pb: Problem, methods) -> None:
+    """Refuse FORM, SORM and importance sampling (which start from FORM's design points) where
+    the flight's derivative in a coordinate is zero by construction: HL-RF would put its
+    design point at that coordinate's median, whatever its effect."""
+    needing = [m for m in methods if m in ("form", "sorm", "is")]
+    if needing:
+        flat = [p for p in pb.sw.axes if p in flat_in(jax.tree.map(lambda x: x[0], pb.template), pb.cfg)]
+        if flat:
+            raise ConfigError(f"--method {','.join(needing)}: they need the gradient, and {', '.join(flat)}: {worst.FLAT}; "
+                              "use --method subset, nais or mc (sampling, no gradient)")
 
 
 def _g(pb: Problem, summary: dict):
@@ -368,6 +380,7 @@ def run(sweep_path: str, out_dir: str, metric: str, threshold: float | None = No
     with storage.nothing_left_on_refusal(out_dir):
         out = storage.check_writable(out_dir)
         pb = problem(sw, metric, threshold, controller, noise_sample)
+        check_gradient(pb, methods)
         result, seen = estimate(pb, methods, target_cov, budget, sw.spec.seed if seed is None else seed, starts, level_size, kernel, log)
     result.update(sweep_file=str(sweep_path), metric=metric, threshold=threshold, methods=list(methods), figure=None)
     storage.write_json(_plain(result), out / "reliability.json")  # the estimates first: a figure is no reason to lose them

@@ -247,6 +247,14 @@ def sensitivity_draws_note(grad, manifest: dict) -> str:
     return note + (f", less the {first - kept} its constraints rejected" if kept < first else "")
 
 
+def sensitivity_flat_note(grad) -> str:
+    """Why a parameter has no gradient (``-``): the flight's derivative in it is zero by
+    construction (:func:`qjax.rollout.flat_in`), which is no measured zero."""
+    flat = sorted(set(grad.parameter[grad.mean_abs_gradient.isna()])) if isinstance(grad, pd.DataFrame) and len(grad) else []
+    return (f"No gradient (-) for {', '.join(flat)}: the flight's derivative in it is zero by construction (an event that acts as "
+            "a step at a control period), not a measured zero; Spearman's row below ranks it." if flat else "")  # fmt: skip
+
+
 def sensitivity_tables(table: pd.DataFrame, manifest: dict, out: Path) -> dict:
     """The sensitivity ranking of a sweep (see :mod:`qjax.study.sensitivity`): Spearman's rank
     correlation always, between-level tests for discrete axes, Sobol' indices for a Saltelli
@@ -695,6 +703,7 @@ def build(out_dir: str | Path, k_worst: int = 10, formats: tuple[str, ...] = ())
         pairwise=None if pw is None else pw.to_dict("records"), ranking=None if rank_df is None else rank_df.to_dict("records"),
         alpha=ALPHA, laws=LAW_NOTES, sens={k: (v.to_dict("records") if isinstance(v, pd.DataFrame) else v) for k, v in sens.items()},
         sequential=manifest.get("sequential"), worst_case=worst_case, sens_draws=sensitivity_draws_note(sens.get("gradient"), manifest),
+        sens_flat=sensitivity_flat_note(sens.get("gradient")),
         worst=worst_df.to_dict("records"), worst_cols=list(worst_df.columns), worst_labels=worst_labels(worst_df.columns), figs=figs, tol=tol, plan=plan,
         n_rows=len(table), status_names=shown, hidden_statuses=[st for st in ("diverged", "non_finite") if st not in shown], k_worst=k_worst,
         rule_of_three=bool(conv.failure_upper_rule_of_three.notna().any()),

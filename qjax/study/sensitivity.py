@@ -25,7 +25,7 @@ import math
 import numpy as np
 import pandas as pd
 
-from qjax import xla
+from qjax import rollout, xla
 from qjax.study import batch as batching
 from qjax.study import design, objectives
 
@@ -178,6 +178,7 @@ def gradient(sw, controller: str, n: int, metric: str = "ise", checkpoint_every:
     xs = {p: jnp.asarray(np.asarray(values[p], float)) for p in cont}
 
     g = jax.device_get(_total_gradient(xs, batch, jnp.asarray(~bad), cfg, metric))
+    flat = rollout.flat_in(jax.tree.map(lambda x: x[0], batch), cfg)  # a derivative of 0 by construction is no measured 0
     rows = []
     polar = polar_axes(sw.axes)
     for p in cont:
@@ -194,7 +195,7 @@ def gradient(sw, controller: str, n: int, metric: str = "ise", checkpoint_every:
         for j, name in enumerate(names):
             if spread[j] == 0:
                 continue
-            mag = float(np.mean(np.abs(gp[:, j])))
+            mag = math.nan if p in flat else float(np.mean(np.abs(gp[:, j])))
             rows.append({"controller": controller, "parameter": name, "mean_abs_gradient": mag, "spread": float(spread[j]), "sensitivity": mag * float(spread[j])})
     df = pd.DataFrame(rows, columns=["controller", "parameter", "mean_abs_gradient", "spread", "sensitivity"]).assign(draws=int((~bad).sum()))
     return df.sort_values("sensitivity", ascending=False, kind="stable").reset_index(drop=True)

@@ -9,7 +9,9 @@ search:
    its magnitude in the x-y plane, ``disk`` / ``ball`` the disk / ball of its radius. Grid, list,
    choice and fixed axes are *held* at each start's values (the Monte-Carlo phase visits their
    values); so are the keys of stochastic scenarios (turbulence, sensor noise): each start keeps
-   its draw's key, and the Monte-Carlo phase is the search over keys.
+   its draw's key, and the Monte-Carlo phase is the search over keys. So, in effect, is an axis
+   whose gradient is zero by construction (:func:`flat_axes`: an event time that acts as a step
+   at a control period), which the log says; a sweep with no other axis is refused.
 2. **Starts.** A Monte-Carlo phase (a quarter of the budget) ranks the sweep's own draws by the
    metric; the worst ``starts`` of them start the ascent.
 3. **Ascent.** Adam (optax) on the coordinates scaled by each support's half-width, ascending a
@@ -39,6 +41,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from qjax import rollout as rollout_mod
 from qjax import xla
 from qjax.controllers import family_of
 from qjax.errors import ConfigError
@@ -227,6 +230,21 @@ def _problem(sw: sampling.Sweep, metric: str, controller: str | None, sigmas: fl
     return sw, controller, cfg, sup, column, forward
 
 
+FLAT = "the flight's derivative in it is zero by construction (an event that acts as a step at a control period)"
+
+
+def flat_axes(sw: sampling.Sweep, cfg, sup: dict, log=print) -> list[str]:
+    """The searched axes whose gradient is zero by construction (:func:`qjax.rollout.flat_in`):
+    the ascent holds them at each start's value (said in the log), the Monte-Carlo phase
+    searches them; refused where every axis is one (no ascent could move)."""
+    flat = [p for p in sup if p in rollout_mod.flat_in(sw.base_params, cfg)]
+    if flat and len(flat) == len(sup):
+        raise ConfigError(f"{sw.source}: no axis the ascent can move: {', '.join(flat)}: {FLAT}; use qjax sweep or qjax stress along it")
+    if flat:
+        log(f"worst: {', '.join(flat)}: {FLAT}, so the ascent holds it at each start's value (the Monte-Carlo phase searches it)")
+    return flat
+
+
 def _gradient_cost(vg, objective, u, batch) -> float:
     """A gradient's time over the objective's forward pass at the same point, both compiled
     first (>= 1); ``objective`` is compiled, so the ascent's end points reuse its program."""
@@ -264,6 +282,7 @@ def search(sw: sampling.Sweep, metric: str = DEFAULT_METRIC, budget: int = 1024,
     metric = objectives.check_metric(metric, [r.name for r in sw.run.requirement])
     check_budget(budget, starts, gradient_cost)
     sw, controller, cfg, sup, column, forward = _problem(sw, metric, controller, sigmas, checkpoint_every)
+    flat = flat_axes(sw, cfg, sup, log)
     # 1. Monte-Carlo phase: the sweep's first draws, the worst become the starts
     starts, n_mc = min(starts, budget), monte_carlo_phase(budget, starts)
     log(f"worst: Monte-Carlo phase, {n_mc} draws (compiling the forward rollout first)")
@@ -275,7 +294,7 @@ def search(sw: sampling.Sweep, metric: str = DEFAULT_METRIC, budget: int = 1024,
     starts = int(sel.size)
     same_budget = lambda: monte_carlo(sw, cfg, metric, budget, seen=(fwd, true_mc, status_mc))  # noqa: E731  (its first n_mc draws are the phase's)
     base = {"metric": metric, "column": column, "controller": controller, "budget": budget, "monte_carlo_phase": n_mc, "starts": starts,
-            "sigmas": sigmas, "gradient_cost_from": "measured" if gradient_cost is None else "given", "steps_shortened": 0}  # fmt: skip
+            "sigmas": sigmas, "gradient_cost_from": "measured" if gradient_cost is None else "given", "steps_shortened": 0, "flat": flat}  # fmt: skip
     diverged = divergence(sw, controller, sel, values, status_mc, "monte-carlo phase")
     if diverged is not None:  # the worst case there is: report it, no ascent needed
         log(f"worst: {diverged['count']} of {n_mc} Monte-Carlo draws diverged inside the supports (first: sample {diverged['sample']})")
