@@ -734,7 +734,7 @@ def flat_in(p: Params, cfg: SimConfig) -> frozenset[str]:
     no derivative in ``time``). The trace reads shapes, not values: cached per config and shapes."""
     key = (cfg, jax.tree.structure(p), tuple((jnp.shape(x), jnp.result_type(x)) for x in jax.tree.leaves(p)))
     if key not in _FLAT:
-        _FLAT[key] = frozenset(_flat_in(p, cfg))
+        _FLAT[key] = frozenset(_flat_in(p, dataclasses.replace(cfg, held_adjoint=False)))  # the same derivative, for jax.jvp
     return _FLAT[key]
 
 
