@@ -377,8 +377,10 @@ def _check_bench(args) -> list[str]:
         raise ConfigError("--quick and --full: choose one (or neither: the default sizes and horizon)")
     if instead and shaping:
         raise ConfigError(f"{shaping[0]}: has no effect with {instead[0]}, which runs its own sizes (it shapes the default measurement)")
+    from qjax.schema import repeated
+
     for option, values in (("--sizes", args.sizes), ("--controllers", args.controllers), ("--scenario", args.scenario), ("--blocks", args.blocks)):
-        twice = sorted({str(v) for v in values or () if list(values).count(v) > 1})
+        twice = repeated(values)
         if twice:  # each was measured again, as if it were another case
             raise ConfigError(f"{option}: {', '.join(twice)} listed twice (each is measured once)")
     from qjax import controllers

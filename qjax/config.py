@@ -39,6 +39,7 @@ from qjax.schema import (  # noqa: F401  (re-exported: the value types of config
     Vec3,
     Word32,
     field_bounds,
+    repeated,
 )
 from qjax.sim.params import (
     GRAVITY,
@@ -124,7 +125,7 @@ MAX_MASS = 1e6  # kg: far above any multirotor; products like m |r|^2 stay finit
 def check_controllers(names) -> None:
     if not names:
         raise ValueError("controllers: needs at least one of " + ", ".join(controllers.names()))
-    twice = sorted({c for c in names if list(names).count(c) > 1})
+    twice = repeated(names)
     if twice:
         raise ValueError(f"controllers: {', '.join(twice)} listed twice (each controller runs once per draw)")
 

@@ -715,14 +715,21 @@ def check_law(p: Params, cfg: SimConfig) -> set[str]:
 
     leaves, tree = jax.tree_util.tree_flatten_with_path(p)
     closed = jax.make_jaxpr(lambda xs: _one_step(jax.tree.unflatten(tree, xs), cfg))([x for _, x in leaves])
-    names = [jax.tree_util.keystr(k, simple=True, separator=".") for k, _ in leaves]
-    return {name for name, unread in zip(names, contract.unread_inputs(closed)) if unread}
+    return {_dotted(k) for (k, _), unread in zip(leaves, contract.unread_inputs(closed)) if unread}
+
+
+def _dotted(keypath) -> str:
+    """A params leaf's dotted path (``controller.plugins.l1.a_s``)."""
+    return jax.tree_util.keystr(keypath, simple=True, separator=".")
 
 
 def _one_step(p: Params, cfg: SimConfig):
     md = model(p, cfg)
     carry, _ = step(cfg, p, md, start(p, cfg), gate_of(cfg, jnp.asarray(True)))
     return carry, _result(p, cfg, md, carry, None, None)
+
+
+FLAT_WHY = "the flight's derivative in it is zero by construction (an event that acts as a step at a control period)"
 
 
 def flat_in(p: Params, cfg: SimConfig) -> frozenset[str]:
@@ -759,7 +766,7 @@ def _flat_in(p: Params, cfg: SimConfig) -> set[str]:
     xs = [jnp.asarray(leaves[i][1]) for i in floating]
     closed = jax.make_jaxpr(tangents)(xs, [jnp.zeros_like(x) for x in xs])
     unread = contract.unread_inputs(closed)[len(xs):]
-    return {jax.tree_util.keystr(leaves[i][0], simple=True, separator=".") for i, u in zip(floating, unread) if u}
+    return {_dotted(leaves[i][0]) for i, u in zip(floating, unread) if u}
 
 
 def event_time(p: Params, cfg: SimConfig):

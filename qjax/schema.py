@@ -58,6 +58,13 @@ class Section(BaseModel):
         return data
 
 
+def repeated(values) -> list[str]:
+    """The values listed more than once (a list of cases, controllers or methods, each of
+    which runs once), sorted, as text."""
+    values = list(values or ())
+    return sorted({str(v) for v in values if values.count(v) > 1})
+
+
 def refuse_unused(model: BaseModel, rules: dict) -> None:
     """In a model validator: refuse a field set other than its default that its partner leaves
     without effect. ``rules``: field -> (whether it is without effect, why, naming the partner)."""

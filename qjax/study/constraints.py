@@ -155,9 +155,10 @@ def check_supports(sweep) -> None:
         if b and _violates(b, lo, hi):
             reach = f"{np.min(lo):.3g}" if not ({"lt", "le"} & set(b)) else f"[{np.min(lo):.3g}, {np.max(hi):.3g}]"
             raise ConfigError(f"{where}: the distribution reaches {reach}, but {path} must {_rule(b)}; {hint}")
-        latest = _latest(lo, hi, config.RunSpec.EVENT_TIMES[path]) if path in config.RunSpec.EVENT_TIMES else 0.0
-        if path in config.RunSpec.EVENT_TIMES and (not math.isfinite(latest) or breaks_timing(sweep, path, latest)):  # inf: unbounded
-            raise ConfigError(f"{where}: the distribution reaches {latest:.3g} s, but {timing_rule(sweep, path)}; {hint}")
+        if path in config.RunSpec.EVENT_TIMES:
+            latest = _latest(lo, hi, config.RunSpec.EVENT_TIMES[path])
+            if not math.isfinite(latest) or breaks_timing(sweep, path, latest):  # inf: an unbounded support, not "never"
+                raise ConfigError(f"{where}: the distribution reaches {latest:.3g} s, but {timing_rule(sweep, path)}; {hint}")
         if path in config.RunSpec.DURATIONS and breaks_timing(sweep, path, lo).any():
             raise ConfigError(f"{where}: the distribution reaches {np.min(lo):.3g} s, but {timing_rule(sweep, path)}; {hint}")
     if not any(p in bounds for p in BODY):

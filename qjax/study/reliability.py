@@ -31,7 +31,8 @@ import numpy as np
 from qjax import config, xla
 from qjax.controllers import family_of
 from qjax.errors import ConfigError
-from qjax.rollout import BAD_STATUSES, STATUS_NAMES, draws_noise, flat_in, rollout, summarize
+from qjax.rollout import BAD_STATUSES, FLAT_WHY, STATUS_NAMES, draws_noise, flat_in, rollout, summarize
+from qjax.schema import repeated
 from qjax.study import batch as batching
 from qjax.study import objectives, rare, sampling, standard, worst
 
@@ -70,7 +71,7 @@ def check_args(methods, target_cov, budget, threshold, metric) -> tuple[str, ...
         raise ConfigError(f"--target-cov: must be in (0, 1), got {target_cov}")
     if not isinstance(budget, int) or not 16 <= budget <= MAX_BUDGET:
         raise ConfigError(f"--budget: must be a whole number of rollouts in [16, {MAX_BUDGET}] per method, got {budget}")
-    twice = sorted({m for m in methods if methods.count(m) > 1})
+    twice = repeated(methods)
     if twice:
         raise ConfigError(f"--method: {', '.join(twice)} listed twice (each method runs once)")
     if not metric.startswith(objectives.REQUIREMENT) and (threshold is None or not math.isfinite(threshold)):
@@ -125,7 +126,7 @@ def check_gradient(pb: Problem, methods) -> None:
     if needing:
         flat = [p for p in pb.sw.axes if p in flat_in(jax.tree.map(lambda x: x[0], pb.template), pb.cfg)]
         if flat:
-            raise ConfigError(f"--method {','.join(needing)}: they need the gradient, and {', '.join(flat)}: {worst.FLAT}; "
+            raise ConfigError(f"--method {','.join(needing)}: they need the gradient, and {', '.join(flat)}: {FLAT_WHY}; "
                               "use --method subset, nais or mc (sampling, no gradient)")
 
 

@@ -250,9 +250,10 @@ def sensitivity_draws_note(grad, manifest: dict) -> str:
 def sensitivity_flat_note(grad) -> str:
     """Why a parameter has no gradient (``-``): the flight's derivative in it is zero by
     construction (:func:`qjax.rollout.flat_in`), which is no measured zero."""
+    from qjax.rollout import FLAT_WHY
+
     flat = sorted(set(grad.parameter[grad.mean_abs_gradient.isna()])) if isinstance(grad, pd.DataFrame) and len(grad) else []
-    return (f"No gradient (-) for {', '.join(flat)}: the flight's derivative in it is zero by construction (an event that acts as "
-            "a step at a control period), not a measured zero; Spearman's row below ranks it." if flat else "")  # fmt: skip
+    return f"No gradient (-) for {', '.join(flat)}: {FLAT_WHY}, not a measured zero; Spearman's row below ranks it." if flat else ""
 
 
 def sensitivity_tables(table: pd.DataFrame, manifest: dict, out: Path) -> dict:

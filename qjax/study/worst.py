@@ -230,18 +230,15 @@ def _problem(sw: sampling.Sweep, metric: str, controller: str | None, sigmas: fl
     return sw, controller, cfg, sup, column, forward
 
 
-FLAT = "the flight's derivative in it is zero by construction (an event that acts as a step at a control period)"
-
-
 def flat_axes(sw: sampling.Sweep, cfg, sup: dict, log=print) -> list[str]:
     """The searched axes whose gradient is zero by construction (:func:`qjax.rollout.flat_in`):
     the ascent holds them at each start's value (said in the log), the Monte-Carlo phase
     searches them; refused where every axis is one (no ascent could move)."""
     flat = [p for p in sup if p in rollout_mod.flat_in(sw.base_params, cfg)]
     if flat and len(flat) == len(sup):
-        raise ConfigError(f"{sw.source}: no axis the ascent can move: {', '.join(flat)}: {FLAT}; use qjax sweep or qjax stress along it")
+        raise ConfigError(f"{sw.source}: no axis the ascent can move: {', '.join(flat)}: {rollout_mod.FLAT_WHY}; use qjax sweep or qjax stress along it")
     if flat:
-        log(f"worst: {', '.join(flat)}: {FLAT}, so the ascent holds it at each start's value (the Monte-Carlo phase searches it)")
+        log(f"worst: {', '.join(flat)}: {rollout_mod.FLAT_WHY}, so the ascent holds it at each start's value (the Monte-Carlo phase searches it)")
     return flat
 
 
