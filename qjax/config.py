@@ -75,18 +75,30 @@ def last_start(horizon: float, dt: float, dtype: str) -> float:
     return float(np.asarray(n_steps_for(horizon, dt) - 1, dtype) * np.asarray(dt, dtype))
 
 
-def too_late(path: str, t, horizon: float, dt: float, dtype: str) -> np.ndarray:
+def too_late(path: str, t, horizon: float, dt: float, dtype: str, from_zero=False) -> np.ndarray:
     """Where event times ``t`` of ``path`` (a key of ``RunSpec.EVENT_TIMES``) act on no control
     period: after the last one's start (in ``dtype``, as the rollout compares them), or inf
-    where the event must happen."""
+    where the event must happen. ``from_zero`` (a bool or one per time): the event's effect is
+    zero at its own time (a "1 - cos" gust, a ramped wind step: :func:`starts_from_zero`), so it
+    acts only on a period that starts after it, and the last period's start is too late too."""
     t = np.asarray(t, float)
     with np.errstate(over="ignore"):
-        late = t.astype(dtype) > np.asarray(last_start(horizon, dt, dtype), dtype)
+        t_run, last = t.astype(dtype), np.asarray(last_start(horizon, dt, dtype), dtype)
+    late = (t_run > last) | (np.asarray(from_zero, bool) & (t_run == last))
     return (late & np.isfinite(t)) | (np.isinf(t) & (t > 0) & (not RunSpec.EVENT_TIMES[path]))
 
 
-def event_rule(path: str, horizon: float, dt: float, dtype: str) -> str:
+def starts_from_zero(path: str, ramp) -> bool | np.ndarray:
+    """Whether an event of ``path`` has no effect at its own time: a gust (``1 - cos 0 = 0``),
+    and a wind step whose ``ramp`` (s; one per time, or one) is not 0 (the ramp starts at 0)."""
+    return path == "wind.gust.onset" or (path == "wind.step_time" and np.asarray(ramp, float) > 0)
+
+
+def event_rule(path: str, horizon: float, dt: float, dtype: str, from_zero: bool = False) -> str:
     """What an event time of ``path`` must be, in words (a config's and a sweep's refusal)."""
+    if from_zero:
+        return (f"must lie inside the horizon, before the start of its last control period ({last_start(horizon, dt, dtype):g} s of {horizon:g} s: "
+                "its effect is zero at its own time, so it acts from the first period after it)")
     return (f"must lie inside the horizon, by the start of its last control period ({last_start(horizon, dt, dtype):g} s of {horizon:g} s: "
             "an event acts from the first period at or after its time)")
 
@@ -529,8 +541,9 @@ class RunSpec(_Section):
         for key, d in (("actuator.delay_steps", self.actuator.delay_steps), ("sensors.delay_steps", self.sensors.delay_steps)):
             if d >= n:
                 raise ValueError(f"{key}: must be shorter than the horizon ({n} steps), got {d}")
-        late = lambda key, t: too_late(key, t, h, self.sim.dt, self.sim.dtype)  # noqa: E731
-        rule = lambda key, t: f"{key}: {event_rule(key, h, self.sim.dt, self.sim.dtype)}, got {t:g}"  # noqa: E731
+        ramp = self.wind.step_ramp
+        late = lambda key, t: too_late(key, t, h, self.sim.dt, self.sim.dtype, starts_from_zero(key, ramp))  # noqa: E731
+        rule = lambda key, t: f"{key}: {event_rule(key, h, self.sim.dt, self.sim.dtype, starts_from_zero(key, ramp))}, got {t:g}"  # noqa: E731
         if self.payload.mode != "none":
             if late("payload.time", self.payload.time):
                 raise ValueError(rule("payload.time", self.payload.time))
@@ -817,6 +830,13 @@ PARTNER = {"actuator.effectiveness": "actuator.fault_time", "actuator.fault_time
 OFF = {"actuator.effectiveness": 1.0, "actuator.fault_time": math.inf, "wind.step_velocity": 0.0, "wind.step_ramp": 0.0, "wind.step_time": math.inf}
 
 
+# the settings an event switches, keyed by its time: while that time acts on no control period
+# (:func:`too_late`), they act on nothing (a payload's time is checked whatever its mass: its mode
+# is never drawn)
+EVENT_SETTINGS = {"wind.gust.onset": ("wind.gust.peak", "wind.gust.length", "wind.gust.direction"),
+                  "actuator.fault_time": ("actuator.effectiveness",), "wind.step_time": ("wind.step_velocity", "wind.step_ramp")}  # fmt: skip
+
+
 def acts(key: str, value) -> bool:
     """Is ``value`` of a :data:`PARTNER` key other than its off value (in any component)?"""
     return bool(np.any(np.asarray(value, float) != OFF[key]))
@@ -874,9 +894,23 @@ def switched_off(spec: RunSpec, swept=frozenset()) -> Iterator[tuple[tuple[str, 
     for need, key in ESTIMATE_KEYS.items():
         if need not in needed:
             yield (key,), f"none of the controllers ({', '.join(spec.sim.controllers)}) reads it (it is part of the vehicle estimate a law declares it needs)"
+    yield from _events_too_late(spec, swept)
     kind = spec.reference.kind
     unread = [f for f in ReferenceSpec.model_fields if f not in ("kind", "yaw_deg", "yaw_mode") + REFERENCE_READS[kind]]
     yield tuple(f"reference.{f}" for f in unread), f'reference.kind = "{kind}" does not read it (it reads {", ".join(REFERENCE_READS[kind])} and yaw_deg)'
+
+
+def _events_too_late(spec: RunSpec, swept) -> Iterator[tuple[tuple[str, ...], str]]:
+    """The settings of an event whose time, not swept, acts on no control period: a sweep that
+    draws a gust's peak, a rotor's effectiveness or a wind step (the base config has none, so its
+    own check does not apply) would record an event that no rollout had. A drawn ramp counts as
+    a ramp (its rows start from zero)."""
+    sim = spec.sim
+    ramp = 1.0 if "wind.step_ramp" in swept else spec.wind.step_ramp
+    for time, keys in EVENT_SETTINGS.items():
+        t, zero = functools.reduce(getattr, time.split("."), spec), starts_from_zero(time, ramp)
+        if time not in swept and too_late(time, t, sim.horizon, sim.dt, sim.dtype, zero):
+            yield keys, f"{time} is {t:g} s, but it {event_rule(time, sim.horizon, sim.dt, sim.dtype, bool(zero))}: set {time}"
 
 
 def spec_key(path: str) -> str:

@@ -303,8 +303,10 @@ def test_worst_refuses_an_impossible_budget_and_zero_starts(tmp_path, capsys):
 
 
 def test_stress_on_a_grid_axis_runs(tmp_path):
-    """qjax stress on a grid axis raised IndexError in grid_values."""
-    body = "n = 4\nhorizon = 0.2\nkeep_traces = 0\n[axes.\"wind.gust.peak\"]\ndist = \"grid\"\nvalues = [0.0, 4.0]\n[axes.\"vehicle.com\"]\ndist = \"disk\"\nradius = 0.05\n"
+    """qjax stress on a grid axis raised IndexError in grid_values. (Its gust had the default
+    onset, 5 s, after this 0.2 s flight: its levels flew as no gust, and that is refused now.)"""
+    body = "n = 4\nhorizon = 0.2\nkeep_traces = 0\n[set]\n\"wind.gust.onset\" = 0.05\n[axes.\"wind.gust.peak\"]\ndist = \"grid\"\nvalues = [0.0, 4.0]\n"
+    body += "[axes.\"vehicle.com\"]\ndist = \"disk\"\nradius = 0.05\n"
     sw = _load(tmp_path, body)
     r = stress.stress(sw, "wind.gust.peak", 0.0, 8.0, levels=2, n=4, rounds=0, log=lambda *_: None)
     assert [lv["level"] for lv in r["controllers"]["adaptive"]["levels"]] == [0.0, 8.0]
@@ -710,7 +712,7 @@ def test_sensitivity_ranks_the_drawn_magnitude_and_direction_in_both_tables(tmp_
 
 
 def test_worst_stress_and_tune_refusals_leave_no_folder(tmp_path, capsys):
-    path = str(sweep_file(tmp_path, "n = 1\nhorizon = 0.2\nkeep_traces = 0\n[axes.\"wind.gust.peak\"]\ndist = \"grid\"\nvalues = [0.0, 4.0]\n"))
+    path = str(sweep_file(tmp_path, "n = 1\nhorizon = 0.2\nkeep_traces = 0\n[set]\n\"wind.gust.onset\" = 0.05\n[axes.\"wind.gust.peak\"]\ndist = \"grid\"\nvalues = [0.0, 4.0]\n"))
     assert "no continuous axis to search" in one_line_exit_2(capsys, ["worst", path, "--out", str(tmp_path / "w")])
     assert "--axis" in one_line_exit_2(capsys, ["stress", path, "--axis", "vehicle.mass", "--out", str(tmp_path / "s")])
     for key, value, allowed in (("--levels", "1", "[2, 1000]"), ("--n", "100000", "[1, 65536]"), ("--rounds", "-1", "[0, 20]")):
@@ -890,6 +892,7 @@ def test_every_axis_a_sweep_accepts_is_read_by_a_step_of_one_of_its_controllers(
 
 
 LAST = "must lie inside the horizon, by the start of its last control period "  # an event time's rule
+BEFORE = LAST.replace("by the start", "before the start")  # ... of an event whose effect starts from zero (a gust, a ramp)
 
 @pytest.mark.parametrize("dtype", ["float32", "float64"])
 def test_an_event_after_the_last_control_periods_start_is_refused_it_acted_on_no_period(dtype):
@@ -910,6 +913,46 @@ def test_an_event_after_the_last_control_periods_start_is_refused_it_acted_on_no
     # the bound is the rollout's own comparison: the last period's time, in the state's dtype, reaches it
     last = rollout.time_of(jnp.asarray(199), 0.001, jnp.dtype(dtype))
     assert bool(last >= jnp.asarray(config.last_start(0.2, 0.001, dtype), dtype)) and float(last) == config.last_start(0.2, 0.001, dtype)
+
+
+def test_an_event_that_starts_from_zero_at_the_last_periods_start_or_switched_on_by_an_axis_after_it_is_refused(tmp_path):
+    """Regression, two ways an accepted event flew as none:
+    * a "1 - cos" gust or a ramped wind step at the last control period's start: their effect is
+      zero at their own time (``1 - cos 0``, a ramp at 0), so they acted on no period;
+    * a sweep that draws an event's strength (a gust's peak, a rotor's effectiveness, a wind
+      step, a ramp) over a base config whose time lies past the horizon: the base config has no
+      event, so its own time check did not apply, and every row recorded an event it never had
+      (the rows' ISE agreed to every digit)."""
+    last = config.last_start(0.2, 0.001, "float32")
+    sets = ["sim.horizon=0.2", "wind.model='air'", "wind.drag_linear=[0.1, 0.1, 0.1]"]
+    gust = sets + ["wind.gust.peak=2.0"]
+    with pytest.raises(ConfigError, match=r"wind.gust.onset: must lie inside the horizon, before the start of its last control period \(0.199 s of 0.2 s: its effect is zero"):
+        config.load(BASE, gust + [f"wind.gust.onset={last!r}"])
+    config.load(BASE, gust + ["wind.gust.onset=0.1985"])  # half a period before: the last period sees it
+    step = sets + ["wind.step_velocity=[1.0, 0.0, 0.0]", f"wind.step_time={last!r}"]
+    config.load(BASE, step)  # a step acts at its own time
+    with pytest.raises(ConfigError, match=r"wind.step_time: must lie inside the horizon, before the start of its last control period"):
+        config.load(BASE, step + ["wind.step_ramp=0.05"])
+    assert config.too_late("wind.step_time", [last, last, 0.1], 0.2, 0.001, "float32", np.array([False, True, True])).tolist() == [False, True, False]
+    head = "n = 4\nseed = 0\nhorizon = 0.2\ncontrollers = [\"adaptive\"]\n"
+    uniform = lambda path, lo, hi: f'[axes."{path}"]\ndist = "uniform"\nlow = {lo}\nhigh = {hi}\n'  # noqa: E731
+    cases = [(uniform("wind.gust.peak", 0.5, 2.0), r"axes.wind.gust.peak: has no effect on any rollout: wind.gust.onset is 5 s, but it must lie inside the horizon, before"),
+             ('[set]\n"actuator.fault_time" = 0.5\n' + uniform("actuator.effectiveness", [0.5, 1.0, 1.0, 1.0], [0.9, 1.0, 1.0, 1.0]),
+              r"axes.actuator.effectiveness: has no effect on any rollout: actuator.fault_time is 0.5 s, but it must lie inside the horizon, by the start"),
+             ('[set]\n"wind.step_time" = 5.0\n[axes."wind.step_velocity"]\ndist = "normal"\nmean = [0.0, 0.0, 0.0]\nstd = 1.0\n',
+              r"axes.wind.step_velocity: has no effect on any rollout: wind.step_time is 5 s"),
+             (f'[set]\n"wind.step_time" = {last!r}\n"wind.step_velocity" = [1.0, 0.0, 0.0]\n' + uniform("wind.step_ramp", 0.0, 0.1),
+              r"wind.step_velocity: has no effect: wind.step_time is 0.199 s, but it must lie inside the horizon, before the start")]
+    for body, pattern in cases:
+        with pytest.raises(ConfigError, match=pattern):
+            _load(tmp_path, head + body)
+    # drawn together, each row is held to its own ramp
+    sw = _load(tmp_path, head + '[set]\n"wind.step_velocity" = [1.0, 0.0, 0.0]\n' + uniform("wind.step_time", 0.0, 0.15) + uniform("wind.step_ramp", 0.0, 0.1))
+    from qjax.study import constraints
+
+    values = {"wind.step_time": np.array([last, last, 0.1]), "wind.step_ramp": np.array([0.0, 0.05, 0.05])}
+    bad, why = constraints.invalid(sw, values, 3)
+    assert bad.tolist() == [False, True, False] and "before the start of its last control period" in why[1]
 
 
 def test_a_derivative_that_is_zero_by_construction_is_no_measured_zero(tmp_path):
@@ -950,14 +993,14 @@ def test_a_swept_event_time_past_the_horizon_is_refused_or_rejected(tmp_path, ca
     and its rows recorded an event the flight never had; the base config's own event was refused."""
     head = SWEEP.replace('[axes."wind.force"]', '[set]\n"wind.gust.peak" = 2.0\n"wind.gust.onset" = 0.1\n[axes."wind.force"]')
     onset = '[axes."wind.gust.onset"]\ndist = "uniform"\nlow = 0.0\nhigh = 0.4\n'
-    with pytest.raises(ConfigError, match=r"axes.wind.gust.onset: the distribution reaches 0.4 s, but wind.gust.onset " + LAST + r"\(0.199 s of 0.2 s: .*\); narrow it"):
+    with pytest.raises(ConfigError, match=r"axes.wind.gust.onset: the distribution reaches 0.4 s, but wind.gust.onset " + BEFORE + r"\(0.199 s of 0.2 s: .*\); narrow it"):
         _load(tmp_path, head + onset)
     sw = _load(tmp_path, head.replace("n = 6", 'n = 6\non_invalid = "reject"') + onset)
     values = {"wind.gust.onset": np.array([0.0, 0.199, 0.1995, np.inf]), "wind.force": np.zeros((4, 3)), "vehicle.com": np.zeros((4, 3))}
     from qjax.study import constraints
 
     bad, why = constraints.invalid(sw, values, 4)
-    assert bad.tolist() == [False, False, True, True] and why[2].startswith("wind.gust.onset " + LAST + "(0.199 s of 0.2 s")
+    assert bad.tolist() == [False, False, True, True] and why[2].startswith("wind.gust.onset " + BEFORE + "(0.199 s of 0.2 s")
     fault = '[set]\n"actuator.effectiveness" = [0.5, 1.0, 1.0, 1.0]\n[axes."actuator.fault_time"]\ndist = "grid"\nvalues = [0.1, 0.199]\n'
     assert _load(tmp_path, SWEEP + fault).features()["rotor_fault"]  # inside the horizon (at the last period's start): runs
     assert not constraints.breaks_timing(_load(tmp_path, SWEEP + fault), "actuator.fault_time", np.array([0.1, np.inf])).any()  # inf: never

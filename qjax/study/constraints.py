@@ -124,23 +124,37 @@ def _latest(lo, hi, never: bool) -> float:
     return 0.0 if never and np.all(np.isinf(lo) & np.isinf(hi) & (lo > 0)) else float(np.max(hi))
 
 
-def timing_rule(sweep, path: str) -> str | None:
+def _ramp(sweep):
+    """The wind step's ramp of every draw, as one number: the base config's, or (drawn) its
+    support's top, so that a drawn ramp counts as one (rows are checked with their own)."""
+    if "wind.step_ramp" in sweep.axes:
+        dist, shape = sweep.axes["wind.step_ramp"]
+        return float(np.max(support(dist, shape, get_path(sweep.base_params, "wind.step_ramp"))[1]))
+    return float(get_path(sweep.base_params, "wind.step_ramp"))
+
+
+def timing_rule(sweep, path: str, ramp=None) -> str | None:
     """What a time of ``path`` must be, in words: an event time inside the horizon, a duration
-    at least its control periods (None: ``path`` is neither)."""
+    at least its control periods (None: ``path`` is neither). ``ramp``: the wind step's ramp
+    (:func:`_ramp` where None; any > 0 gives the rule of an event that starts from zero)."""
     if path in config.RunSpec.EVENT_TIMES:
-        return f"{path} {config.event_rule(path, sweep.run.sim.horizon, sweep.run.sim.dt, sweep.run.sim.dtype)}"
+        zero = bool(np.any(config.starts_from_zero(path, _ramp(sweep) if ramp is None else ramp)))
+        return f"{path} {config.event_rule(path, sweep.run.sim.horizon, sweep.run.sim.dt, sweep.run.sim.dtype, zero)}"
     if path in config.RunSpec.DURATIONS:
         return f"{path} {config.duration_rule(path, sweep.run.sim.dt)}"
     return None
 
 
-def breaks_timing(sweep, path: str, values) -> np.ndarray:
+def breaks_timing(sweep, path: str, values, ramp=None) -> np.ndarray:
     """Where drawn times of ``path`` break its :func:`timing_rule`: an event time after the last
-    control period's start (or inf where the event must happen), a duration too short."""
+    control period's start, or at it for an event that starts from zero (``ramp``: the wind
+    step's, one per row or one, :func:`_ramp` where None), or inf where the event must happen;
+    a duration too short."""
     v = np.asarray(values, float)
     if path in config.RunSpec.DURATIONS:
         return v < config.shortest(path, sweep.run.sim.dt)
-    return config.too_late(path, v, sweep.run.sim.horizon, sweep.run.sim.dt, sweep.run.sim.dtype)
+    zero = config.starts_from_zero(path, _ramp(sweep) if ramp is None else ramp)
+    return config.too_late(path, v, sweep.run.sim.horizon, sweep.run.sim.dt, sweep.run.sim.dtype, zero)
 
 
 def check_supports(sweep) -> None:
@@ -205,8 +219,9 @@ def invalid(sweep, values: dict[str, np.ndarray], n: int) -> tuple[np.ndarray, l
         b = bounds_of(path)
         if b:
             flag(~_meets(b, flat), f"{path} must {_rule(b)}")
-        if (rule := timing_rule(sweep, path)) is not None:
-            flag(np.any(breaks_timing(sweep, path, flat), axis=1), rule)
+        ramp = values["wind.step_ramp"].reshape(n, 1) if "wind.step_ramp" in values else None  # each row's own
+        if (rule := timing_rule(sweep, path, None if ramp is None else ramp.ravel())) is not None:
+            flag(np.any(breaks_timing(sweep, path, flat, ramp), axis=1), rule)
     if any(p in values for p in BODY):
         get = lambda p: values[p] if p in values else np.broadcast_to(np.asarray(get_path(sweep.base_params, p), float), (n,) + np.shape(get_path(sweep.base_params, p)))  # noqa: E731
         m, i_o, r = get("vehicle.mass"), get("vehicle.inertia"), get("vehicle.com")
