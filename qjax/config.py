@@ -891,6 +891,8 @@ def switched_off(spec: RunSpec, swept=frozenset()) -> Iterator[tuple[tuple[str, 
     if not w.air and not any(p.startswith(AIR_PATHS) for p in swept):  # a drag of 0 claims nothing, whatever the default
         yield tuple(k for k in ("wind.drag_linear", "wind.drag_quadratic") if any(value(k))), AIR_OFF
     needed = {need for name in spec.sim.controllers for need in controllers.spec_of(name).needs}
+    if spec.actuator.tau_m is not None or spec.actuator.delay_steps > 0 or {"actuator.tau_m", "actuator.delay_steps"} & set(swept):
+        needed.add("mass")  # the lagged motors and the command delay line start at the mass estimate's hover (rollout.initial_carry)
     for need, key in ESTIMATE_KEYS.items():
         if need not in needed:
             yield (key,), f"none of the controllers ({', '.join(spec.sim.controllers)}) reads it (it is part of the vehicle estimate a law declares it needs)"

@@ -14,6 +14,7 @@ from pathlib import Path
 import jax
 import jax.numpy as jnp
 import numpy as np
+import pandas as pd
 import pytest
 
 from qjax import config, controllers, tune
@@ -169,6 +170,12 @@ NO_ESTIMATES = spec("c_noest", good, lambda s, lw: lw)
 UNREAD_NEED = spec("c_unread", good, needs=("mass", "inertia"))
 UNDECLARED = spec("c_undeclared", good, needs=())
 UNREAD_GAIN = spec("c_idle", good, reads_gain=False)
+
+class Thrust(qjax.GainTable):
+    k: Positive = gain(14.6, "N")
+
+NO_MASS = qjax.LawSpec("c_nomass", lambda c: (c.plugins.c_nomass.k,), lambda c: S(jnp.zeros_like(c.plugins.c_nomass.k)), good, estimates,
+                       tables={"c_nomass": Thrust}, variants={"c_nomass": qjax.Variant()}, needs=())
 """
 
 
@@ -281,3 +288,20 @@ def test_an_installed_law_runs_through_sweep_tune_and_worst_from_the_cli(install
     check = f"from qjax import tune; from qjax.study import sampling; sampling.load({str(EXAMPLE / 'l1_vs_geometric.toml')!r}); tune.load({str(EXAMPLE / 'tune.toml')!r})"
     r = subprocess.run([sys.executable, "-c", check], env=installed, capture_output=True, text=True, timeout=300)
     assert r.returncode == 0, r.stderr[-2000:]
+
+
+def test_a_law_that_does_not_need_the_mass_may_sweep_the_mass_estimate_that_starts_the_lagged_motors(tmp_path, monkeypatch):
+    """Regression: under motor lag (or a command delay) the motors start at the hover of the
+    mass estimate, whatever the law. For a plug-in law that does not need the mass, a sweep of
+    ``controller.mass_estimate`` was refused as having no effect, although it set that start."""
+    (tmp_path / "broken_laws.py").write_text(BROKEN)
+    monkeypatch.syspath_prepend(str(tmp_path))
+    axis = '[axes."controller.gamma_z0"]\ndist = "grid"\nvalues = [12.0, 17.0]\n'  # the mass estimate times g, N
+    with pytest.raises(ConfigError, match=r"axes.controller.gamma_z0: has no effect on any rollout: none of the controllers \(broken_laws:NO_MASS\) reads it"):
+        sampling.load(_sweep(tmp_path, ["broken_laws:NO_MASS"], axis, n=2, horizon=0.05))
+    for lag in ('"actuator.tau_m" = 0.05\n', '"actuator.delay_steps" = 2\n'):
+        sw = sampling.load(_sweep(tmp_path, ["broken_laws:NO_MASS"], "[set]\n" + lag + axis, n=1, horizon=0.05))
+        sweep.run(sw, tmp_path / "o", quiet=True)
+        z = pd.read_parquet(tmp_path / "o" / "results.parquet").sort_values("controller.gamma_z0")["ise_position"].to_numpy()
+        assert z[0] != z[1], lag  # the two starts fly apart
+        shutil.rmtree(tmp_path / "o")
