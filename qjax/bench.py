@@ -163,6 +163,35 @@ def main_sweep(dtype: str, horizon: float, controller: str = "adaptive") -> samp
     return sampling.load(MAIN_SWEEP, over).with_sim(dtype=dtype, trace_every=0)
 
 
+def check_horizon(horizon: float, scenarios=("all-off",), laws=("adaptive",)) -> None:
+    """Refuse a ``--horizon`` that a case's config cannot take (an event of a scenario after its
+    last control period, the base config's trace interval longer than the flight) in one line
+    naming the option, the least horizon every case takes and why, before anything compiles.
+    (It named ``sweeps/wind_com.toml`` for the all-on scenario's own payload time.)"""
+    from qjax.errors import ConfigError
+
+    def why(h: float) -> str | None:
+        for name in scenarios:
+            for law in laws:
+                try:
+                    main_sweep("float32", h, law).with_config(SCENARIOS[name])
+                except ConfigError as e:  # the message without the files it names (none is the user's)
+                    return f"{name}, {law}: " + re.sub(r"^(?:\S+\.toml(?: \([^)]*\))?: )+", "", str(e))
+        return None
+
+    reason = why(horizon)
+    if reason is None:
+        return
+    dt = sampling.load(MAIN_SWEEP).run.sim.dt
+    lo, hi = round(horizon / dt), round(600 / dt)  # steps: lo fails; bisect for the least that passes
+    if why(hi * dt) is not None:
+        raise ConfigError(f"--horizon: {horizon:g} s: {reason}")
+    while hi - lo > 1:
+        mid = (lo + hi) // 2
+        lo, hi = (lo, mid) if why(mid * dt) is None else (mid, hi)
+    raise ConfigError(f"--horizon: must be in [{hi * dt:g}, 600] s for these cases, got {horizon:g} (at {horizon:g} s, {reason})")
+
+
 def _bench_batch(sw, n, offset, n_devices):
     batch, host, _ = batching.on_devices(sw, np.arange(n) + offset, n_devices)
     return batch, host

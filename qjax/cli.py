@@ -328,6 +328,8 @@ def _bench(args) -> int:
         config.steps_of(horizon, sampling.load(config.MAIN_SWEEP).run.sim.dt, "--horizon")
     except ValueError as e:
         raise ConfigError(str(e)) from None
+    if args.horizon is not None:  # each case's config must take it (the defaults do)
+        bench.check_horizon(horizon, args.scenario or ("all-off",), (args.controllers or ["adaptive"]) + [args.profile] * bool(args.profile))
     if args.json:
         from qjax.study import storage
 

@@ -350,6 +350,10 @@ def test_stress_fits_clear_data_and_tells_a_failed_fit_from_data_that_cannot_loc
     (["bench", "--quick", "--horizon", "0.0015"], "--horizon: must be a positive multiple of sim.dt=0.001, got 0.0015"),
     (["bench", "--sizes", "100000000"], "--sizes: every batch size must be in [1, 1048576], got [100000000]"),  # one batch: unbounded
     (["bench", "--profile", "--horizon", "10"], "--horizon: with --profile must be in (0, 2] s"),
+    # named sweeps/wind_com.toml for the all-on scenario's own payload time (not in that file), or
+    # the base config's trace interval, which the bench does not keep
+    (["bench", "--scenario", "all-on", "--horizon", "1"], "--horizon: must be in [1.501, 600] s for these cases, got 1 (at 1 s, all-on, adaptive: payload.time: must lie"),
+    (["bench", "--controllers", "pid", "--horizon", "0.002"], "--horizon: must be in [0.01, 600] s for these cases, got 0.002 (at 0.002 s, all-off, pid: sim.trace_every"),
     (["bench", "--profile", "--fusion"], "--profile and --fusion: each of --profile"),
     (["bench", "--profile", "nope"], "--profile: unknown 'nope'; allowed: adaptive"),
     # named the main sweep and its overrides (n = 65536, ...), or nothing of the option; and the
