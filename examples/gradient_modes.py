@@ -1,6 +1,12 @@
-"""Reverse against forward mode for tune's loss, in one interleaved run.
+"""Reverse against forward mode for tune's loss, or for worst's, in one interleaved run.
 
     python3 examples/gradient_modes.py --controller geometric --n 1024 --horizon 2
+    python3 examples/gradient_modes.py --loss worst --n 16 --horizon 2
+
+``--loss worst``: ``qjax worst``'s gradient program on the main sweep's first N draws as its
+starts (seven coordinates: wind 3, CoM 3, mass 1), both ways (``qjax.study.worst.gradient_program``):
+forward mode is one tangent per coordinate of a start; ``qjax worst`` takes it where
+``qjax.study.objectives.forward_mode_for`` says it is the cheaper one.
 
 Compiles, in one process, the forward pass of tune's loss (``qjax.tune.batch_loss``, the
 sweep's draws with the law's tunable log-gains), its ``jax.value_and_grad`` as qjax runs it
@@ -44,7 +50,10 @@ def main() -> None:
     ap.add_argument("--n", type=int, default=1024)
     ap.add_argument("--horizon", type=float, default=2.0)
     ap.add_argument("--rounds", type=int, default=3)
+    ap.add_argument("--loss", choices=("tune", "worst"), default="tune")
     a = ap.parse_args()
+    if a.loss == "worst":
+        return worst_modes(a.n, a.horizon, a.rounds)
     spec = TuneSpec(sweep=SWEEP, horizon=a.horizon, n_train=a.n, n_val=1, checkpoint_every=25, controller=a.controller)
     pb = problem(spec, dtype="float32")
     args = (pb.theta0, pb.train)
@@ -58,6 +67,36 @@ def main() -> None:
     med = {k: float(np.median(v)) for k, v in times.items()}
     for k, t in med.items():
         print(f"  {k:>12}: {t:7.3f} s  {t / med['forward']:5.2f}x the forward pass")
+
+
+def worst_modes(n: int, horizon: float, rounds: int) -> None:
+    """worst's gradient program at ``n`` starts, forward and reverse mode, against its forward pass."""
+    from qjax.rollout import rollout, summarize
+    from qjax.study import batch as batching
+    from qjax.study import objectives, sampling, worst
+
+    sw, _ = batching.one_controller(sampling.load(SWEEP, {"horizon": horizon}), "adaptive")
+    cfg, sup, metric = dataclasses.replace(sw.sim_config(), checkpoint_every=25), worst.supports(sw), "final_position_error"
+    values, host, _ = batching.draw_batch(sw, np.arange(n))
+    batch, scales = jax.tree.map(jnp.asarray, host), {p: jnp.asarray(v.scale) for p, v in sup.items()}
+    u = {p: jnp.asarray(np.asarray(values[p], float) / sup[p].scale, jnp.float32) for p in sup}
+
+    def objective(u, b):
+        res = jax.vmap(rollout, in_axes=(0, None))(batching.insert(b, {p: u[p] * scales[p] for p in u}), cfg)
+        s = summarize(res, cfg)
+        vals = objectives.surrogate(res, cfg, metric)
+        return jnp.sum(vals), (vals, objectives.true_value(metric, s), s["status"])
+
+    progs = {"forward pass": xla.jit(objective), **{f"{m} mode": worst.gradient_program(objective, cfg, metric, u, scales, m) for m in ("reverse", "forward")}}
+    out = {k: jax.block_until_ready(f(u, batch)) for k, f in progs.items()}
+    g_rev, g_fwd = (ravel_pytree(out[k][1])[0] for k in ("reverse mode", "forward mode"))
+    tangents = len(objectives.unit_tangents(u)[1])
+    print(f"worst: {n} starts x {tangents} tangents, {horizon:g} s (qjax worst takes {worst.gradient_mode('adaptive', u)} "
+          f"mode here); the two gradients differ by {float(jnp.max(jnp.abs(g_rev - g_fwd)) / jnp.max(jnp.abs(g_rev))):.1e} of the largest component")  # fmt: skip
+    times = xla.interleaved_times({k: (lambda f=f: f(u, batch)) for k, f in progs.items()}, rounds)
+    med = {k: float(np.median(v)) for k, v in times.items()}
+    for k, t in med.items():
+        print(f"  {k:>12}: {t:7.3f} s  {t / med['forward pass']:5.2f}x the forward pass")
 
 
 if __name__ == "__main__":

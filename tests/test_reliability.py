@@ -4,6 +4,7 @@ a known answer and against OpenTURNS, and qjax's own limit state against its clo
 import json
 import math
 import warnings
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -326,3 +327,47 @@ def test_a_result_without_design_points_gets_its_figure_and_page(tmp_path):
     storage.write_json(result, tmp_path / "reliability.json")
     html = report.reliability_page(tmp_path).read_text()
     assert "Monte-Carlo (Clopper-Pearson)" in html and "Design points" not in html
+
+
+def test_forward_mode_gives_worst_and_the_limit_state_the_reverse_gradient(tmp_path):
+    """Forward mode (one jvp per tangent, ``objectives.forward_mode``) is the cheaper derivative
+    of a narrow batch, so ``qjax worst`` and the limit state's gradient take it there
+    (``objectives.forward_cheaper``). It must be the same derivative: each is checked against
+    reverse mode, on a sweep with a vector, a disk and a scalar axis, in float64."""
+    import jax
+    import jax.numpy as jnp
+
+    from qjax import config
+    from qjax.study import batch as batching
+    from qjax.study import objectives, reliability, sampling, worst
+
+    body = ('base = "{}"\nn = 8\nseed = 3\nhorizon = 0.3\ncontrollers = ["adaptive"]\n[set]\n"sim.dtype" = "float64"\n'
+            '[axes."wind.force"]\ndist = "horizontal"\nmagnitude = {{ dist = "uniform", low = 0.0, high = 1.5 }}\n'
+            '[axes."vehicle.com"]\ndist = "disk"\nradius = 0.05\n[axes."vehicle.mass"]\ndist = "relative"\nspread = 0.1\n'
+            ).format(Path(config.MAIN_SWEEP).parent.parent / "configs" / "paper.toml")
+    (tmp_path / "s.toml").write_text(body)
+    sw = sampling.load(tmp_path / "s.toml")
+    sw1, _, cfg, sup, _, forward = worst._problem(sw, "ise", None, 3.0, 25)
+    values, host, _ = batching.draw_batch_at(sw1, np.arange(4))
+    batch, scales = jax.tree.map(jnp.asarray, host), {p: jnp.asarray(v.scale) for p, v in sup.items()}
+    u = {p: jnp.asarray(np.asarray(values[p], float) / sup[p].scale) for p in sup}
+
+    def objective(u, b):
+        vals, true, status = forward(batching.insert(b, {p: u[p] * scales[p] for p in u}))
+        return jnp.sum(vals), (vals, true, status)
+
+    grads = {}
+    for mode in ("forward", "reverse"):
+        vg = worst.gradient_program(objective, cfg, "ise", u, scales, mode)
+        (value, (vals, _, _)), grads[mode] = vg(u, batch)
+        assert float(value) == pytest.approx(float(objective(u, batch)[0]), rel=1e-12)
+    for p in u:
+        np.testing.assert_allclose(grads["forward"][p], grads["reverse"][p], rtol=1e-9, atol=1e-12 * float(jnp.max(jnp.abs(grads["reverse"][p]))))
+    assert any(float(jnp.max(jnp.abs(g))) > 0 for g in grads["forward"].values())
+    pb = reliability.problem(sw, "ise", 1.0)
+    rows = np.random.default_rng(0).standard_normal((5, pb.transform.dim))
+    out = {mode: reliability.limit_state(pb, mode).grad_fn(rows) for mode in ("forward", "reverse")}
+    np.testing.assert_allclose(out["forward"][0], out["reverse"][0], rtol=1e-13)  # two programs: the last bits may differ
+    np.testing.assert_allclose(out["forward"][1], out["reverse"][1], rtol=1e-9, atol=1e-12 * np.abs(out["reverse"][1]).max())
+    assert worst.gradient_mode("adaptive", u) == "forward"  # 4 starts, 7 tangents: the cheaper one
+    assert objectives.forward_cheaper(4, 7) and objectives.forward_cheaper(4096, 1) and not objectives.forward_cheaper(1024, 4)

@@ -3,8 +3,11 @@ work ascend or descend: each a smooth surrogate of a results column (``METRICS``
 
 from __future__ import annotations
 
+import jax
 import jax.numpy as jnp
+import numpy as np
 
+from qjax import controllers
 from qjax.errors import ConfigError
 from qjax.rollout import soft_peak_tilt_deg
 
@@ -67,3 +70,56 @@ def surrogate(res, cfg, metric: str):
     if metric == "final_window_rms":
         return jnp.sqrt(m.window_sq / (cfg.window_steps * cfg.dt))
     return soft_peak_tilt_deg(m, cfg)
+
+
+FORWARD_WIDTH = 256  # rows x tangents up to which forward mode is the cheaper derivative (see forward_cheaper)
+
+
+def forward_mode_for(controller: str, rows: int, tangents: int) -> bool:
+    """Take forward mode for ``controller``'s derivative here? Where it is the cheaper one
+    (:func:`forward_cheaper`), for qjax's own laws: ``jax.jvp`` through a plug-in law inside the
+    step's held conditional can fail to lower (JAX 0.10.2, the L1 example law: a multiply of an
+    ``f32[1]`` by an ``f32[]``), and reverse mode runs any law that runs forward."""
+    return controllers.is_builtin(controllers.spec_of(controller)) and forward_cheaper(rows, tangents)
+
+
+def forward_cheaper(rows: int, tangents: int) -> bool:
+    """Is forward mode (:func:`forward_mode`) the cheaper derivative of ``rows`` per-row values
+    along ``tangents`` each, than reverse mode (checkpointed)? In a wide batch forward mode
+    costs about one forward pass per tangent on top of the value, and reverse mode 3.5-3.7: at
+    1024 rows, 2.03x the forward pass for one tangent, 4.77x for four and 8.65x for seven. In a
+    narrow batch another tangent is almost free, and reverse mode costs more: ``qjax worst`` on
+    the main sweep (seven tangents) measured 3.18x against 5.37x at 16 starts, and 5.18x against
+    4.09x at 64 (the 2-core AVX2 machine, 2026-12-24; see the performance page)."""
+    return tangents == 1 or rows * tangents <= FORWARD_WIDTH
+
+
+def forward_mode(f):
+    """Derivatives of per-row values by forward mode: ``g(x, b, t) -> ((y, aux), dy)`` for
+    ``f(x, b) -> (y, aux)``, ``y`` one value per row (each row reads only its own rows of
+    ``x``), ``t`` a pytree like ``x`` with a leading axis of tangents, one per row each, and
+    ``dy`` of shape ``(tangents, rows)``: each row's derivative along its own tangents. One
+    ``jax.jvp`` per tangent, vmapped, so the value is computed once, and nothing is stored for
+    a reverse pass (a forward pass's memory). ``f`` must run with ``SimConfig.held_adjoint``
+    off: ``jax.jvp`` cannot pass the held adjoint's ``custom_vjp``."""
+
+    def g(x, b, t):
+        y, dy, aux = jax.vmap(lambda ti: jax.jvp(lambda xx: f(xx, b), (x,), (ti,), has_aux=True), out_axes=(None, 0, None))(t)
+        return (y, aux), dy
+
+    return g
+
+
+def unit_tangents(x: dict) -> tuple[dict, list[tuple[str, int]]]:
+    """The tangents of every component of a row, each the same for every row: ``x`` (path ->
+    ``(rows, *shape)``) with a leading axis of components, and the ``(path, index)`` of each."""
+    comps = [(p, i) for p in x for i in range(int(np.prod(np.shape(x[p])[1:])))]
+    t = {p: np.zeros((len(comps),) + np.shape(x[p]), np.dtype(x[p].dtype)) for p in x}
+    for k, (p, i) in enumerate(comps):
+        t[p].reshape(len(comps), np.shape(x[p])[0], -1)[k, :, i] = 1
+    return {p: jnp.asarray(v) for p, v in t.items()}, comps
+
+
+def gradient_of(dy, x: dict, comps: list[tuple[str, int]]) -> dict:
+    """``x``'s gradient from :func:`forward_mode`'s ``dy`` along :func:`unit_tangents`."""
+    return {p: jnp.stack([dy[k] for k, (q, _) in enumerate(comps) if q == p], axis=-1).reshape(np.shape(x[p])) for p in x}

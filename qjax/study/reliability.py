@@ -149,8 +149,11 @@ def _calls(n: int) -> list[tuple[int, int]]:
     return calls + ([(rest, CHUNK if rest > SPLIT else max(8, 1 << (rest - 1).bit_length()))] if rest else [])
 
 
-def limit_state(pb: Problem) -> rare.LimitState:
-    """The batched limit state and its gradient (programs compiled once per padded batch size)."""
+def limit_state(pb: Problem, gradient_mode: str | None = None) -> rare.LimitState:
+    """The batched limit state and its gradient (programs compiled once per padded batch size).
+    ``gradient_mode``: ``"forward"`` (along the transform's Jacobian columns,
+    :func:`qjax.study.objectives.forward_mode`) or ``"reverse"``; None: forward where it is the
+    cheaper one for the call and the law (:func:`qjax.study.objectives.forward_mode_for`)."""
     dtype = np.dtype(pb.sw.run.sim.dtype)
     fwd, grad = {}, {}
 
@@ -159,9 +162,9 @@ def limit_state(pb: Problem) -> rare.LimitState:
         pad = {p: np.concatenate([v, np.repeat(v[-1:], n - len(v), 0)]).astype(dtype) for p, v in xs.items()}
         return jax.tree.map(jnp.asarray, rows), {p: jnp.asarray(v) for p, v in pad.items()}
 
-    def run(b, xs):
-        res = jax.vmap(rollout, in_axes=(0, None))(batching.insert(b, xs), pb.cfg)
-        return _g(pb, summarize(res, pb.cfg))
+    def run(b, xs, cfg=pb.cfg):
+        res = jax.vmap(rollout, in_axes=(0, None))(batching.insert(b, xs), cfg)
+        return _g(pb, summarize(res, cfg))
 
     def value_fn(u):
         out, s = [], 0
@@ -176,6 +179,9 @@ def limit_state(pb: Problem) -> rare.LimitState:
         g = run(b, x)
         return jnp.sum(jnp.where(jnp.isfinite(g), g, 0.0)), g
 
+    off = dataclasses.replace(pb.cfg, held_adjoint=False)  # for jax.jvp: the same values (the held adjoint is a reverse rule)
+    along = objectives.forward_mode(lambda x, b: (lambda g: (jnp.where(jnp.isfinite(g), g, 0.0), g))(run(b, x, off)))
+
     def grad_fn(u):
         calls = _calls(len(u))
         if len(calls) > 1:
@@ -184,12 +190,17 @@ def limit_state(pb: Problem) -> rare.LimitState:
             return np.concatenate([p[0] for p in parts]), np.concatenate([p[1] for p in parts])
         m = calls[0][1]
         xs, jacs = pb.transform.forward(u)
-        if m not in grad:  # a new value_and_grad per call would miss jit's cache and compile again
-            grad[m] = xla.jit(jax.value_and_grad(objective, has_aux=True))
-        fn = grad[m]
-        (_, g), dx = fn(*reversed(batch(xs, m)))
-        g = np.asarray(g, float)[: len(u)]
-        dg = pb.transform.pullback(jacs, {p: np.asarray(v, float)[: len(u)] for p, v in dx.items()})
+        forward = objectives.forward_mode_for(pb.controller, m, pb.transform.dim) if gradient_mode is None else gradient_mode == "forward"
+        if (m, forward) not in grad:  # a new program per call would miss jit's cache and compile again
+            grad[m, forward] = xla.jit(along if forward else jax.value_and_grad(objective, has_aux=True))
+        rows, x = batch(xs, m)
+        if forward:  # d g / d u directly, along the transform's Jacobian columns
+            (_, g), dgdu = grad[m, forward](x, rows, pb.transform.directions(jacs, m, dtype))
+            g, dg = np.asarray(g, float)[: len(u)], np.asarray(dgdu, float).T[: len(u)]
+        else:
+            (_, g), dx = grad[m, forward](x, rows)
+            g = np.asarray(g, float)[: len(u)]
+            dg = pb.transform.pullback(jacs, {p: np.asarray(v, float)[: len(u)] for p, v in dx.items()})
         return g, np.where(np.isfinite(g)[:, None], dg, np.nan)
 
     return rare.LimitState(value_fn, pb.transform.dim, grad_fn)

@@ -226,6 +226,18 @@ class Transform:
             out[:, self.slices[path]] = np.einsum("ns,nsk->nk", np.asarray(grads[path], float).reshape(n, -1), jac)
         return out
 
+    def directions(self, jacs: dict, rows: int, dtype) -> dict:
+        """The tangent in ``x`` of each standard-normal coordinate, per row (forward mode's
+        counterpart of :meth:`pullback`): path -> ``(dim, rows, *shape)``, :meth:`forward`'s
+        Jacobian columns, zero past its rows (padding) and for another axis's coordinates."""
+        out = {}
+        for path, jac in jacs.items():
+            n, shape = jac.shape[0], self.axes[path][1]
+            t = np.zeros((self.dim, rows, jac.shape[1]), dtype)
+            t[self.slices[path], :n] = np.moveaxis(jac, 2, 0)
+            out[path] = t.reshape((self.dim, rows) + shape)
+        return out
+
     def inverse(self, xs: dict) -> np.ndarray:
         """The standard-normal point of values ``xs`` (one row per value)."""
         n = len(next(iter(xs.values())))

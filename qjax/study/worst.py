@@ -220,14 +220,62 @@ def _problem(sw: sampling.Sweep, metric: str, controller: str | None, sigmas: fl
     sup = supports(sw, sigmas)
     if not sup:
         raise ConfigError(f"{sw.source}: no continuous axis to search (grid, choice and fixed axes are held)")
-    column = objectives.column_of(metric)
+    return sw, controller, cfg, sup, objectives.column_of(metric), _forward(cfg, metric)
+
+
+def _forward(cfg, metric: str):
+    """The batch's ``(surrogate, true value, status)`` per row."""
 
     def forward(batch):
         res = jax.vmap(rollout, in_axes=(0, None))(batch, cfg)
         s = summarize(res, cfg)
         return objectives.surrogate(res, cfg, metric), objectives.true_value(metric, s), s["status"]
 
-    return sw, controller, cfg, sup, column, forward
+    return forward
+
+
+def gradient_program(objective, cfg, metric: str, u: dict, scales: dict, mode: str):
+    """The ascent's gradient program in ``mode``: ``"forward"`` (one tangent per component of a
+    start, :func:`qjax.study.objectives.forward_mode`) or ``"reverse"`` (``jax.value_and_grad``
+    of ``objective``; :func:`gradient_mode` chooses). The program gives ``((sum, (surrogates,
+    true values, statuses)), gradient)``."""
+    tangents, comps = objectives.unit_tangents(u)
+    if mode == "reverse":
+        return xla.jit(jax.value_and_grad(objective, has_aux=True))
+    forward = _forward(dataclasses.replace(cfg, held_adjoint=False), metric)  # the same values (the held adjoint is a reverse rule)
+
+    def rows(u, b):
+        vals, true, status = forward(batching.insert(b, {p: u[p] * scales[p] for p in u}))
+        return vals, (true, status)
+
+    fm = objectives.forward_mode(rows)
+
+    def vg(u, b):
+        (vals, (true, status)), dy = fm(u, b, tangents)
+        return (jnp.sum(vals), (vals, true, status)), objectives.gradient_of(dy, u, comps)
+
+    return xla.jit(vg)
+
+
+def _programs(forward, controller: str, cfg, metric: str, sup: dict, values: dict, host):
+    """The starts' batch, scales and scaled coordinates ``u``, the ascent's gradient program,
+    the objective's (compiled) and the gradient's mode (forward for a narrow batch)."""
+    batch, scales = jax.tree.map(jnp.asarray, host), {p: jnp.asarray(s.scale) for p, s in sup.items()}
+
+    def objective(u, b):
+        vals, true, status = forward(batching.insert(b, {p: u[p] * scales[p] for p in u}))
+        return jnp.sum(vals), (vals, true, status)
+
+    u = {p: jnp.asarray(np.asarray(values[p], float) / sup[p].scale) for p in sup}
+    mode = gradient_mode(controller, u)
+    return batch, scales, u, gradient_program(objective, cfg, metric, u, scales, mode), xla.jit(objective), mode
+
+
+def gradient_mode(controller: str, u: dict) -> str:
+    """The ascent's derivative: forward mode where :func:`qjax.study.objectives.forward_mode_for`
+    takes it for the starts ``u`` (one tangent per component of a start), else reverse."""
+    comps = sum(int(np.prod(np.shape(v)[1:])) for v in u.values())
+    return "forward" if objectives.forward_mode_for(controller, len(next(iter(u.values()))), comps) else "reverse"
 
 
 def flat_axes(sw: sampling.Sweep, cfg, sup: dict, log=print) -> list[str]:
@@ -298,16 +346,10 @@ def search(sw: sampling.Sweep, metric: str = DEFAULT_METRIC, budget: int = 1024,
         return {**base, **_diverged_result(diverged, n_mc, 0, None, [{"used": n_mc, "best": math.inf}], same_budget()),
                 "gradient_cost_from": None}  # no gradient was timed or used
     # 2. the gradient's cost relative to a forward pass, measured on the starts' batch
-    batch, scales = jax.tree.map(jnp.asarray, host), {p: jnp.asarray(s.scale) for p, s in sup.items()}
-
-    def objective(u, b):
-        vals, true, status = forward(batching.insert(b, {p: u[p] * scales[p] for p in u}))
-        return jnp.sum(vals), (vals, true, status)
-
-    vg, objective = xla.jit(jax.value_and_grad(objective, has_aux=True)), xla.jit(objective)
-    u = {p: jnp.asarray(np.asarray(values[p], float) / sup[p].scale) for p in sup}
+    batch, scales, u, vg, objective, mode = _programs(forward, controller, cfg, metric, sup, values, host)
+    base["gradient_mode"] = mode
     if gradient_cost is None:
-        log(f"worst: compiling value_and_grad through the rollout ({starts} starts) and timing it against a forward pass")
+        log(f"worst: compiling the gradient through the rollout ({mode} mode, {starts} starts) and timing it against a forward pass")
     ratio = float(gradient_cost) if gradient_cost is not None else _gradient_cost(vg, objective, u, batch)
     step_cost = starts * ratio
     iterations = int((budget - n_mc - starts) // step_cost)  # the last `starts`: evaluating the end points
