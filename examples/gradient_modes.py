@@ -2,9 +2,11 @@
 
     python3 examples/gradient_modes.py --controller geometric --n 1024 --horizon 2
     python3 examples/gradient_modes.py --loss worst --n 16 --horizon 2
+    python3 examples/gradient_modes.py --loss worst --n 1024 --horizon 2 --axes vehicle.mass
 
 ``--loss worst``: ``qjax worst``'s gradient program on the main sweep's first N draws as its
-starts (seven coordinates: wind 3, CoM 3, mass 1), both ways (``qjax.study.worst.gradient_program``):
+starts (seven coordinates: wind 3, CoM 3, mass 1; ``--axes``: only these, the others held at
+each draw), both ways (``qjax.study.worst.gradient_program``):
 forward mode is one tangent per coordinate of a start; ``qjax worst`` takes it where
 ``qjax.study.objectives.forward_mode_for`` says it is the cheaper one.
 
@@ -51,9 +53,10 @@ def main() -> None:
     ap.add_argument("--horizon", type=float, default=2.0)
     ap.add_argument("--rounds", type=int, default=3)
     ap.add_argument("--loss", choices=("tune", "worst"), default="tune")
+    ap.add_argument("--axes", nargs="+", help="--loss worst: the axes searched (default: all)")
     a = ap.parse_args()
     if a.loss == "worst":
-        return worst_modes(a.n, a.horizon, a.rounds)
+        return worst_modes(a.n, a.horizon, a.rounds, a.axes)
     spec = TuneSpec(sweep=SWEEP, horizon=a.horizon, n_train=a.n, n_val=1, checkpoint_every=25, controller=a.controller)
     pb = problem(spec, dtype="float32")
     args = (pb.theta0, pb.train)
@@ -69,7 +72,7 @@ def main() -> None:
         print(f"  {k:>12}: {t:7.3f} s  {t / med['forward']:5.2f}x the forward pass")
 
 
-def worst_modes(n: int, horizon: float, rounds: int) -> None:
+def worst_modes(n: int, horizon: float, rounds: int, axes=None) -> None:
     """worst's gradient program at ``n`` starts, forward and reverse mode, against its forward pass."""
     from qjax.rollout import rollout, summarize
     from qjax.study import batch as batching
@@ -77,6 +80,7 @@ def worst_modes(n: int, horizon: float, rounds: int) -> None:
 
     sw, _ = batching.one_controller(sampling.load(SWEEP, {"horizon": horizon}), "adaptive")
     cfg, sup, metric = dataclasses.replace(sw.sim_config(), checkpoint_every=25), worst.supports(sw), "final_position_error"
+    sup = {p: v for p, v in sup.items() if axes is None or p in axes}
     values, host, _ = batching.draw_batch(sw, np.arange(n))
     batch, scales = jax.tree.map(jnp.asarray, host), {p: jnp.asarray(v.scale) for p, v in sup.items()}
     u = {p: jnp.asarray(np.asarray(values[p], float) / sup[p].scale, jnp.float32) for p in sup}

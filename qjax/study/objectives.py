@@ -85,12 +85,14 @@ def forward_mode_for(controller: str, rows: int, tangents: int) -> bool:
 
 def forward_cheaper(rows: int, tangents: int) -> bool:
     """Is forward mode (:func:`forward_mode`) the cheaper derivative of ``rows`` per-row values
-    along ``tangents`` each, than reverse mode (checkpointed)? In a wide batch forward mode
-    costs about one forward pass per tangent on top of the value, and reverse mode 3.5-3.7: at
-    1024 rows, 2.03x the forward pass for one tangent, 4.77x for four and 8.65x for seven. In a
-    narrow batch another tangent is almost free, and reverse mode costs more: ``qjax worst`` on
-    the main sweep (seven tangents) measured 3.18x against 5.37x at 16 starts, and 5.18x against
-    4.09x at 64 (the 2-core AVX2 machine, 2026-12-24; see the performance page)."""
+    along ``tangents`` each, than reverse mode (checkpointed)? In a wide batch forward mode costs
+    about one forward pass per tangent on top of the value; in a narrow one another tangent is
+    almost free, and reverse mode costs more. ``python3 examples/gradient_modes.py --loss worst
+    --horizon 2`` (the 2-core AVX2 machine, 2026-12-24, over the forward pass): seven tangents at
+    4, 16, 64, 128 and 512 starts, forward mode 2.66, 3.55, 4.78, 6.27 and 6.12x against reverse
+    mode's 4.55, 5.54, 5.52, 5.75 and 4.53x; one tangent at 1024 starts (``--axes
+    vehicle.mass``), 2.24x against 3.89x. The crossover lies between 448 and 896 tangent rows;
+    the bound keeps a margin (a 30 s ``qjax worst`` search measured 64 starts the other way)."""
     return tangents == 1 or rows * tangents <= FORWARD_WIDTH
 
 
