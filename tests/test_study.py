@@ -174,9 +174,14 @@ high = 0.25
         assert row.sensitivity == pytest.approx(np.mean(np.abs(fd)) * spread, rel=1e-5)
 
 
-def test_the_controllers_of_one_family_share_one_compiled_gradient(tmp_path):
+@pytest.mark.parametrize("mode", ["forward", "reverse"])
+def test_the_controllers_of_one_family_share_one_compiled_gradient(tmp_path, monkeypatch, mode):
     """The main job's gradient sensitivity compiled its gradient once per controller (the batch
-    was a constant of the program): adaptive and non_adaptive now share one."""
+    was a constant of the program): adaptive and non_adaptive now share one, in either mode
+    (forward for a narrow batch, objectives.forward_mode_for)."""
+    from qjax.study import objectives
+
+    monkeypatch.setattr(objectives, "forward_mode_for", lambda *a: mode == "forward")
     body = """n = 4
 horizon = 0.05
 controllers = ["adaptive", "non_adaptive"]
@@ -185,9 +190,10 @@ dist = "relative"
 spread = 0.1
 """
     sw = sampling.load(_sweep(tmp_path, body))
-    sensitivity._gradient_program.cache_clear()
+    program = sensitivity._forward_program if mode == "forward" else sensitivity._gradient_program
+    program.cache_clear()
     a, b = (sensitivity.gradient(sw, c, 4, "ise", checkpoint_every=0) for c in ("adaptive", "non_adaptive"))
-    assert sensitivity._gradient_program().cache_size() == 1
+    assert program().cache_size() == 1
     assert a.mean_abs_gradient.iloc[0] != b.mean_abs_gradient.iloc[0]  # each ran its own batch
 
 

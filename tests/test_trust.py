@@ -762,7 +762,7 @@ def test_no_report_skips_the_gradient_sensitivity_and_the_manifest_times_every_p
     assert {"chunks_s", "merge_s", "traces_s"} <= set(phases) and man["wall_s"] == pytest.approx(sum(phases.values()), rel=1e-9)
     assert main(["report", str(out)]) == 0
     # 8 asked of a sweep of 6: it went through 6 and said 8 (the log, the report)
-    assert "gradient sensitivity: jax.grad through 6 draws" in capsys.readouterr().err
+    assert "gradient sensitivity: the exact derivative through 6 draws" in capsys.readouterr().err
     assert set(pd.read_csv(out / "sensitivity_gradient.csv").draws) == {6}
     assert "Over the sweep&#39;s first 6 draws per controller (sensitivity_draws = 8; the sweep has 6)," in (out / "report.html").read_text()
     note = report.sensitivity_draws_note(pd.DataFrame({"draws": [4, 4]}), {"sweep": {"sensitivity_draws": 6}, "n_samples": 6})

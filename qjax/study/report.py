@@ -630,7 +630,7 @@ def ensure_sensitivity(out: Path, manifest: dict) -> None:
     from qjax.study import sweep as sweep_mod
 
     sw, _ = sweep_mod.from_manifest(out)
-    print(f"gradient sensitivity: jax.grad through {min(draws, sw.n_samples)} draws per controller (compiles the gradient)", file=sys.stderr, flush=True)
+    print(f"gradient sensitivity: the exact derivative through {min(draws, sw.n_samples)} draws per controller (compiles it)", file=sys.stderr, flush=True)
     seconds = sensitivity.write(sw, out)
     manifest["phases_s"] = {**manifest.get("phases_s", {}), "sensitivity_s": seconds}
     manifest["wall_s"] = float(manifest.get("wall_s") or 0.0) + seconds

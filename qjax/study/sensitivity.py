@@ -3,8 +3,10 @@ and between-level comparisons for discrete axes.
 
 * **Gradient sensitivity** (``sensitivity_draws > 0`` in the sweep file): for each controller
   and each component ``j`` of a continuous axis, ``mean_i |d metric_i / d x_ij| * sd_j`` over
-  the sweep's first draws, by ``jax.grad`` through the whole rollout (scan checkpointed, the
-  keys of stochastic scenarios held fixed); ``sd_j`` is the spread (standard deviation) of the
+  the sweep's first draws, by the exact derivative through the whole rollout (the keys of
+  stochastic scenarios held fixed): forward mode, one tangent per component, for a narrow batch
+  such as the default 16 draws (:func:`qjax.study.objectives.forward_mode_for`), else
+  ``jax.grad`` with the scan checkpointed; ``sd_j`` is the spread (standard deviation) of the
   component's draws. It is a local measure averaged over the draws, in the metric's units.
 * **Sobol' indices** (``sampling = "saltelli"``): the sweep's draws are then Saltelli's design
   (:mod:`qjax.study.design`), ``n (G + 2)`` draws for ``G`` axes; the report computes
@@ -129,15 +131,20 @@ def between_levels(table: pd.DataFrame, columns: list[str], metric: str) -> pd.D
 # ----------------------------------------------------------------------------- gradients
 
 
-def _total(xs, batch, keep, cfg, metric: str):
-    """The surrogate ``metric`` summed over the kept rows, the axes ``xs`` inserted into ``batch``."""
+def _rows(xs, batch, keep, cfg, metric: str):
+    """The surrogate ``metric`` of each row (0 where not kept), the axes ``xs`` inserted into ``batch``."""
     import jax
     import jax.numpy as jnp
 
     from qjax.rollout import rollout
 
     res = jax.vmap(rollout, in_axes=(0, None))(batching.insert(batch, xs), cfg)
-    return jnp.sum(jnp.where(keep, objectives.surrogate(res, cfg, metric), 0.0))
+    return jnp.where(keep, objectives.surrogate(res, cfg, metric), 0.0)
+
+
+def _total(xs, batch, keep, cfg, metric: str):
+    """The surrogate ``metric`` summed over the kept rows."""
+    return _rows(xs, batch, keep, cfg, metric).sum()
 
 
 @functools.cache
@@ -151,6 +158,23 @@ def _gradient_program():
 
 def _total_gradient(xs, batch, keep, cfg, metric):
     return _gradient_program()(xs, batch, keep, cfg=cfg, metric=metric)
+
+
+@functools.cache
+def _forward_program():
+    """The same gradient by forward mode (:func:`qjax.study.objectives.forward_mode`, one
+    tangent per component of a row), one jitted function as :func:`_gradient_program`."""
+
+    def grad(xs, batch, keep, tangents, cfg, metric, comps):
+        along = objectives.forward_mode(lambda x, b: (_rows(x, b, keep, cfg, metric), None))
+        return objectives.gradient_of(along(xs, batch, tangents)[1], xs, list(comps))
+
+    return xla.jit(grad, static_argnames=("cfg", "metric", "comps"))
+
+
+def _forward_gradient(xs, batch, keep, cfg, metric):
+    tangents, comps = objectives.unit_tangents(xs)  # held_adjoint off: the same values, and jax.jvp cannot pass its rule
+    return _forward_program()(xs, batch, keep, tangents, cfg=dataclasses.replace(cfg, held_adjoint=False), metric=metric, comps=tuple(comps))
 
 
 def gradient(sw, controller: str, n: int, metric: str = "ise", checkpoint_every: int = 25) -> pd.DataFrame:
@@ -177,7 +201,9 @@ def gradient(sw, controller: str, n: int, metric: str = "ise", checkpoint_every:
     batch = jax.tree.map(jnp.asarray, host)
     xs = {p: jnp.asarray(np.asarray(values[p], float)) for p in cont}
 
-    g = jax.device_get(_total_gradient(xs, batch, jnp.asarray(~bad), cfg, metric))
+    comps = sum(int(np.prod(np.shape(v)[1:])) for v in xs.values())
+    by = _forward_gradient if objectives.forward_mode_for(controller, idx.size, comps) else _total_gradient  # the cheaper one
+    g = jax.device_get(by(xs, batch, jnp.asarray(~bad), cfg, metric))
     flat = rollout.flat_in(jax.tree.map(lambda x: x[0], batch), cfg)  # a derivative of 0 by construction is no measured 0
     rows = []
     polar = polar_axes(sw.axes)
