@@ -180,7 +180,12 @@ def limit_state(pb: Problem, gradient_mode: str | None = None) -> rare.LimitStat
         return jnp.sum(jnp.where(jnp.isfinite(g), g, 0.0)), g
 
     off = dataclasses.replace(pb.cfg, held_adjoint=False)  # for jax.jvp: the same values (the held adjoint is a reverse rule)
-    along = objectives.forward_mode(lambda x, b: (lambda g: (jnp.where(jnp.isfinite(g), g, 0.0), g))(run(b, x, off)))
+
+    def rows_of(x, b):  # each row's limit state, 0 where not finite (as objective sums it), and as it is
+        g = run(b, x, off)
+        return jnp.where(jnp.isfinite(g), g, 0.0), g
+
+    along = objectives.forward_mode(rows_of)
 
     def grad_fn(u):
         calls = _calls(len(u))

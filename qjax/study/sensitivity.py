@@ -173,8 +173,9 @@ def _forward_program():
 
 
 def _forward_gradient(xs, batch, keep, cfg, metric):
-    tangents, comps = objectives.unit_tangents(xs)  # held_adjoint off: the same values, and jax.jvp cannot pass its rule
-    return _forward_program()(xs, batch, keep, tangents, cfg=dataclasses.replace(cfg, held_adjoint=False), metric=metric, comps=tuple(comps))
+    tangents, comps = objectives.unit_tangents(xs)
+    off = dataclasses.replace(cfg, held_adjoint=False)  # the same values; jax.jvp cannot pass the held adjoint's rule
+    return _forward_program()(xs, batch, keep, tangents, cfg=off, metric=metric, comps=tuple(comps))
 
 
 def gradient(sw, controller: str, n: int, metric: str = "ise", checkpoint_every: int = 25) -> pd.DataFrame:
