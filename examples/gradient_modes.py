@@ -8,7 +8,7 @@
 starts (seven coordinates: wind 3, CoM 3, mass 1; ``--axes``: only these, the others held at
 each draw), both ways (``qjax.study.worst.gradient_program``):
 forward mode is one tangent per coordinate of a start; ``qjax worst`` takes it where
-``qjax.study.objectives.forward_mode_for`` says it is the cheaper one.
+``qjax.study.objectives.forward_cheaper`` says it is the cheaper one.
 
 Compiles, in one process, the forward pass of tune's loss (``qjax.tune.batch_loss``, the
 sweep's draws with the law's tunable log-gains), its ``jax.value_and_grad`` as qjax runs it
@@ -95,7 +95,7 @@ def worst_modes(n: int, horizon: float, rounds: int, axes=None) -> None:
     out = {k: jax.block_until_ready(f(u, batch)) for k, f in progs.items()}
     g_rev, g_fwd = (ravel_pytree(out[k][1])[0] for k in ("reverse mode", "forward mode"))
     tangents = len(objectives.unit_tangents(u)[1])
-    print(f"worst: {n} starts x {tangents} tangents, {horizon:g} s (qjax worst takes {worst.gradient_mode('adaptive', u)} "
+    print(f"worst: {n} starts x {tangents} tangents, {horizon:g} s (qjax worst takes {worst.gradient_mode(u)} "
           f"mode here); the two gradients differ by {float(jnp.max(jnp.abs(g_rev - g_fwd)) / jnp.max(jnp.abs(g_rev))):.1e} of the largest component")  # fmt: skip
     times = xla.interleaved_times({k: (lambda f=f: f(u, batch)) for k, f in progs.items()}, rounds)
     med = {k: float(np.median(v)) for k, v in times.items()}

@@ -51,6 +51,7 @@ class SimConfig:
     checkpoint_every: int = 0  # >0: rematerialise the scan in chunks of this many steps (grad)
     held: bool = True  # values that several outputs share computed once, behind conditionals (plant.held); False: XLA fuses freely (bench --fusion)
     held_adjoint: bool = True  # with held: their cotangents computed once too (reverse mode only; False for jax.jvp through a rollout)
+    forward_mode: bool = False  # the rules jax.jvp needs (for_jvp): the held adjoint off, the stopped gate's zero tangents on its batched value
     tilt_bound: float = 0.5235987755982988  # rad, tilt above which Metrics.tilt_excess grows
     peak_after: float = 1.0  # s, the peak rotor command is taken after this initial transient
     # scenarios (qjax.sim.scenarios): off is not traced at all
@@ -501,7 +502,16 @@ def _robustness(cfg: SimConfig, monitor) -> tuple:
     return tuple(out)
 
 
-def no_derivative_once_stopped(tree, stopped):
+def for_jvp(cfg: SimConfig) -> SimConfig:
+    """``cfg`` for ``jax.jvp`` through a rollout (forward mode): the same values and derivative,
+    with the rules forward mode passes. The held values' reverse rule is a ``custom_vjp``, which
+    a jvp cannot pass; and the stopped gate's zero tangents keep their leaf's batched value (with
+    the leaf itself, the jvp of a plug-in law's step in its held conditional, the L1 example's,
+    did not lower under vmap with JAX 0.10.2: a multiply of an ``f32[1]`` by an ``f32[]``)."""
+    return dataclasses.replace(cfg, held_adjoint=False, forward_mode=True)
+
+
+def no_derivative_once_stopped(tree, stopped, forward_mode: bool = False):
     """``tree`` itself, whose derivative is zero where ``stopped`` (a rollout that diverged or
     went non-finite), and passes where not.
 
@@ -517,8 +527,9 @@ def no_derivative_once_stopped(tree, stopped):
     like its derivative (with ``x`` itself, a plug-in law's carry was wrongly batched, JAX
     0.10.2). A leaf that is not differentiated is itself, free of tangents: as a select it was
     a new value each step, which the reverse pass stored per step (58 of tune's loss's
-    parameters and model constants). It costs value_and_grad about 1.04x (docs/performance.md)."""
-    return _cut_once_stopped(tree, stopped)
+    parameters and model constants). It costs value_and_grad about 1.04x (docs/performance.md).
+    ``forward_mode`` (:func:`for_jvp`): such a leaf is the select too, as jax.jvp needs."""
+    return (_cut_for_jvp if forward_mode else _cut_once_stopped)(tree, stopped)
 
 
 def _where_stopped(stopped, on_stopped, x):
@@ -533,33 +544,38 @@ def _same_where(stopped, x):
     return _where_stopped(stopped, x, x)
 
 
-@jax.custom_jvp
-def _cut_once_stopped(tree, stopped):
+def _cut(tree, stopped):
     return jax.tree.map(lambda x: _same_where(stopped, x), tree)
 
 
-def _cut_once_stopped_jvp(primals, tangents):
-    tree, stopped = primals
-    zero = jax.custom_derivatives.SymbolicZero
+def _cut_jvp(zero_value):
+    """The gate's jvp rule; ``zero_value(stopped, x)``: the value of a leaf without a tangent."""
 
-    def cut(x, d):
-        if isinstance(d, zero):
-            return x, jax.custom_derivatives.zero_from_primal(x, symbolic_zeros=True)
-        return _same_where(stopped, x), _where_stopped(stopped, jnp.zeros_like(d), d)
+    def rule(primals, tangents):
+        tree, stopped = primals
 
-    xs, tree_def = jax.tree.flatten(tree)
-    out, out_dot = zip(*map(cut, xs, tree_def.flatten_up_to(tangents[0]))) if xs else ((), ())
-    return tree_def.unflatten(out), tree_def.unflatten(out_dot)
+        def cut(x, d):
+            if isinstance(d, jax.custom_derivatives.SymbolicZero):
+                return zero_value(stopped, x), jax.custom_derivatives.zero_from_primal(x, symbolic_zeros=True)
+            return _same_where(stopped, x), _where_stopped(stopped, jnp.zeros_like(d), d)
+
+        xs, tree_def = jax.tree.flatten(tree)
+        out, out_dot = zip(*map(cut, xs, tree_def.flatten_up_to(tangents[0]))) if xs else ((), ())
+        return tree_def.unflatten(out), tree_def.unflatten(out_dot)
+
+    return rule
 
 
-_cut_once_stopped.defjvp(_cut_once_stopped_jvp, symbolic_zeros=True)
+_cut_once_stopped, _cut_for_jvp = jax.custom_jvp(_cut), jax.custom_jvp(_cut)
+_cut_once_stopped.defjvp(_cut_jvp(lambda stopped, x: x), symbolic_zeros=True)
+_cut_for_jvp.defjvp(_cut_jvp(_same_where), symbolic_zeros=True)
 
 
 def step(cfg: SimConfig, p: Params, md: Model, carry: Carry, gate=None):
     """One control period. Returns ``(next carry, trace sample of the current state)``. With a
     ``gate`` (see :func:`plant.held`) the attitude, the law's command and the rotor commands
     are each computed once."""
-    p, md, carry = no_derivative_once_stopped((p, md, carry), carry.metrics.diverged | carry.metrics.non_finite)
+    p, md, carry = no_derivative_once_stopped((p, md, carry), carry.metrics.diverged | carry.metrics.non_finite, cfg.forward_mode)
     ps, bd = carry.plant, md.body
     t = time_of(carry.k, cfg.dt, bd.mass.dtype)
     ref = reference.evaluate(cfg.reference, p.reference, t, cfg.yaw_mode)
@@ -741,7 +757,7 @@ def flat_in(p: Params, cfg: SimConfig) -> frozenset[str]:
     no derivative in ``time``). The trace reads shapes, not values: cached per config and shapes."""
     key = (cfg, jax.tree.structure(p), tuple((jnp.shape(x), jnp.result_type(x)) for x in jax.tree.leaves(p)))
     if key not in _FLAT:
-        _FLAT[key] = frozenset(_flat_in(p, dataclasses.replace(cfg, held_adjoint=False)))  # the same derivative, for jax.jvp
+        _FLAT[key] = frozenset(_flat_in(p, for_jvp(cfg)))  # the same derivative, for jax.jvp
     return _FLAT[key]
 
 

@@ -305,3 +305,29 @@ def test_a_law_that_does_not_need_the_mass_may_sweep_the_mass_estimate_that_star
         z = pd.read_parquet(tmp_path / "o" / "results.parquet").sort_values("controller.gamma_z0")["ise_position"].to_numpy()
         assert z[0] != z[1], lag  # the two starts fly apart
         shutil.rmtree(tmp_path / "o")
+
+
+def test_forward_mode_runs_a_plugin_law_and_gives_its_reverse_gradient(l1, tmp_path):
+    """Regression: ``jax.jvp`` through the L1 law's step in its held conditional did not lower
+    under vmap (JAX 0.10.2: a multiply of an f32[1] by an f32[]), because the stopped gate gave
+    a leaf without a tangent as the leaf itself; ``rollout.for_jvp`` gives it its batched value.
+    Forward mode (``qjax worst``'s for a narrow batch) now runs the law, with reverse mode's gradient."""
+    from qjax.study import batch as batching
+    from qjax.study import worst
+
+    body = '[set]\n"sim.dtype" = "float64"\n[axes."vehicle.mass"]\ndist = "relative"\nspread = 0.1\n[axes."wind.force"]\ndist = "horizontal"\n'
+    body += 'magnitude = { dist = "uniform", low = 0.0, high = 1.0 }\n'
+    sw = sampling.load(_sweep(tmp_path, [REF], body, n=4, horizon=0.2))
+    sw1, _, cfg, sup, _, forward = worst._problem(sw, "ise", None, 3.0, 25)
+    values, host, _ = batching.draw_batch_at(sw1, np.arange(3))
+    batch, scales = jax.tree.map(jnp.asarray, host), {p: jnp.asarray(v.scale) for p, v in sup.items()}
+    u = {p: jnp.asarray(np.asarray(values[p], float) / sup[p].scale) for p in sup}
+
+    def objective(u, b):
+        vals, true, status = forward(batching.insert(b, {p: u[p] * scales[p] for p in u}))
+        return jnp.sum(vals), (vals, true, status)
+
+    assert worst.gradient_mode(u) == "forward"
+    g = {m: worst.gradient_program(objective, cfg, "ise", u, scales, m)(u, batch)[1] for m in ("forward", "reverse")}
+    for p in u:
+        np.testing.assert_allclose(g["forward"][p], g["reverse"][p], rtol=1e-9, atol=1e-12 * float(jnp.max(jnp.abs(g["reverse"][p]))))

@@ -369,5 +369,5 @@ def test_forward_mode_gives_worst_and_the_limit_state_the_reverse_gradient(tmp_p
     out = {mode: reliability.limit_state(pb, mode).grad_fn(rows) for mode in ("forward", "reverse")}
     np.testing.assert_allclose(out["forward"][0], out["reverse"][0], rtol=1e-13)  # two programs: the last bits may differ
     np.testing.assert_allclose(out["forward"][1], out["reverse"][1], rtol=1e-9, atol=1e-12 * np.abs(out["reverse"][1]).max())
-    assert worst.gradient_mode("adaptive", u) == "forward"  # 4 starts, 7 tangents: the cheaper one
+    assert worst.gradient_mode(u) == "forward"  # 4 starts, 7 tangents: the cheaper one
     assert objectives.forward_cheaper(4, 7) and objectives.forward_cheaper(4096, 1) and not objectives.forward_cheaper(1024, 4)

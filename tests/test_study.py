@@ -178,10 +178,10 @@ high = 0.25
 def test_the_controllers_of_one_family_share_one_compiled_gradient(tmp_path, monkeypatch, mode):
     """The main job's gradient sensitivity compiled its gradient once per controller (the batch
     was a constant of the program): adaptive and non_adaptive now share one, in either mode
-    (forward for a narrow batch, objectives.forward_mode_for)."""
+    (forward for a narrow batch, objectives.forward_cheaper)."""
     from qjax.study import objectives
 
-    monkeypatch.setattr(objectives, "forward_mode_for", lambda *a: mode == "forward")
+    monkeypatch.setattr(objectives, "forward_cheaper", lambda *a: mode == "forward")
     body = """n = 4
 horizon = 0.05
 controllers = ["adaptive", "non_adaptive"]

@@ -7,7 +7,6 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from qjax import controllers
 from qjax.errors import ConfigError
 from qjax.rollout import soft_peak_tilt_deg
 
@@ -75,14 +74,6 @@ def surrogate(res, cfg, metric: str):
 FORWARD_WIDTH = 256  # rows x tangents up to which forward mode is the cheaper derivative (see forward_cheaper)
 
 
-def forward_mode_for(controller: str, rows: int, tangents: int) -> bool:
-    """Take forward mode for ``controller``'s derivative here? Where it is the cheaper one
-    (:func:`forward_cheaper`), for qjax's own laws: ``jax.jvp`` through a plug-in law inside the
-    step's held conditional can fail to lower (JAX 0.10.2, the L1 example law: a multiply of an
-    ``f32[1]`` by an ``f32[]``), and reverse mode runs any law that runs forward."""
-    return controllers.is_builtin(controllers.spec_of(controller)) and forward_cheaper(rows, tangents)
-
-
 def forward_cheaper(rows: int, tangents: int) -> bool:
     """Is forward mode (:func:`forward_mode`) the cheaper derivative of ``rows`` per-row values
     along ``tangents`` each, than reverse mode (checkpointed)? In a wide batch forward mode costs
@@ -102,8 +93,8 @@ def forward_mode(f):
     ``x``), ``t`` a pytree like ``x`` with a leading axis of tangents, one per row each, and
     ``dy`` of shape ``(tangents, rows)``: each row's derivative along its own tangents. One
     ``jax.jvp`` per tangent, vmapped, so the value is computed once, and nothing is stored for
-    a reverse pass (a forward pass's memory). ``f`` must run with ``SimConfig.held_adjoint``
-    off: ``jax.jvp`` cannot pass the held adjoint's ``custom_vjp``."""
+    a reverse pass (a forward pass's memory). ``f`` must run its rollouts with the rules
+    ``jax.jvp`` passes (:func:`qjax.rollout.for_jvp`)."""
 
     def g(x, b, t):
         y, dy, aux = jax.vmap(lambda ti: jax.jvp(lambda xx: f(xx, b), (x,), (ti,), has_aux=True), out_axes=(None, 0, None))(t)

@@ -31,7 +31,7 @@ import numpy as np
 from qjax import config, xla
 from qjax.controllers import family_of
 from qjax.errors import ConfigError
-from qjax.rollout import BAD_STATUSES, FLAT_WHY, STATUS_NAMES, draws_noise, flat_in, rollout, summarize
+from qjax.rollout import BAD_STATUSES, FLAT_WHY, STATUS_NAMES, draws_noise, flat_in, for_jvp, rollout, summarize
 from qjax.schema import repeated
 from qjax.study import batch as batching
 from qjax.study import objectives, rare, sampling, standard, worst
@@ -153,7 +153,7 @@ def limit_state(pb: Problem, gradient_mode: str | None = None) -> rare.LimitStat
     """The batched limit state and its gradient (programs compiled once per padded batch size).
     ``gradient_mode``: ``"forward"`` (along the transform's Jacobian columns,
     :func:`qjax.study.objectives.forward_mode`) or ``"reverse"``; None: forward where it is the
-    cheaper one for the call and the law (:func:`qjax.study.objectives.forward_mode_for`)."""
+    cheaper one for the call (:func:`qjax.study.objectives.forward_cheaper`)."""
     dtype = np.dtype(pb.sw.run.sim.dtype)
     fwd, grad = {}, {}
 
@@ -179,7 +179,7 @@ def limit_state(pb: Problem, gradient_mode: str | None = None) -> rare.LimitStat
         g = run(b, x)
         return jnp.sum(jnp.where(jnp.isfinite(g), g, 0.0)), g
 
-    off = dataclasses.replace(pb.cfg, held_adjoint=False)  # for jax.jvp: the same values (the held adjoint is a reverse rule)
+    off = for_jvp(pb.cfg)  # the same values and derivative, with the rules jax.jvp passes
 
     def rows_of(x, b):  # each row's limit state, 0 where not finite (as objective sums it), and as it is
         g = run(b, x, off)
@@ -195,7 +195,7 @@ def limit_state(pb: Problem, gradient_mode: str | None = None) -> rare.LimitStat
             return np.concatenate([p[0] for p in parts]), np.concatenate([p[1] for p in parts])
         m = calls[0][1]
         xs, jacs = pb.transform.forward(u)
-        forward = objectives.forward_mode_for(pb.controller, m, pb.transform.dim) if gradient_mode is None else gradient_mode == "forward"
+        forward = objectives.forward_cheaper(m, pb.transform.dim) if gradient_mode is None else gradient_mode == "forward"
         if (m, forward) not in grad:  # a new program per call would miss jit's cache and compile again
             grad[m, forward] = xla.jit(along if forward else jax.value_and_grad(objective, has_aux=True))
         rows, x = batch(xs, m)

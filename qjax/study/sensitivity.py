@@ -5,7 +5,7 @@ and between-level comparisons for discrete axes.
   and each component ``j`` of a continuous axis, ``mean_i |d metric_i / d x_ij| * sd_j`` over
   the sweep's first draws, by the exact derivative through the whole rollout (the keys of
   stochastic scenarios held fixed): forward mode, one tangent per component, for a narrow batch
-  such as the default 16 draws (:func:`qjax.study.objectives.forward_mode_for`), else
+  such as the default 16 draws (:func:`qjax.study.objectives.forward_cheaper`), else
   ``jax.grad`` with the scan checkpointed; ``sd_j`` is the spread (standard deviation) of the
   component's draws. It is a local measure averaged over the draws, in the metric's units.
 * **Sobol' indices** (``sampling = "saltelli"``): the sweep's draws are then Saltelli's design
@@ -174,8 +174,7 @@ def _forward_program():
 
 def _forward_gradient(xs, batch, keep, cfg, metric):
     tangents, comps = objectives.unit_tangents(xs)
-    off = dataclasses.replace(cfg, held_adjoint=False)  # the same values; jax.jvp cannot pass the held adjoint's rule
-    return _forward_program()(xs, batch, keep, tangents, cfg=off, metric=metric, comps=tuple(comps))
+    return _forward_program()(xs, batch, keep, tangents, cfg=rollout.for_jvp(cfg), metric=metric, comps=tuple(comps))
 
 
 def gradient(sw, controller: str, n: int, metric: str = "ise", checkpoint_every: int = 25) -> pd.DataFrame:
@@ -203,7 +202,7 @@ def gradient(sw, controller: str, n: int, metric: str = "ise", checkpoint_every:
     xs = {p: jnp.asarray(np.asarray(values[p], float)) for p in cont}
 
     comps = sum(int(np.prod(np.shape(v)[1:])) for v in xs.values())
-    by = _forward_gradient if objectives.forward_mode_for(controller, idx.size, comps) else _total_gradient  # the cheaper one
+    by = _forward_gradient if objectives.forward_cheaper(idx.size, comps) else _total_gradient  # the cheaper one
     g = jax.device_get(by(xs, batch, jnp.asarray(~bad), cfg, metric))
     flat = rollout.flat_in(jax.tree.map(lambda x: x[0], batch), cfg)  # a derivative of 0 by construction is no measured 0
     rows = []

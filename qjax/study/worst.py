@@ -242,7 +242,7 @@ def gradient_program(objective, cfg, metric: str, u: dict, scales: dict, mode: s
     tangents, comps = objectives.unit_tangents(u)
     if mode == "reverse":
         return xla.jit(jax.value_and_grad(objective, has_aux=True))
-    forward = _forward(dataclasses.replace(cfg, held_adjoint=False), metric)  # the same values (the held adjoint is a reverse rule)
+    forward = _forward(rollout_mod.for_jvp(cfg), metric)  # the same values and derivative, with the rules jax.jvp passes
 
     def rows(u, b):
         vals, true, status = forward(batching.insert(b, {p: u[p] * scales[p] for p in u}))
@@ -257,7 +257,7 @@ def gradient_program(objective, cfg, metric: str, u: dict, scales: dict, mode: s
     return xla.jit(vg)
 
 
-def _programs(forward, controller: str, cfg, metric: str, sup: dict, values: dict, host):
+def _programs(forward, cfg, metric: str, sup: dict, values: dict, host):
     """The starts' batch, scales and scaled coordinates ``u``, the ascent's gradient program,
     the objective's (compiled) and the gradient's mode (forward for a narrow batch)."""
     batch, scales = jax.tree.map(jnp.asarray, host), {p: jnp.asarray(s.scale) for p, s in sup.items()}
@@ -267,15 +267,15 @@ def _programs(forward, controller: str, cfg, metric: str, sup: dict, values: dic
         return jnp.sum(vals), (vals, true, status)
 
     u = {p: jnp.asarray(np.asarray(values[p], float) / sup[p].scale) for p in sup}
-    mode = gradient_mode(controller, u)
+    mode = gradient_mode(u)
     return batch, scales, u, gradient_program(objective, cfg, metric, u, scales, mode), xla.jit(objective), mode
 
 
-def gradient_mode(controller: str, u: dict) -> str:
-    """The ascent's derivative: forward mode where :func:`qjax.study.objectives.forward_mode_for`
+def gradient_mode(u: dict) -> str:
+    """The ascent's derivative: forward mode where :func:`qjax.study.objectives.forward_cheaper`
     takes it for the starts ``u`` (one tangent per component of a start), else reverse."""
     comps = sum(int(np.prod(np.shape(v)[1:])) for v in u.values())
-    return "forward" if objectives.forward_mode_for(controller, len(next(iter(u.values()))), comps) else "reverse"
+    return "forward" if objectives.forward_cheaper(len(next(iter(u.values()))), comps) else "reverse"
 
 
 def flat_axes(sw: sampling.Sweep, cfg, sup: dict, log=print) -> list[str]:
@@ -346,7 +346,7 @@ def search(sw: sampling.Sweep, metric: str = DEFAULT_METRIC, budget: int = 1024,
         return {**base, **_diverged_result(diverged, n_mc, 0, None, [{"used": n_mc, "best": math.inf}], same_budget()),
                 "gradient_cost_from": None}  # no gradient was timed or used
     # 2. the gradient's cost relative to a forward pass, measured on the starts' batch
-    batch, scales, u, vg, objective, mode = _programs(forward, controller, cfg, metric, sup, values, host)
+    batch, scales, u, vg, objective, mode = _programs(forward, cfg, metric, sup, values, host)
     base["gradient_mode"] = mode
     if gradient_cost is None:
         log(f"worst: compiling the gradient through the rollout ({mode} mode, {starts} starts) and timing it against a forward pass")
