@@ -320,14 +320,8 @@ def test_forward_mode_runs_a_plugin_law_and_gives_its_reverse_gradient(l1, tmp_p
     sw = sampling.load(_sweep(tmp_path, [REF], body, n=4, horizon=0.2))
     sw1, _, cfg, sup, _, forward = worst._problem(sw, "ise", None, 3.0, 25)
     values, host, _ = batching.draw_batch_at(sw1, np.arange(3))
-    batch, scales = jax.tree.map(jnp.asarray, host), {p: jnp.asarray(v.scale) for p, v in sup.items()}
-    u = {p: jnp.asarray(np.asarray(values[p], float) / sup[p].scale) for p in sup}
-
-    def objective(u, b):
-        vals, true, status = forward(batching.insert(b, {p: u[p] * scales[p] for p in u}))
-        return jnp.sum(vals), (vals, true, status)
-
-    assert worst.gradient_mode(u) == "forward"
+    batch, scales, u, _, objective, mode = worst._programs(forward, cfg, "ise", sup, values, host)
+    assert mode == "forward"
     g = {m: worst.gradient_program(objective, cfg, "ise", u, scales, m)(u, batch)[1] for m in ("forward", "reverse")}
     for p in u:
         np.testing.assert_allclose(g["forward"][p], g["reverse"][p], rtol=1e-9, atol=1e-12 * float(jnp.max(jnp.abs(g["reverse"][p]))))

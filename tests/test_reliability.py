@@ -334,7 +334,6 @@ def test_forward_mode_gives_worst_and_the_limit_state_the_reverse_gradient(tmp_p
     of a narrow batch, so ``qjax worst`` and the limit state's gradient take it there
     (``objectives.forward_cheaper``). It must be the same derivative: each is checked against
     reverse mode, on a sweep with a vector, a disk and a scalar axis, in float64."""
-    import jax
     import jax.numpy as jnp
 
     from qjax import config
@@ -349,13 +348,8 @@ def test_forward_mode_gives_worst_and_the_limit_state_the_reverse_gradient(tmp_p
     sw = sampling.load(tmp_path / "s.toml")
     sw1, _, cfg, sup, _, forward = worst._problem(sw, "ise", None, 3.0, 25)
     values, host, _ = batching.draw_batch_at(sw1, np.arange(4))
-    batch, scales = jax.tree.map(jnp.asarray, host), {p: jnp.asarray(v.scale) for p, v in sup.items()}
-    u = {p: jnp.asarray(np.asarray(values[p], float) / sup[p].scale) for p in sup}
-
-    def objective(u, b):
-        vals, true, status = forward(batching.insert(b, {p: u[p] * scales[p] for p in u}))
-        return jnp.sum(vals), (vals, true, status)
-
+    batch, scales, u, _, objective, mode = worst._programs(forward, cfg, "ise", sup, values, host)
+    assert mode == "forward"  # 4 starts, 7 tangents: the cheaper one
     grads = {}
     for mode in ("forward", "reverse"):
         vg = worst.gradient_program(objective, cfg, "ise", u, scales, mode)
@@ -369,5 +363,4 @@ def test_forward_mode_gives_worst_and_the_limit_state_the_reverse_gradient(tmp_p
     out = {mode: reliability.limit_state(pb, mode).grad_fn(rows) for mode in ("forward", "reverse")}
     np.testing.assert_allclose(out["forward"][0], out["reverse"][0], rtol=1e-13)  # two programs: the last bits may differ
     np.testing.assert_allclose(out["forward"][1], out["reverse"][1], rtol=1e-9, atol=1e-12 * np.abs(out["reverse"][1]).max())
-    assert worst.gradient_mode(u) == "forward"  # 4 starts, 7 tangents: the cheaper one
     assert objectives.forward_cheaper(4, 7) and objectives.forward_cheaper(4096, 1) and not objectives.forward_cheaper(1024, 4)

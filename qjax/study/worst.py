@@ -258,8 +258,9 @@ def gradient_program(objective, cfg, metric: str, u: dict, scales: dict, mode: s
 
 
 def _programs(forward, cfg, metric: str, sup: dict, values: dict, host):
-    """The starts' batch, scales and scaled coordinates ``u``, the ascent's gradient program,
-    the objective's (compiled) and the gradient's mode (forward for a narrow batch)."""
+    """The starts' batch, scales and scaled coordinates ``u``, the ascent's gradient program, the
+    objective (the sum of the surrogates, and per start the surrogate, true value and status)
+    and the gradient's mode (forward for a narrow batch)."""
     batch, scales = jax.tree.map(jnp.asarray, host), {p: jnp.asarray(s.scale) for p, s in sup.items()}
 
     def objective(u, b):
@@ -268,7 +269,7 @@ def _programs(forward, cfg, metric: str, sup: dict, values: dict, host):
 
     u = {p: jnp.asarray(np.asarray(values[p], float) / sup[p].scale) for p in sup}
     mode = gradient_mode(u)
-    return batch, scales, u, gradient_program(objective, cfg, metric, u, scales, mode), xla.jit(objective), mode
+    return batch, scales, u, gradient_program(objective, cfg, metric, u, scales, mode), objective, mode
 
 
 def gradient_mode(u: dict) -> str:
@@ -346,8 +347,8 @@ def search(sw: sampling.Sweep, metric: str = DEFAULT_METRIC, budget: int = 1024,
         return {**base, **_diverged_result(diverged, n_mc, 0, None, [{"used": n_mc, "best": math.inf}], same_budget()),
                 "gradient_cost_from": None}  # no gradient was timed or used
     # 2. the gradient's cost relative to a forward pass, measured on the starts' batch
-    batch, scales, u, vg, objective, mode = _programs(forward, cfg, metric, sup, values, host)
-    base["gradient_mode"] = mode
+    batch, scales, u, vg, objective, base["gradient_mode"] = _programs(forward, cfg, metric, sup, values, host)
+    objective, mode = xla.jit(objective), base["gradient_mode"]
     if gradient_cost is None:
         log(f"worst: compiling the gradient through the rollout ({mode} mode, {starts} starts) and timing it against a forward pass")
     ratio = float(gradient_cost) if gradient_cost is not None else _gradient_cost(vg, objective, u, batch)
