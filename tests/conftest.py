@@ -42,7 +42,6 @@ SLOW = {
     "test_streamed_robustness_equals_rtamt_on_300_random_formulas", "test_worst_falsifies_a_requirement_that_monte_carlo_with_the_same_budget_satisfies",
     "test_the_offset_probability_equals_its_closed_form_from_the_cli",
     "test_an_installed_law_runs_through_sweep_tune_and_worst_from_the_cli", "test_l1_removes_the_vertical_error_of_a_wrong_mass_estimate",
-    "test_forward_mode_runs_a_plugin_law_and_gives_its_reverse_gradient",
     "test_worst_finds_the_baseline_offsets_analytic_maximum_with_less_budget_than_monte_carlo", "test_two_processes_equal_one_and_a_killed_peer_loses_no_chunk",
     "test_batch_gradient_is_mean_of_sample_gradients", "test_any_controller_tunes_its_own_gains_and_they_round_trip",
     "test_three_concurrent_shards_then_merge_equal_an_unsharded_run", "test_tuning_lowers_validation_loss_and_gains_round_trip",

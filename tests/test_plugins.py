@@ -262,6 +262,9 @@ def _qjax(env, *args, cwd):
 
 
 def test_an_installed_law_runs_through_sweep_tune_and_worst_from_the_cli(installed, tmp_path):
+    """The example law, pip-installed, through the command line. Its ``qjax worst`` takes forward
+    mode (one start): that failed to lower (JAX 0.10.2, a multiply of an f32[1] by an f32[])
+    until ``rollout.for_jvp`` gave the stopped gate's zero tangents their batched value."""
     body = '[axes."wind.force"]\ndist = "horizontal"\nmagnitude = { dist = "uniform", low = 0.0, high = 1.0 }\n[axes."vehicle.mass"]\ndist = "relative"\nspread = 0.1\n'
     sw = _sweep(tmp_path, ["geometric", "l1_geometric"], body, n=8, horizon=2.0)
     r = _qjax(installed, "sweep", str(sw), "--out", str(tmp_path / "sweep"), cwd=tmp_path)
@@ -306,22 +309,3 @@ def test_a_law_that_does_not_need_the_mass_may_sweep_the_mass_estimate_that_star
         assert z[0] != z[1], lag  # the two starts fly apart
         shutil.rmtree(tmp_path / "o")
 
-
-def test_forward_mode_runs_a_plugin_law_and_gives_its_reverse_gradient(l1, tmp_path):
-    """Regression: ``jax.jvp`` through the L1 law's step in its held conditional did not lower
-    under vmap (JAX 0.10.2: a multiply of an f32[1] by an f32[]), because the stopped gate gave
-    a leaf without a tangent as the leaf itself; ``rollout.for_jvp`` gives it its batched value.
-    Forward mode (``qjax worst``'s for a narrow batch) now runs the law, with reverse mode's gradient."""
-    from qjax.study import batch as batching
-    from qjax.study import worst
-
-    body = '[set]\n"sim.dtype" = "float64"\n[axes."vehicle.mass"]\ndist = "relative"\nspread = 0.1\n[axes."wind.force"]\ndist = "horizontal"\n'
-    body += 'magnitude = { dist = "uniform", low = 0.0, high = 1.0 }\n'
-    sw = sampling.load(_sweep(tmp_path, [REF], body, n=4, horizon=0.2))
-    sw1, _, cfg, sup, _, forward = worst._problem(sw, "ise", None, 3.0, 25)
-    values, host, _ = batching.draw_batch_at(sw1, np.arange(3))
-    batch, scales, u, _, objective, mode = worst._programs(forward, cfg, "ise", sup, values, host)
-    assert mode == "forward"
-    g = {m: worst.gradient_program(objective, cfg, "ise", u, scales, m)(u, batch)[1] for m in ("forward", "reverse")}
-    for p in u:
-        np.testing.assert_allclose(g["forward"][p], g["reverse"][p], rtol=1e-9, atol=1e-12 * float(jnp.max(jnp.abs(g["reverse"][p]))))
