@@ -74,7 +74,6 @@ def main() -> None:
 
 def worst_modes(n: int, horizon: float, rounds: int, axes=None) -> None:
     """worst's gradient program at ``n`` starts, forward and reverse mode, against its forward pass."""
-    from qjax.rollout import rollout, summarize
     from qjax.study import batch as batching
     from qjax.study import objectives, sampling, worst
 
@@ -85,13 +84,8 @@ def worst_modes(n: int, horizon: float, rounds: int, axes=None) -> None:
     batch, scales = jax.tree.map(jnp.asarray, host), {p: jnp.asarray(v.scale) for p, v in sup.items()}
     u = {p: jnp.asarray(np.asarray(values[p], float) / sup[p].scale, jnp.float32) for p in sup}
 
-    def objective(u, b):
-        res = jax.vmap(rollout, in_axes=(0, None))(batching.insert(b, {p: u[p] * scales[p] for p in u}), cfg)
-        s = summarize(res, cfg)
-        vals = objectives.surrogate(res, cfg, metric)
-        return jnp.sum(vals), (vals, objectives.true_value(metric, s), s["status"])
-
-    progs = {"forward pass": xla.jit(objective), **{f"{m} mode": worst.gradient_program(objective, cfg, metric, u, scales, m) for m in ("reverse", "forward")}}
+    objective = worst.ascent_objective(cfg, metric, scales)
+    progs = {"forward pass": xla.jit(objective), **{f"{m} mode": worst.gradient_program(cfg, metric, u, scales, m) for m in ("reverse", "forward")}}
     out = {k: jax.block_until_ready(f(u, batch)) for k, f in progs.items()}
     g_rev, g_fwd = (ravel_pytree(out[k][1])[0] for k in ("reverse mode", "forward mode"))
     tangents = len(objectives.unit_tangents(u)[1])

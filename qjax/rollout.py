@@ -753,8 +753,10 @@ def flat_in(p: Params, cfg: SimConfig) -> frozenset[str]:
     tangent of the state after the start and one step (whose code every step runs; the
     metrics left out) does not read them, so no derivative of the trajectory, and of a metric
     made of it (``ise``, the final error, ...), does. An event time that acts as a step at a
-    control period is one (a payload, a rotor fault, an unramped wind step: ``t >= time`` has
-    no derivative in ``time``). The trace reads shapes, not values: cached per config and shapes."""
+    control period is one (a payload's, a rotor fault's: ``t >= time`` has no derivative in
+    ``time``). It finds only zeros of the code's structure: an unramped wind step's time is
+    computed beside its ramp's branch, which reads it, so it is not found. The trace reads
+    shapes, not values: cached per config and shapes."""
     key = (cfg, jax.tree.structure(p), tuple((jnp.shape(x), jnp.result_type(x)) for x in jax.tree.leaves(p)))
     if key not in _FLAT:
         _FLAT[key] = frozenset(_flat_in(p, for_jvp(cfg)))  # the same derivative, for jax.jvp

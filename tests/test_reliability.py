@@ -346,13 +346,13 @@ def test_forward_mode_gives_worst_and_the_limit_state_the_reverse_gradient(tmp_p
             ).format(Path(config.MAIN_SWEEP).parent.parent / "configs" / "paper.toml")
     (tmp_path / "s.toml").write_text(body)
     sw = sampling.load(tmp_path / "s.toml")
-    sw1, _, cfg, sup, _, forward = worst._problem(sw, "ise", None, 3.0, 25)
+    sw1, _, cfg, sup, _, _ = worst._problem(sw, "ise", None, 3.0, 25)
     values, host, _ = batching.draw_batch_at(sw1, np.arange(4))
-    batch, scales, u, _, objective, mode = worst._programs(forward, cfg, "ise", sup, values, host)
+    batch, scales, u, _, objective, mode = worst._programs(cfg, "ise", sup, values, host)
     assert mode == "forward"  # 4 starts, 7 tangents: the cheaper one
     grads = {}
     for mode in ("forward", "reverse"):
-        vg = worst.gradient_program(objective, cfg, "ise", u, scales, mode)
+        vg = worst.gradient_program(cfg, "ise", u, scales, mode)
         (value, (vals, _, _)), grads[mode] = vg(u, batch)
         assert float(value) == pytest.approx(float(objective(u, batch)[0]), rel=1e-12)
     for p in u:

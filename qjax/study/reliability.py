@@ -175,17 +175,15 @@ def limit_state(pb: Problem, gradient_mode: str | None = None) -> rare.LimitStat
             out.append(np.asarray(fwd[m](*batch(pb.transform.forward(part)[0], m)), float)[:rows])
         return np.concatenate(out) if out else np.zeros(0)
 
-    def objective(x, b):
-        g = run(b, x)
-        return jnp.sum(jnp.where(jnp.isfinite(g), g, 0.0)), g
-
-    off = for_jvp(pb.cfg)  # the same values and derivative, with the rules jax.jvp passes
-
-    def rows_of(x, b):  # each row's limit state, 0 where not finite (as objective sums it), and as it is
-        g = run(b, x, off)
+    def rows_of(x, b, cfg=pb.cfg):  # each row's limit state, 0 where not finite, and as it is
+        g = run(b, x, cfg)
         return jnp.where(jnp.isfinite(g), g, 0.0), g
 
-    along = objectives.forward_mode(rows_of)
+    def objective(x, b):
+        finite, g = rows_of(x, b)
+        return jnp.sum(finite), g
+
+    along = objectives.forward_mode(lambda x, b: rows_of(x, b, for_jvp(pb.cfg)))  # the same values and derivative, with jax.jvp's rules
 
     def grad_fn(u):
         calls = _calls(len(u))

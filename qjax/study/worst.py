@@ -234,21 +234,38 @@ def _forward(cfg, metric: str):
     return forward
 
 
-def gradient_program(objective, cfg, metric: str, u: dict, scales: dict, mode: str):
-    """The ascent's gradient program in ``mode``: ``"forward"`` (one tangent per component of a
-    start, :func:`qjax.study.objectives.forward_mode`) or ``"reverse"`` (``jax.value_and_grad``
-    of ``objective``; :func:`gradient_mode` chooses). The program gives ``((sum, (surrogates,
-    true values, statuses)), gradient)``."""
-    tangents, comps = objectives.unit_tangents(u)
-    if mode == "reverse":
-        return xla.jit(jax.value_and_grad(objective, has_aux=True))
-    forward = _forward(rollout_mod.for_jvp(cfg), metric)  # the same values and derivative, with the rules jax.jvp passes
+def ascent_objective(cfg, metric: str, scales: dict):
+    """The ascent's objective at scaled coordinates ``u``: ``(sum of the surrogates, (per start
+    the surrogate, the true value, the status))``."""
+    rows = _rows(cfg, metric, scales)
+
+    def objective(u, b):
+        vals, (true, status) = rows(u, b)
+        return jnp.sum(vals), (vals, true, status)
+
+    return objective
+
+
+def _rows(cfg, metric: str, scales: dict):
+    """Each start's ``(surrogate, (true value, status))`` at scaled coordinates ``u``."""
+    forward = _forward(cfg, metric)
 
     def rows(u, b):
         vals, true, status = forward(batching.insert(b, {p: u[p] * scales[p] for p in u}))
         return vals, (true, status)
 
-    fm = objectives.forward_mode(rows)
+    return rows
+
+
+def gradient_program(cfg, metric: str, u: dict, scales: dict, mode: str):
+    """The ascent's gradient program in ``mode``: ``"forward"`` (one tangent per component of a
+    start, :func:`qjax.study.objectives.forward_mode`) or ``"reverse"`` (``jax.value_and_grad``
+    of :func:`ascent_objective`; :func:`gradient_mode` chooses). Either gives the objective's
+    value and its gradient."""
+    if mode == "reverse":
+        return xla.jit(jax.value_and_grad(ascent_objective(cfg, metric, scales), has_aux=True))
+    tangents, comps = objectives.unit_tangents(u)
+    fm = objectives.forward_mode(_rows(rollout_mod.for_jvp(cfg), metric, scales))  # the same values and derivative
 
     def vg(u, b):
         (vals, (true, status)), dy = fm(u, b, tangents)
@@ -257,19 +274,13 @@ def gradient_program(objective, cfg, metric: str, u: dict, scales: dict, mode: s
     return xla.jit(vg)
 
 
-def _programs(forward, cfg, metric: str, sup: dict, values: dict, host):
-    """The starts' batch, scales and scaled coordinates ``u``, the ascent's gradient program, the
-    objective (the sum of the surrogates, and per start the surrogate, true value and status)
-    and the gradient's mode (forward for a narrow batch)."""
+def _programs(cfg, metric: str, sup: dict, values: dict, host):
+    """The starts' batch, scales and scaled coordinates ``u``, the ascent's gradient program, its
+    objective (:func:`ascent_objective`) and the gradient's mode (forward for a narrow batch)."""
     batch, scales = jax.tree.map(jnp.asarray, host), {p: jnp.asarray(s.scale) for p, s in sup.items()}
-
-    def objective(u, b):
-        vals, true, status = forward(batching.insert(b, {p: u[p] * scales[p] for p in u}))
-        return jnp.sum(vals), (vals, true, status)
-
     u = {p: jnp.asarray(np.asarray(values[p], float) / sup[p].scale) for p in sup}
     mode = gradient_mode(u)
-    return batch, scales, u, gradient_program(objective, cfg, metric, u, scales, mode), objective, mode
+    return batch, scales, u, gradient_program(cfg, metric, u, scales, mode), ascent_objective(cfg, metric, scales), mode
 
 
 def gradient_mode(u: dict) -> str:
@@ -347,7 +358,7 @@ def search(sw: sampling.Sweep, metric: str = DEFAULT_METRIC, budget: int = 1024,
         return {**base, **_diverged_result(diverged, n_mc, 0, None, [{"used": n_mc, "best": math.inf}], same_budget()),
                 "gradient_cost_from": None}  # no gradient was timed or used
     # 2. the gradient's cost relative to a forward pass, measured on the starts' batch
-    batch, scales, u, vg, objective, base["gradient_mode"] = _programs(forward, cfg, metric, sup, values, host)
+    batch, scales, u, vg, objective, base["gradient_mode"] = _programs(cfg, metric, sup, values, host)
     objective, mode = xla.jit(objective), base["gradient_mode"]
     if gradient_cost is None:
         log(f"worst: compiling the gradient through the rollout ({mode} mode, {starts} starts) and timing it against a forward pass")
