@@ -262,7 +262,11 @@ def test_a_discrete_axis_is_refused_naming_it(tmp_path):
 def test_the_offset_probability_equals_its_closed_form_from_the_cli(tmp_path):
     """sweeps/reliability_offset.toml: P = 2 Phi(-0.45 k / 0.3) with k = w / e from
     qjax.analysis.steady_state. FORM finds both design points at w_x = -+0.45 k; every sampling
-    estimator's CI covers the truth; the report page and figure are written."""
+    estimator's CI covers the truth; the report page and figure are written. The file is flown
+    at a 4 ms control period rather than its 1 ms: the steady state, and so the closed form, does
+    not depend on it, and its 20 s flights (a slow transient) then take a quarter of the time.
+    (2026-12-24: every estimate and interval the same to the printed digits as at 1 ms, FORM
+    1.7e-4 from the truth against 1.5e-4; the test alone 50 s against 97 s.)"""
     import dataclasses
 
     import jax.numpy as jnp
@@ -275,8 +279,12 @@ def test_the_offset_probability_equals_its_closed_form_from_the_cli(tmp_path):
     e = float(analysis.steady_state(dataclasses.replace(p, wind=dataclasses.replace(p.wind, force=jnp.asarray([1.0, 0.0, 0.0]))))["position_error"][0])
     w_star = 0.45 / e
     truth = 2 * ndtr(-w_star / 0.3)
-    out = tmp_path / "rel"
-    assert cli.main(["reliability", "sweeps/reliability_offset.toml", "--requirement", "x_within", "--method", "form,sorm,is,subset,mc",
+    out, sweep_file = tmp_path / "rel", tmp_path / "offset.toml"
+    text = Path("sweeps/reliability_offset.toml").read_text()
+    sweep_file.write_text(text.replace('base = "../configs/paper.toml"', f'base = "{Path("configs/paper.toml").resolve()}"')
+                          .replace("[set]", '[set]\n"sim.dt" = 0.004'))  # fmt: skip
+    assert sweep_file.read_text().count('"sim.dt" = 0.004') == 1
+    assert cli.main(["reliability", str(sweep_file), "--requirement", "x_within", "--method", "form,sorm,is,subset,mc",
                      "--budget", "3000", "--target-cov", "0.2", "--level-size", "500", "--out", str(out)]) == 0  # fmt: skip
     r = json.loads((out / "reliability.json").read_text())
     est = r["estimates"]
