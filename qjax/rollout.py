@@ -380,13 +380,22 @@ def _surroundings(cfg: SimConfig, p: Params, md: Model, ex: Extra, t, k, ps, bd)
     return ps, bd, dist, ex
 
 
-def _metrics(cfg: SimConfig, m: Metrics, k, t, e, yaw_err, rot, u, u_cmd, clipped, ps, ps_next) -> Metrics:
-    """The metrics reduced in the carry; once a rollout has gone bad they are frozen (its state
-    runs on, unused: freezing the state too, with a select per carry leaf, measured 40 % slower)."""
-    stopped = m.diverged | m.non_finite
+def _health(cfg: SimConfig, diverged, non_finite, e, ps_next):
+    """Whether a rollout had stopped before this step, leaves the diverge bound, stays finite
+    (its error and every next state), and so counts in the metrics: ``(stopped, blown, finite, live)``."""
+    stopped = diverged | non_finite
     finite = jnp.isfinite(e + sum(jax.tree.leaves(ps_next)))
     blown = e > cfg.diverge_position
-    live = ~stopped & ~blown & finite
+    return stopped, blown, finite, ~stopped & ~blown & finite
+
+
+def _metrics(cfg: SimConfig, m: Metrics, k, t, e, yaw_err, rot, u, u_cmd, clipped, ps, ps_next, gate=None) -> Metrics:
+    """The metrics reduced in the carry; once a rollout has gone bad they are frozen (its state
+    runs on, unused: freezing the state too, with a select per carry leaf, measured 40 % slower).
+    With a ``gate`` the rollout's health, which most of them read, is computed once (see
+    :func:`plant.held`): it is boolean, so it is held without the held values' reverse rule."""
+    flags_gate = None if gate is None else plant.Gate(gate.on)
+    stopped, blown, finite, live = plant.held(flags_gate, lambda *a: _health(cfg, *a), m.diverged, m.non_finite, e, ps_next)
     zero = jnp.zeros_like(e)
     e_l = jnp.where(live, e, zero)
     yaw_l = jnp.where(live, yaw_err, zero)
@@ -592,7 +601,7 @@ def step(cfg: SimConfig, p: Params, md: Model, carry: Carry, gate=None):
     u, u_act, clipped, ex = _actuate(cfg, p, md, ex, t, u_cmd, bd)
     ps, bd, dist, ex = _surroundings(cfg, p, md, ex, t, carry.k, ps, bd)
     ps_next, comp = plant.rk4_step(ps, u_act, bd, dist, cfg.plant, cfg.dt, cfg.substeps, carry.position_comp, cfg.held, cfg.held_adjoint)
-    metrics = _metrics(cfg, carry.metrics, carry.k, t, e, yaw_err, rot, u, u_cmd, clipped, ps, ps_next)
+    metrics = _metrics(cfg, carry.metrics, carry.k, t, e, yaw_err, rot, u, u_cmd, clipped, ps, ps_next, gate)
     sig = None
     if cfg.requirements:
         sig = _signals(cfg, p, t, ref, ps, rot, att, yaw_err, e, u_cmd, clipped, est)

@@ -73,21 +73,25 @@ def test_held_values_are_computed_once_and_change_only_rounding():
     (the test process's class) XLA then runs far fewer operations (it would not if it folded
     the always-true gate), and the rollout agrees with the freely fused one to float32
     rounding. (Under multi-output fusion the counts are about equal, and held still runs
-    faster: qjax bench --fusion.)"""
+    faster: qjax bench --fusion.) The rollout's health, which most metrics read, is one of them:
+    its finiteness check over the next state, once per step rather than once per metric."""
     import dataclasses
+    import re
 
     from qjax import config
     from qjax.rollout import rollout_batch
 
     spec = config.load("configs/paper.toml", ["sim.horizon=0.3", "sim.trace_every=0"])
     batch = config.stack([config.to_params(spec, c) for c in spec.sim.controllers])
-    out, ops = {}, {}
+    out, ops, finite = {}, {}, {}
     for held in (True, False):
         cfg = dataclasses.replace(spec.sim_config(), held=held)
         compiled = rollout_batch.lower(batch, cfg).compile()
         ops[held] = bench.traffic_of(compiled.as_text())["ops"]
+        finite[held] = len(re.findall(r" is-finite\(", compiled.as_text()))  # the program's, each loop's step once
         out[held] = jax.device_get(compiled(batch))
     assert ops[True] < 0.7 * ops[False]
+    assert 1 <= 5 * finite[True] < finite[False], finite  # 2 against 14 (2026-12-24)
     for a, b in zip(jax.tree.leaves(out[True]), jax.tree.leaves(out[False])):
         np.testing.assert_allclose(np.asarray(a, float), np.asarray(b, float), rtol=2e-5, atol=1e-6)
 
