@@ -168,7 +168,7 @@ def check_horizon(horizon: float, scenarios=("all-off",), laws=("adaptive",)) ->
     last control period, the base config's trace interval longer than the flight) in one line
     naming the option, the least horizon every case takes and why, before anything compiles.
     (It named ``sweeps/wind_com.toml`` for the all-on scenario's own payload time.)"""
-    from qjax.errors import ConfigError
+    from qjax.errors import ConfigError, HorizonTooShort
 
     def why(h: float) -> str | None:
         for name in scenarios:
@@ -176,7 +176,8 @@ def check_horizon(horizon: float, scenarios=("all-off",), laws=("adaptive",)) ->
                 try:
                     main_sweep("float32", h, law).with_config(SCENARIOS[name])
                 except ConfigError as e:  # the message without the files it names (none is the user's)
-                    return f"{name}, {law}: " + re.sub(r"^(?:\S+\.toml(?: \([^)]*\))?: )+", "", str(e))
+                    text = e.reason if isinstance(e, HorizonTooShort) else str(e)
+                    return f"{name}, {law}: " + re.sub(r"^(?:\S+\.toml(?: \([^)]*\))?: )+", "", text)
         return None
 
     reason = why(horizon)

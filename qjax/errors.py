@@ -19,6 +19,16 @@ class ConfigError(QjaxError, ValueError):
     allowed values (also a ``ValueError``, for callers that catch that)."""
 
 
+class HorizonTooShort(ConfigError):
+    """A horizon, given over a file's own, too short for what the file sets (an event after its
+    last control period, a trace interval or a window longer than the flight): ``least``, the
+    shortest horizon the file takes; ``reason``, what refused the one given."""
+
+    def __init__(self, message: str, least: float, reason: str):
+        super().__init__(message)
+        self.least, self.reason = least, reason
+
+
 class PrecisionError(ConfigError):
     """A float64 config while JAX's 64-bit mode is off: a process-wide switch that qjax never
     flips as a side effect; call :func:`qjax.enable_x64` first (the CLI does, when asked)."""

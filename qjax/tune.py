@@ -43,7 +43,7 @@ from qjax import config, controllers, xla
 from qjax import rollout as rolling
 from qjax.config import NonNegative, Positive, Word32, format_validation_error
 from qjax.controllers import family_of
-from qjax.errors import ConfigError
+from qjax.errors import ConfigError, HorizonTooShort
 from qjax.rollout import SimConfig, rollout
 from qjax.schema import Section, refuse_unused
 from qjax.sim.params import Params
@@ -307,14 +307,20 @@ def load(path: str | Path) -> TuneSpec:
 def sweep_at(spec: TuneSpec, horizon: float, key: str, source: str | None = None) -> sampling.Sweep:
     """The tune file's sweep for its controller over ``horizon`` (without traces: tune records
     none). With ``source``, a horizon the sweep's control period refuses names the tune file's
-    ``key`` (it named the sweep and its base config)."""
+    ``key`` (it named the sweep and its base config), and so does one too short for what the
+    sweep sets."""
     over = {"controllers": [spec.controller], "keep_traces": 0}
     if source is not None:
         try:
             config.steps_of(horizon, sampling.load(spec.sweep, over).run.sim.dt, key)
         except ValueError as e:
             raise ConfigError(f"{source}: {e}") from None
-    return sampling.load(spec.sweep, {**over, "horizon": horizon})
+    try:
+        return sampling.load(spec.sweep, {**over, "horizon": horizon})
+    except HorizonTooShort as e:
+        if source is None:
+            raise
+        raise ConfigError(f"{source}: {key}: must be at least {e.least:g} s for its sweep {spec.sweep}, got {horizon:g} (at {horizon:g} s: {e.reason})") from None
 
 
 def _check_random(sw: sampling.Sweep, source) -> None:

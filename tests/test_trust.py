@@ -1075,6 +1075,9 @@ def test_a_gain_that_the_listed_variants_leave_idle_is_refused_as_an_axis(tmp_pa
         ('horizon = 0.2\n[set]\n"gust.peak" = 1.0\n', [], "set", "gust: unknown key; allowed: vehicle,"),
         ('horizon = 0.2\n[set]\n"wind.gust.onset" = 0.1\n', [], "set", "wind.gust.onset: has no effect: wind.gust.peak is 0 (no gust)"),
         ("horizon = 0.2\n", ["--horizon", "0.0005"], "(overridden: horizon = 0.0005)", "sim.horizon: must be a positive multiple"),
+        # --horizon below what the file sets: it named the file's gust onset, which the option had made too late
+        ('horizon = 6.0\n[set]\n"wind.gust.onset" = 5.0\n"wind.gust.peak" = 0.5\n[axes."vehicle.mass"]\ndist = "relative"\nspread = 0.1\n', ["--horizon", "4"],
+         "(overridden: horizon = 4.0)", "horizon: must be at least 5.002 s for this sweep, got 4 (at 4 s: set: wind.gust.onset: must lie inside the horizon"),
     ],
 )
 def test_a_refusal_of_a_key_the_sweep_gives_its_base_config_names_the_sweep(tmp_path, capsys, body, argv, origin, words):

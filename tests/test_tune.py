@@ -240,6 +240,8 @@ def test_bad_tune_config_names_the_key(tmp_path, body, needle):
     # refused by the held-out comparison only, after the whole tuning had run
     ("holdout_horizon = 1e9\n", "holdout_horizon: at most 10000000 control periods (10000 s at dt = 0.001 s)"),
     ("holdout_horizon = 0.0015\n", "holdout_horizon: must be a positive multiple of sim.dt=0.001, got 0.0015"),
+    # shorter than the sweep's base config's trace interval: it named the sweep and its base config's sim.trace_every
+    ("horizon = 0.005\n", "horizon: must be at least 0.01 s for its sweep "),
     # a chunk longer than the rollout: no checkpoints (and none of the memory they save)
     ("horizon = 2.0\ncheckpoint_every = 100000000\n", "checkpoint_every: must be at most the horizon's 2000 steps (0: no checkpoints)"),
 ])  # fmt: skip

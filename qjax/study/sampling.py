@@ -48,7 +48,7 @@ from pydantic import Field, ValidationError, model_validator
 from qjax import config, rollout
 from qjax.config import Positive, Word32, format_validation_error
 from qjax.controllers import registry, spec_of
-from qjax.errors import ConfigError
+from qjax.errors import ConfigError, HorizonTooShort
 from qjax.schema import Section
 from qjax.sim.params import Params
 from qjax.study import constraints, design
@@ -414,8 +414,49 @@ def _base_overrides(spec: SweepSpec, path, given: dict) -> tuple[list[str], dict
 
 def load(path: str | Path, overrides: dict | None = None, files: list | tuple = ()) -> Sweep:
     """Read and validate a sweep file (``overrides``: top-level keys such as ``n``, ``seed``;
-    ``files``: TOML files merged into the base run config, e.g. tuned gains)."""
-    path = Path(path)
+    ``files``: TOML files merged into the base run config, e.g. tuned gains). A ``horizon``
+    override that is too short for what the sweep sets is refused as such
+    (:class:`HorizonTooShort`, naming the least horizon the sweep takes), not as the sweep's key
+    that it made fail."""
+    try:
+        return _load(Path(path), overrides, files)
+    except ConfigError as e:
+        if (overrides or {}).get("horizon") is None:
+            raise
+        raise _too_short(Path(path), overrides, files, e) from None
+
+
+def _too_short(path: Path, overrides: dict, files, error: ConfigError) -> ConfigError:
+    """``error`` as a :class:`HorizonTooShort` when the sweep loads at its own horizon and the
+    override, a whole number of periods, lies below the least one it takes (found by bisection
+    over periods); otherwise ``error`` itself."""
+    rest = {k: v for k, v in overrides.items() if k != "horizon"}
+    try:
+        own = _load(path, rest, files)
+    except ConfigError:
+        return error  # the sweep fails without the override too
+    horizon, dt = float(overrides["horizon"]), own.run.sim.dt
+
+    def fails(steps: int) -> bool:
+        try:
+            _load(path, {**rest, "horizon": steps * dt}, files)
+        except ConfigError:
+            return True
+        return False
+
+    lo, hi = round(horizon / dt), round(own.run.sim.horizon / dt)
+    if not 0 < lo < hi or not math.isclose(lo * dt, horizon, rel_tol=1e-9) or not fails(lo) or fails(hi):
+        return error  # not a whole number of periods below a horizon that loads: its own words
+    while hi - lo > 1:  # lo fails, hi loads
+        mid = (lo + hi) // 2
+        lo, hi = (mid, hi) if fails(mid) else (lo, mid)
+    reason = str(error).removeprefix(f"{path}: ")
+    reason = reason.removeprefix(f"{_given_by(path, 'horizon', {'horizon': overrides['horizon']})}: ")
+    return HorizonTooShort(f"{_given_by(path, 'horizon', overrides)}: horizon: must be at least {hi * dt:g} s for this sweep, got {horizon:g} "
+                           f"(at {horizon:g} s: {reason})", hi * dt, reason)  # fmt: skip
+
+
+def _load(path: Path, overrides: dict | None, files) -> Sweep:
     text = config.read_text(path)
     raw = config.parse_toml(text, path)
     own = dict(raw)  # the file's own keys, before the overrides
