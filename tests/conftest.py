@@ -106,8 +106,9 @@ HEAVY = {
     "test_a_variants_idle_gains_change_nothing_and_act_in_the_variant_that_uses_them", "test_held_values_are_computed_once_and_change_only_rounding",
     "test_a_pick_up_conserves_the_momentum_of_vehicle_and_payload",
     # 2026-12-24: the closed-form reliability test went from 95 to about 48 s (a 4 ms period), so
-    # the rest (626 s) ran beside these (about 580); this one (22 s) evens them
-    "test_three_concurrent_shards_then_merge_equal_an_unsharded_run",
+    # the rest (626 s) ran beside these (about 580); these two (22 + 21 s) even them (after the
+    # first alone, .ci/run gave the rest 10:25 beside these 9:43)
+    "test_three_concurrent_shards_then_merge_equal_an_unsharded_run", "test_worst_with_its_gradient_cost_given_repeats_exactly",
 }  # fmt: skip
 assert all(name.split("[")[0] in SLOW for name in HEAVY)  # a heavy test (or one of its cases) is a second-tier test
 
