@@ -89,7 +89,7 @@ def worst_modes(n: int, horizon: float, rounds: int, axes=None) -> None:
     out = {k: jax.block_until_ready(f(u, batch)) for k, f in progs.items()}
     g_rev, g_fwd = (ravel_pytree(out[k][1])[0] for k in ("reverse mode", "forward mode"))
     tangents = len(objectives.unit_tangents(u)[1])
-    print(f"worst: {n} starts x {tangents} tangents, {horizon:g} s (qjax worst takes {worst.gradient_mode(u)} "
+    print(f"worst: {n} starts x {tangents} tangents, {horizon:g} s (qjax worst takes {objectives.cheaper_mode(u)} "
           f"mode here); the two gradients differ by {float(jnp.max(jnp.abs(g_rev - g_fwd)) / jnp.max(jnp.abs(g_rev))):.1e} of the largest component")  # fmt: skip
     times = xla.interleaved_times({k: (lambda f=f: f(u, batch)) for k, f in progs.items()}, rounds)
     med = {k: float(np.median(v)) for k, v in times.items()}

@@ -20,7 +20,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from qjax import xla
+from qjax import config, xla
 from qjax.config import MAIN_SWEEP
 from qjax.controllers import BUILTIN, family_of
 from qjax.numpy_twin import Twin
@@ -187,9 +187,7 @@ def check_horizon(horizon: float, scenarios=("all-off",), laws=("adaptive",)) ->
     lo, hi = round(horizon / dt), round(600 / dt)  # steps: lo fails; bisect for the least that passes
     if why(hi * dt) is not None:
         raise ConfigError(f"--horizon: {horizon:g} s: {reason}")
-    while hi - lo > 1:
-        mid = (lo + hi) // 2
-        lo, hi = (lo, mid) if why(mid * dt) is None else (mid, hi)
+    hi = config.least_passing(lambda steps: why(steps * dt) is not None, lo, hi)
     raise ConfigError(f"--horizon: must be in [{hi * dt:g}, 600] s for these cases, got {horizon:g} (at {horizon:g} s, {reason})")
 
 

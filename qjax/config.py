@@ -68,6 +68,16 @@ def steps_of(horizon: float, dt: float, key: str = "horizon") -> int:
     return n
 
 
+def least_passing(fails, lo: int, hi: int) -> int:
+    """The least whole number in ``(lo, hi]`` that does not ``fails``, by bisection, given that
+    ``lo`` fails, ``hi`` does not, and a number fails whenever a larger one does (the least
+    control periods a horizon rule takes)."""
+    while hi - lo > 1:
+        mid = (lo + hi) // 2
+        lo, hi = (mid, hi) if fails(mid) else (lo, mid)
+    return hi
+
+
 def last_start(horizon: float, dt: float, dtype: str) -> float:
     """The start of the last control period as the rollout computes it (``rollout.time_of``:
     ``(n - 1) dt`` in ``dtype``): the latest time an event acts at, since an event takes effect

@@ -394,7 +394,7 @@ def _metrics(cfg: SimConfig, m: Metrics, k, t, e, yaw_err, rot, u, u_cmd, clippe
     runs on, unused: freezing the state too, with a select per carry leaf, measured 40 % slower).
     With a ``gate`` the rollout's health, which most of them read, is computed once (see
     :func:`plant.held`): it is boolean, so it is held without the held values' reverse rule."""
-    flags_gate = None if gate is None else plant.Gate(gate.on)
+    flags_gate = None if gate is None else gate._replace(adjoint=False)
     stopped, blown, finite, live = plant.held(flags_gate, lambda *a: _health(cfg, *a), m.diverged, m.non_finite, e, ps_next)
     zero = jnp.zeros_like(e)
     e_l = jnp.where(live, e, zero)

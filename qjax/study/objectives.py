@@ -87,6 +87,14 @@ def forward_cheaper(rows: int, tangents: int) -> bool:
     return tangents == 1 or rows * tangents <= FORWARD_WIDTH
 
 
+def cheaper_mode(x: dict) -> str:
+    """The cheaper derivative of per-row values at ``x`` (path -> ``(rows, *shape)``), one
+    tangent per component of a row: ``"forward"`` where :func:`forward_cheaper` takes it, else
+    ``"reverse"``."""
+    comps = sum(int(np.prod(np.shape(v)[1:])) for v in x.values())
+    return "forward" if forward_cheaper(len(next(iter(x.values()))), comps) else "reverse"
+
+
 def forward_mode(f):
     """Derivatives of per-row values by forward mode: ``g(x, b, t) -> ((y, aux), dy)`` for
     ``f(x, b) -> (y, aux)``, ``y`` one value per row (each row reads only its own rows of

@@ -447,9 +447,7 @@ def _too_short(path: Path, overrides: dict, files, error: ConfigError) -> Config
     lo, hi = round(horizon / dt), round(own.run.sim.horizon / dt)
     if not 0 < lo < hi or not math.isclose(lo * dt, horizon, rel_tol=1e-9) or not fails(lo) or fails(hi):
         return error  # not a whole number of periods below a horizon that loads: its own words
-    while hi - lo > 1:  # lo fails, hi loads
-        mid = (lo + hi) // 2
-        lo, hi = (mid, hi) if fails(mid) else (lo, mid)
+    hi = config.least_passing(fails, lo, hi)
     reason = str(error).removeprefix(f"{path}: ")
     reason = reason.removeprefix(f"{_given_by(path, 'horizon', {'horizon': overrides['horizon']})}: ")
     return HorizonTooShort(f"{_given_by(path, 'horizon', overrides)}: horizon: must be at least {hi * dt:g} s for this sweep, got {horizon:g} "

@@ -201,8 +201,7 @@ def gradient(sw, controller: str, n: int, metric: str = "ise", checkpoint_every:
     batch = jax.tree.map(jnp.asarray, host)
     xs = {p: jnp.asarray(np.asarray(values[p], float)) for p in cont}
 
-    comps = sum(int(np.prod(np.shape(v)[1:])) for v in xs.values())
-    by = _forward_gradient if objectives.forward_cheaper(idx.size, comps) else _total_gradient  # the cheaper one
+    by = _forward_gradient if objectives.cheaper_mode(xs) == "forward" else _total_gradient
     g = jax.device_get(by(xs, batch, jnp.asarray(~bad), cfg, metric))
     flat = rollout.flat_in(jax.tree.map(lambda x: x[0], batch), cfg)  # a derivative of 0 by construction is no measured 0
     rows = []

@@ -260,7 +260,7 @@ def _rows(cfg, metric: str, scales: dict):
 def gradient_program(cfg, metric: str, u: dict, scales: dict, mode: str):
     """The ascent's gradient program in ``mode``: ``"forward"`` (one tangent per component of a
     start, :func:`qjax.study.objectives.forward_mode`) or ``"reverse"`` (``jax.value_and_grad``
-    of :func:`ascent_objective`; :func:`gradient_mode` chooses). Either gives the objective's
+    of :func:`ascent_objective`; :func:`qjax.study.objectives.cheaper_mode` chooses). Either gives the objective's
     value and its gradient."""
     if mode == "reverse":
         return xla.jit(jax.value_and_grad(ascent_objective(cfg, metric, scales), has_aux=True))
@@ -276,18 +276,11 @@ def gradient_program(cfg, metric: str, u: dict, scales: dict, mode: str):
 
 def _programs(cfg, metric: str, sup: dict, values: dict, host):
     """The starts' batch, scales and scaled coordinates ``u``, the ascent's gradient program, its
-    objective (:func:`ascent_objective`) and the gradient's mode (forward for a narrow batch)."""
+    objective (:func:`ascent_objective`) and the gradient's mode (:func:`qjax.study.objectives.cheaper_mode`)."""
     batch, scales = jax.tree.map(jnp.asarray, host), {p: jnp.asarray(s.scale) for p, s in sup.items()}
     u = {p: jnp.asarray(np.asarray(values[p], float) / sup[p].scale) for p in sup}
-    mode = gradient_mode(u)
+    mode = objectives.cheaper_mode(u)
     return batch, scales, u, gradient_program(cfg, metric, u, scales, mode), ascent_objective(cfg, metric, scales), mode
-
-
-def gradient_mode(u: dict) -> str:
-    """The ascent's derivative: forward mode where :func:`qjax.study.objectives.forward_cheaper`
-    takes it for the starts ``u`` (one tangent per component of a start), else reverse."""
-    comps = sum(int(np.prod(np.shape(v)[1:])) for v in u.values())
-    return "forward" if objectives.forward_cheaper(len(next(iter(u.values()))), comps) else "reverse"
 
 
 def flat_axes(sw: sampling.Sweep, cfg, sup: dict, log=print) -> list[str]:
